@@ -1,0 +1,55 @@
+"""Zenoh key expressions: every key is ``keyservo/<rig>/<stream>``."""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "keyservo"
+DEFAULT_RIG = "sim0"
+
+ROBOT_STATE = "robot/state"
+CAMERA_IMAGE = "camera/image"
+CAMERA_TRUTH = "camera/truth"
+INPAINT_IMAGE = "inpaint/image"
+DETECT_KEYPOINTS = "detect/keypoints"
+TRACK_KEYPOINTS = "track/keypoints"
+SERVO_GOAL = "servo/goal"
+SERVO_COMMAND = "servo/command"
+SERVO_STATUS = "servo/status"
+
+STREAMS = (ROBOT_STATE, CAMERA_IMAGE, CAMERA_TRUTH, INPAINT_IMAGE, DETECT_KEYPOINTS, TRACK_KEYPOINTS,
+           SERVO_GOAL, SERVO_COMMAND, SERVO_STATUS)
+
+_RIG_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def check_rig(rig: str) -> str:
+    if not _RIG_RE.match(rig):
+        raise ValueError(f"rig name {rig!r} must be letters, digits, '-' or '_' (for example 'sim0')")
+    return rig
+
+
+def key(rig: str, stream: str) -> str:
+    """``key("sim0", "camera/image") == "keyservo/sim0/camera/image"``."""
+    return f"{PREFIX}/{check_rig(rig)}/{stream}"
+
+
+def alive(rig: str, service: str) -> str:
+    return f"{PREFIX}/{check_rig(rig)}/alive/{service}"
+
+
+def stats(rig: str, service: str) -> str:
+    """Queryable that answers a service's message counters as JSON."""
+    return f"{PREFIX}/{check_rig(rig)}/stats/{service}"
+
+
+def all_streams(rig: str) -> str:
+    return f"{PREFIX}/{check_rig(rig)}/**"
+
+
+def stream_of(rig: str, full_key: str) -> str:
+    """Inverse of :func:`key`: the ``<stream>`` part of a full key."""
+    head = f"{PREFIX}/{rig}/"
+    if not full_key.startswith(head):
+        raise ValueError(f"{full_key!r} is not under {head}")
+    return full_key[len(head):]

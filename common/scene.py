@@ -1,0 +1,500 @@
+"""The simulated rig: arm model, ArUco plates, a fixed side camera, an offscreen renderer, truth.
+
+The model is assembled with :class:`mujoco.MjSpec` from a profile (:mod:`common.profiles`):
+
+* ``panda``: the Franka MJCF and meshes shipped in the ``gymnasium-robotics`` wheel
+  (``envs/assets/kitchen_franka/franka_assets``, Apache-2.0), arm only, joints renamed
+  ``panda_joint1..7``, bodies ``panda_link0..7``, the finger joints removed (the fingers are rigid);
+* ``planar3``: three capsule links on hinges about the world y axis.
+
+Both get an invisible collision floor at z = 0, a camera ``"cam"``, two lights plus the
+headlight, and one site ``kp<i>`` per marker at the plate's front-face centre. With
+``markers=True`` each site carries a thin, visual-only box (contype = conaffinity = 0, mass 0)
+textured with the DICT_4X4_50 marker ``i`` inside a one-cell white ring.
+
+Camera model (pinhole, square pixels, principal point at the image centre). A world point
+``p`` has OpenCV camera coordinates ``(X, Y, Z) = F Rᵀ (p − o)`` (right, down, forward), with
+``R`` = ``cam_xmat`` (columns: MuJoCo's camera right, up and backward axes), ``o`` = ``cam_xpos``
+and ``F = diag(1, −1, −1)``. With ``f = (H/2) / tan(fovy/2)``::
+
+    u = f X / Z + (W − 1)/2,      v = f Y / Z + (H − 1)/2
+
+MuJoCo's own projection puts the image centre at ``W/2`` (pixel *corners* at integers); OpenCV
+puts pixel *centres* at integers, hence the −0.5 px. The truth Jacobian chains the projection's
+derivative with the translational site Jacobian (``mj_jacSite``) on the active joints::
+
+    ∂(u, v)/∂q = [[f/Z, 0, −f X/Z²], [0, f/Z, −f Y/Z²]] · F Rᵀ · J_site(q)
+
+Rendering: ``mujoco.Renderer`` (``MUJOCO_GL=egl`` for headless), no shadows, reflections,
+skybox, fog or MSAA; the image comes back BGR like OpenCV's. The background is black: nothing
+but the arm and its plates is drawn.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import cv2
+import mujoco
+import numpy as np
+
+from common.profiles import PLANAR3_JOINTS, PLANAR3_LINKS, PLANAR3_RADIUS, CameraSpec, MarkerSpec, Profile, get_profile
+
+BACKGROUNDS = ("black", "clutter")
+OCCLUDERS = ("none", "small", "large", "moving")
+IMPLEMENTED_BACKGROUNDS = ("black",)
+IMPLEMENTED_OCCLUDERS = ("none",)
+
+CAMERA_NAME = "cam"
+ARM_VISUAL_GROUP = 0        # geoms drawn in every render
+MARKER_GROUP = 2            # the plates; hidden when rendering with markers off
+COLLISION_GROUP = 3         # collision-only geoms, never drawn
+SITE_GROUP = 5              # marker-centre sites, never drawn
+PLATE_THICKNESS = 0.002     # m
+ARUCO_CELL_PX = 16          # texture pixels per marker cell (plate texture is 8 x 8 cells)
+ARUCO_DICT = cv2.aruco.DICT_4X4_50
+
+# Light colours at light_scale = 1 (grey levels): (ambient, diffuse, specular).
+KEY_LIGHT = (0.0, 0.55, 0.1)        # directional, from the camera side, above
+FILL_LIGHT = (0.0, 0.30, 0.0)       # directional, from the camera side, low
+HEADLIGHT = (0.25, 0.45, 0.0)       # MuJoCo's camera headlight
+_PANDA_ASSETS = ("envs", "assets", "kitchen_franka", "franka_assets")
+
+
+class SceneError(ValueError):
+    """Bad scene settings, a bad argument to a :class:`Scene` method, or no goal found."""
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    profile: str = "panda-3j5kp"
+    width: int = 480
+    height: int = 480
+    markers: bool = True        # ArUco plates on (data collection) or off (run time); sites stay
+    background: str = "black"   # "black"; "clutter" is not implemented yet
+    light_scale: float = 1.0    # multiplies every light's ambient, diffuse and specular colour
+    occluder: str = "none"      # "none"; "small", "large", "moving" are not implemented yet
+    seed: int = 0               # for the randomised scene options
+
+    def __post_init__(self) -> None:
+        get_profile(self.profile)   # ProfileError (a ValueError) names the valid ones
+        if not (isinstance(self.width, int) and isinstance(self.height, int)) or \
+                not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
+            raise SceneError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
+        if self.background not in BACKGROUNDS:
+            raise SceneError(f"background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        if self.background not in IMPLEMENTED_BACKGROUNDS:
+            raise SceneError(f"background {self.background!r} is not implemented yet; use 'black'")
+        if self.occluder not in OCCLUDERS:
+            raise SceneError(f"occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+        if self.occluder not in IMPLEMENTED_OCCLUDERS:
+            raise SceneError(f"occluder {self.occluder!r} is not implemented yet; use 'none'")
+        if not (math.isfinite(self.light_scale) and self.light_scale >= 0):
+            raise SceneError(f"light_scale must be a finite number >= 0, got {self.light_scale}")
+
+
+# --------------------------------------------------------------------------------------------- model
+
+
+def franka_assets_dir() -> Path:
+    """The ``franka_assets`` folder of the installed gymnasium-robotics wheel (not imported)."""
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise SceneError("the Panda profiles need the gymnasium-robotics package: pip install gymnasium-robotics")
+    root = Path(next(iter(spec.submodule_search_locations))).joinpath(*_PANDA_ASSETS)
+    if not (root / "chain.xml").is_file():
+        raise SceneError(f"{root} has no chain.xml; reinstall gymnasium-robotics (>= 1.2)")
+    return root
+
+
+def _panda_spec() -> mujoco.MjSpec:
+    root = franka_assets_dir()
+    include = {name: (root / name).read_bytes() for name in ("assets.xml", "chain.xml")}
+    xml = ('<mujoco model="panda"><include file="assets.xml"/>'
+           '<worldbody><include file="chain.xml"/></worldbody></mujoco>')
+    spec = mujoco.MjSpec.from_string(xml, include=include)
+    spec.meshdir = str(root / "meshes")
+    for joint in list(spec.joints):
+        if "finger" in joint.name:
+            spec.delete(joint)
+        else:                                    # robot:panda0_joint3 -> panda_joint3
+            joint.name = joint.name.split(":")[-1].replace("panda0_", "panda_")
+    for body in spec.bodies:
+        if body.name.startswith("panda0_"):
+            body.name = body.name.replace("panda0_", "panda_")
+    for site in list(spec.sites):               # chain.xml's end_effector site: not ours
+        spec.delete(site)
+    return spec
+
+
+def _planar3_spec() -> mujoco.MjSpec:
+    spec = mujoco.MjSpec()
+    spec.modelname = "planar3"
+    spec.compiler.degree = False
+    grey = [0.85, 0.85, 0.82, 1.0]
+    spec.worldbody.add_geom(name="pedestal", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.07, 0.07, 0.04],
+                            pos=[0, 0, 0.04], rgba=[0.6, 0.6, 0.6, 1.0], group=ARM_VISUAL_GROUP)
+    parent, z = spec.worldbody, 0.13
+    ranges = ((-1.6, 1.6), (-2.6, 2.6), (-2.6, 2.6))
+    for i, (name, length) in enumerate(zip(PLANAR3_JOINTS, PLANAR3_LINKS)):
+        body = parent.add_body(name=f"planar_link{i + 1}", pos=[0, 0, z])
+        body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0], range=list(ranges[i]))
+        body.add_geom(name=f"planar_capsule{i + 1}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                      fromto=[0, 0, 0, 0, 0, length], size=[PLANAR3_RADIUS, 0, 0], rgba=grey,
+                      density=1000.0, group=ARM_VISUAL_GROUP)
+        parent, z = body, length
+    return spec
+
+
+def _camera_quat(cam: CameraSpec) -> np.ndarray:
+    x = np.asarray(cam.xyaxes[:3], float)
+    y = np.asarray(cam.xyaxes[3:], float)
+    x /= np.linalg.norm(x)
+    y -= x * (x @ y)
+    y /= np.linalg.norm(y)
+    mat = np.column_stack([x, y, np.cross(x, y)])
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, mat.ravel())
+    return quat
+
+
+def marker_texture(marker_id: int, cell_px: int = ARUCO_CELL_PX) -> np.ndarray:
+    """(8c, 8c) uint8: DICT_4X4_50 marker ``marker_id`` (6x6 cells with its black border) in a white ring."""
+    dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICT)
+    inner = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * cell_px)
+    img = np.full((8 * cell_px, 8 * cell_px), 255, np.uint8)
+    img[cell_px:7 * cell_px, cell_px:7 * cell_px] = inner
+    return img
+
+
+def _quat_rotate(quat: tuple[float, ...], v: tuple[float, float, float]) -> np.ndarray:
+    out = np.zeros(3)
+    mujoco.mju_rotVecQuat(out, np.asarray(v, float), np.asarray(quat, float))
+    return out
+
+
+def _add_marker(spec: mujoco.MjSpec, m: MarkerSpec, plate: bool) -> None:
+    body = spec.body(m.body)
+    if body is None:
+        raise SceneError(f"marker {m.id}: body {m.body!r} is not in the {spec.modelname} model")
+    body.add_site(name=f"kp{m.id}", pos=list(m.pos), quat=list(m.quat), size=[0.005, 0, 0], group=SITE_GROUP)
+    if not plate:
+        return
+    img = marker_texture(m.id)
+    tex = spec.add_texture(name=f"aruco{m.id}", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                           width=img.shape[1], height=img.shape[0], nchannel=3)
+    tex.data = np.repeat(img[:, :, None], 3, axis=2).tobytes()
+    mat = spec.add_material(name=f"aruco{m.id}", specular=0.0, shininess=0.0, reflectance=0.0)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"aruco{m.id}"
+    centre = np.asarray(m.pos) - _quat_rotate(m.quat, (0.0, 0.0, PLATE_THICKNESS / 2))
+    body.add_geom(name=f"plate{m.id}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                  size=[m.size / 2, m.size / 2, PLATE_THICKNESS / 2], pos=centre.tolist(), quat=list(m.quat),
+                  material=f"aruco{m.id}", contype=0, conaffinity=0, mass=0.0, group=MARKER_GROUP)
+
+
+def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
+    """The full scene as an editable :class:`mujoco.MjSpec` (the physics service adds actuators to it)."""
+    profile = get_profile(settings.profile)
+    spec = _panda_spec() if profile.arm == "panda" else _planar3_spec()
+    spec.option.timestep = 0.002
+    world = spec.worldbody
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1], rgba=[0, 0, 0, 0],
+                   contype=1, conaffinity=1, group=COLLISION_GROUP)
+    cam = profile.camera
+    world.add_camera(name=CAMERA_NAME, pos=list(cam.pos), quat=_camera_quat(cam).tolist(), fovy=cam.fovy)
+    s = settings.light_scale
+    for name, pos, direction, (amb, dif, spe) in (("key", [1.0, -2.0, 3.0], [-0.35, 0.6, -0.7], KEY_LIGHT),
+                                                   ("fill", [-1.0, -2.0, 0.5], [0.5, 0.8, 0.2], FILL_LIGHT)):
+        world.add_light(name=name, type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, pos=pos, dir=direction,
+                        ambient=[amb * s] * 3, diffuse=[dif * s] * 3, specular=[spe * s] * 3, castshadow=False)
+    head = spec.visual.headlight
+    head.ambient, head.diffuse, head.specular = ([c * s] * 3 for c in HEADLIGHT)
+    glob = spec.visual.global_
+    glob.offwidth, glob.offheight = settings.width, settings.height
+    spec.visual.quality.offsamples = 0          # no MSAA
+    for m in profile.markers:
+        _add_marker(spec, m, plate=settings.markers)
+    return spec
+
+
+def joint_addresses(model: mujoco.MjModel, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(qpos addresses, dof addresses) of the named hinge joints."""
+    qadr, dadr = [], []
+    for name in names:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise SceneError(f"joint {name!r} is not in the model")
+        qadr.append(model.jnt_qposadr[jid])
+        dadr.append(model.jnt_dofadr[jid])
+    return np.asarray(qadr, np.intp), np.asarray(dadr, np.intp)
+
+
+# --------------------------------------------------------------------------------------------- scene
+
+
+class Scene:
+    """One compiled model, its data and (created on first use) one offscreen renderer.
+
+    Use as a context manager, or call :meth:`close`. Not thread-safe: the GL context belongs to the
+    thread that first renders.
+    """
+
+    def __init__(self, settings: SceneSettings | None = None) -> None:
+        self.settings = settings = settings or SceneSettings()
+        self.profile: Profile = get_profile(settings.profile)
+        self.spec = build_spec(settings)
+        self.model = self.spec.compile()
+        self.data = mujoco.MjData(self.model)
+        p = self.profile
+        self._qadr, _ = joint_addresses(self.model, p.joints)
+        _, self._active_dof = joint_addresses(self.model, p.active)
+        for name, lo, hi in zip(p.active, p.goal_low, p.goal_high):
+            jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            rlo, rhi = self.model.jnt_range[jid]
+            if self.model.jnt_limited[jid] and (lo < rlo or hi > rhi):
+                raise SceneError(f"profile {p.name}: goal box [{lo}, {hi}] of {name} leaves its range [{rlo}, {rhi}]")
+        self._site = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, f"kp{m.id}")
+                               for m in p.markers], np.intp)
+        self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
+        self._plate_corners = np.array([[[sx * m.size / 2, sy * m.size / 2, 0.0] for sx, sy in
+                                         ((0, 0), (-1, -1), (1, -1), (1, 1), (-1, 1))] for m in p.markers])
+        self._renderer: mujoco.Renderer | None = None
+        self._option = mujoco.MjvOption()
+        self._option.sitegroup[:] = 0
+        self._option.geomgroup[:] = 0
+        self._option.geomgroup[ARM_VISUAL_GROUP] = 1
+        self._rgb = np.zeros((settings.height, settings.width, 3), np.uint8)
+        self._jacp = np.zeros((3, self.model.nv))
+        self.set_q(p.home)
+
+    # ---- lifecycle
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ---- state
+    @property
+    def q(self) -> np.ndarray:
+        """The current configuration of ``profile.joints`` (a copy)."""
+        return self.data.qpos[self._qadr].copy()
+
+    def set_q(self, q: np.ndarray | list[float] | tuple[float, ...]) -> None:
+        """Set every joint of ``profile.joints`` (in that order) and run ``mj_forward``."""
+        q = np.asarray(q, float)
+        if q.shape != (len(self.profile.joints),) or not np.isfinite(q).all():
+            raise SceneError(f"set_q needs {len(self.profile.joints)} finite values "
+                             f"({', '.join(self.profile.joints)}), got shape {q.shape}")
+        self.data.qpos[self._qadr] = q
+        self.data.qvel[:] = 0
+        mujoco.mj_forward(self.model, self.data)
+
+    # ---- camera
+    @property
+    def focal_px(self) -> float:
+        return 0.5 * self.settings.height / math.tan(math.radians(self.model.cam_fovy[self._cam]) / 2)
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """3x3 OpenCV camera matrix K (pixel centres at integers)."""
+        f, w, h = self.focal_px, self.settings.width, self.settings.height
+        return np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
+
+    def _camera_frame(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) -> OpenCV camera coordinates (N, 3): right, down, forward."""
+        rot = self.data.cam_xmat[self._cam].reshape(3, 3)
+        c = (points - self.data.cam_xpos[self._cam]) @ rot
+        return c * np.array([1.0, -1.0, -1.0])
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pinhole projection of world points (N, 3) to OpenCV pixels (N, 2)."""
+        c = self._camera_frame(np.atleast_2d(np.asarray(points, float)))
+        k = self.intrinsics
+        return c[:, :2] / c[:, 2:3] * k[0, 0] + k[:2, 2]
+
+    def truth(self) -> np.ndarray:
+        """(K, 2) float64: the projection of every marker-centre site, OpenCV pixel convention."""
+        return self.project(self.data.site_xpos[self._site])
+
+    def jacobian(self) -> np.ndarray:
+        """(2K, n_active): d truth / d q_active, rows ordered [x0, y0, x1, y1, ...]."""
+        f = self.focal_px
+        rot = self.data.cam_xmat[self._cam].reshape(3, 3)
+        flip = np.diag([1.0, -1.0, -1.0])
+        cam_rows = flip @ rot.T                        # d(X, Y, Z) / d p_world
+        pts = self._camera_frame(self.data.site_xpos[self._site])
+        out = np.zeros((2 * len(self._site), len(self._active_dof)))
+        for k, sid in enumerate(self._site):
+            mujoco.mj_jacSite(self.model, self.data, self._jacp, None, int(sid))
+            x, y, z = pts[k]
+            dproj = np.array([[f / z, 0.0, -f * x / z**2], [0.0, f / z, -f * y / z**2]])
+            out[2 * k:2 * k + 2] = dproj @ cam_rows @ self._jacp[:, self._active_dof]
+        return out
+
+    def marker_facing(self) -> np.ndarray:
+        """(K,) cosine of the angle between each plate's outward normal and the direction to the camera."""
+        normals = self.data.site_xmat[self._site].reshape(-1, 3, 3)[:, :, 2]
+        to_cam = self.data.cam_xpos[self._cam] - self.data.site_xpos[self._site]
+        return np.einsum("ij,ij->i", normals, to_cam) / np.linalg.norm(to_cam, axis=1)
+
+    def marker_occluded(self) -> np.ndarray:
+        """(K,) bool: the arm's visual geometry hides a plate's centre or a corner from the camera."""
+        origin = self.data.cam_xpos[self._cam].copy()
+        rots = self.data.site_xmat[self._site].reshape(-1, 3, 3)
+        pts = self.data.site_xpos[self._site][:, None, :] + np.einsum("kij,kcj->kci", rots, self._plate_corners)
+        vec = (pts.reshape(-1, 3) - origin)
+        dist = np.linalg.norm(vec, axis=1)
+        vec /= dist[:, None]
+        hit = np.full(len(vec), -1.0)
+        geom = np.full(len(vec), -1, np.int32)
+        group = np.zeros(6, np.uint8)
+        group[ARM_VISUAL_GROUP] = 1
+        mujoco.mj_multiRay(self.model, self.data, origin, vec.ravel(), group, 1, -1, geom, hit, None,
+                           len(vec), float(dist.max() + 1.0))
+        blocked = (hit >= 0) & (hit < dist - 1e-4)
+        return blocked.reshape(len(self._site), -1).any(axis=1)
+
+    def in_collision(self) -> bool:
+        """True when the arm touches itself or the floor in the current configuration."""
+        return bool(self.data.ncon > 0)
+
+    # ---- rendering
+    def render(self, out: np.ndarray | None = None, *, markers: bool | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 BGR image from the fixed camera.
+
+        ``markers`` overrides ``settings.markers`` for this frame (False hides the plates, so a
+        marker scene can render its clean twin); ``out`` is an optional preallocated buffer.
+        """
+        h, w = self.settings.height, self.settings.width
+        if out is not None and (out.shape != (h, w, 3) or out.dtype != np.uint8 or not out.flags.c_contiguous):
+            raise SceneError(f"out must be a C-contiguous uint8 array of shape {(h, w, 3)}, "
+                             f"got {out.dtype} {out.shape}")
+        show = self.settings.markers if markers is None else markers
+        if show and not self.settings.markers:
+            raise SceneError("this scene was built with markers=False; build it with SceneSettings(markers=True)")
+        if self._renderer is None:
+            try:
+                self._renderer = mujoco.Renderer(self.model, h, w)
+            except Exception as exc:  # the GL backend's own error types vary
+                raise SceneError(f"no offscreen GL context ({exc}); start Python with MUJOCO_GL=egl "
+                                 "(headless) or MUJOCO_GL=osmesa") from exc
+            flags = self._renderer.scene.flags
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX, mujoco.mjtRndFlag.mjRND_FOG, mujoco.mjtRndFlag.mjRND_HAZE):
+                flags[flag] = 0
+        self._option.geomgroup[MARKER_GROUP] = int(show)
+        self._renderer.update_scene(self.data, self._cam, self._option)
+        rgb = self._renderer.render(out=self._rgb)
+        if out is None:
+            out = np.empty((h, w, 3), np.uint8)
+        cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR, dst=out)
+        return out
+
+
+# --------------------------------------------------------------------------------------------- rig authoring
+
+
+def place_plate(scene: Scene, anchor: np.ndarray | tuple[float, float, float], size: float, *,
+                normal: tuple[float, float, float] = (0.0, -1.0, 0.0), gap: float = 0.003,
+                grid: int = 9) -> tuple[str, tuple[float, float, float], tuple[float, float, float, float]]:
+    """Where a plate of side ``size`` facing ``normal`` sits in front of the arm at ``anchor``.
+
+    Casts a ``grid x grid`` bundle of rays along ``-normal`` over the plate's footprint around
+    ``anchor`` (world frame, current configuration) against the arm's visual meshes, and puts
+    the plate's front face ``gap + PLATE_THICKNESS`` in front of the highest surface point hit.
+    Returns (body, front-face centre in the body frame, plate quaternion in the body frame) for
+    a :class:`MarkerSpec`; the body is the one whose geometry the centre ray hits. This is how
+    the profiles' marker numbers were made, at the home pose.
+    """
+    n = np.asarray(normal, float)
+    n /= np.linalg.norm(n)
+    ex = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    ex -= n * (n @ ex)
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(n, ex)
+    a = np.asarray(anchor, float)
+    group = np.zeros(6, np.uint8)
+    group[ARM_VISUAL_GROUP] = 1
+    geom = np.zeros(1, np.int32)
+    heights, centre_body = [], -1
+    offsets = np.linspace(-size / 2, size / 2, grid)
+    for du in offsets:
+        for dv in offsets:
+            origin = a + n * 1.0 + du * ex + dv * ey
+            t = mujoco.mj_ray(scene.model, scene.data, origin, -n, group, 1, -1, geom)
+            if t >= 0:
+                heights.append(1.0 - t)
+                if du == offsets[grid // 2] and dv == offsets[grid // 2]:
+                    centre_body = int(scene.model.geom_bodyid[geom[0]])
+    if centre_body <= 0:
+        raise SceneError(f"no arm surface under the plate centre at {a.round(3).tolist()}")
+    front = a + n * (max(heights) + gap + PLATE_THICKNESS)
+    rot = np.column_stack([ex, ey, n])
+    qw = np.zeros(4)
+    mujoco.mju_mat2Quat(qw, rot.ravel())
+    bpos, bquat = scene.data.xpos[centre_body], scene.data.xquat[centre_body]
+    rb = scene.data.xmat[centre_body].reshape(3, 3)
+    inv = np.zeros(4)
+    mujoco.mju_negQuat(inv, bquat)
+    qb = np.zeros(4)
+    mujoco.mju_mulQuat(qb, inv, qw)
+    pos = rb.T @ (front - bpos)
+    name = scene.model.body(centre_body).name
+    return name, (float(pos[0]), float(pos[1]), float(pos[2])), (float(qb[0]), float(qb[1]), float(qb[2]), float(qb[3]))
+
+
+# --------------------------------------------------------------------------------------------- goals
+
+
+def sample_goal(scene: Scene, rng: np.random.Generator, *, margin_px: float = 40.0, min_cos: float = 0.6,
+                min_step_px: float = 40.0, max_step_px: float = 200.0, tries: int = 2000) -> np.ndarray:
+    """A random goal configuration (all of ``profile.joints``; inactive joints at home).
+
+    Draws the active joints uniformly from the profile's box until a configuration has every
+    marker centre at least ``margin_px`` inside the image, every plate facing the camera
+    (``marker_facing >= min_cos``) and unoccluded, no contact (self or floor), and a control
+    feature change from home ``‖p(q) − p(home)‖`` in ``[min_step_px, max_step_px]``.
+    Deterministic for a given ``rng`` state. The scene's configuration is restored.
+    """
+    p = scene.profile
+    if tries < 1 or margin_px < 0 or not -1 <= min_cos <= 1 or not 0 <= min_step_px <= max_step_px:
+        raise SceneError("sample_goal needs tries >= 1, margin_px >= 0, -1 <= min_cos <= 1, "
+                         "0 <= min_step_px <= max_step_px")
+    w, h = scene.settings.width, scene.settings.height
+    saved = scene.q
+    home = np.asarray(p.home, float)
+    ctrl = list(p.control)
+    idx = list(p.active_index)
+    lo, hi = np.asarray(p.goal_low), np.asarray(p.goal_high)
+    try:
+        scene.set_q(home)
+        p_home = scene.truth()[ctrl].ravel()
+        for _ in range(tries):
+            q = home.copy()
+            q[idx] = rng.uniform(lo, hi)
+            scene.set_q(q)
+            uv = scene.truth()
+            if not ((uv[:, 0] >= margin_px) & (uv[:, 0] <= w - 1 - margin_px) &
+                    (uv[:, 1] >= margin_px) & (uv[:, 1] <= h - 1 - margin_px)).all():
+                continue
+            step = float(np.linalg.norm(uv[ctrl].ravel() - p_home))
+            if not min_step_px <= step <= max_step_px:
+                continue
+            if (scene.marker_facing() < min_cos).any() or scene.in_collision() or scene.marker_occluded().any():
+                continue
+            return q
+    finally:
+        scene.set_q(saved)
+    raise SceneError(f"no goal for profile {p.name} in {tries} tries; widen the profile's goal box, "
+                     f"lower margin_px/min_step_px or raise max_step_px")

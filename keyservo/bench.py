@@ -1,0 +1,155 @@
+"""``keyservo bench``: per-stage latency over Zenoh, and the highest frame rate the chain sustains.
+
+The real chain runs as separate processes (robot_sim, camera, [inpaint], detect, track, servo)
+with a random goal so the servo computes real commands. Latency comes from the ``stamps`` map
+of each ``servo/command``: stage i costs ``stamp_i − stamp_(i−1)``, end to end is
+``servo − capture``. The rate ladder then restarts the camera at higher rates; a rate is
+sustained when at least 99 % of its frames reach ``servo/command`` and the camera keeps 95 %
+of the asked rate.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+from common import keys
+from common.messages import JointCommand, Keypoints
+from common.metrics import latency_ms
+from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
+from keyservo.pipeline import Pipeline
+from keyservo.up import UpSettings, make_goal, start_services
+
+
+@dataclass
+class BenchSettings:
+    profile: str = "panda-3j5kp"
+    detector: str = "aruco"
+    inpaint: str = "off"
+    frames: int = 200
+    rate_hz: float = 10.0
+    ladder: tuple[float, ...] = (10.0, 15.0, 20.0, 30.0, 40.0, 60.0)
+    ladder_s: float = 5.0
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        if self.frames < 10:
+            raise ValueError("--frames must be at least 10")
+        if self.inpaint not in ("off", "on"):
+            raise ValueError("--inpaint: choose off or on")
+
+
+class Collector:
+    """Counts camera frames and keeps the stamps of every servo command, by seq."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.frames: set[int] = set()
+        self.commands: dict[int, dict[str, int]] = {}
+
+    def on_truth(self, payload: bytes) -> None:
+        seq = Keypoints.decode(payload).seq
+        with self.lock:
+            self.frames.add(seq)
+
+    def on_command(self, payload: bytes) -> None:
+        cmd = JointCommand.decode(payload)
+        if "capture" in cmd.stamps:
+            with self.lock:
+                self.commands[cmd.seq] = cmd.stamps
+
+    def reset(self) -> None:
+        with self.lock:
+            self.frames.clear()
+            self.commands.clear()
+
+    def snapshot(self) -> tuple[set[int], dict[int, dict[str, int]]]:
+        with self.lock:
+            return set(self.frames), dict(self.commands)
+
+
+def _wait_frames(col: Collector, n: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and len(col.snapshot()[0]) < n:
+        time.sleep(0.05)
+
+
+def run_bench(b: BenchSettings) -> dict:
+    up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, camera_hz=b.rate_hz, seed=0,
+                    quiet=True)
+    goal = make_goal(up)
+    network = LocalNetwork(hub_port=free_port())
+    col = Collector()
+    with open_session(ZenohSettings(listen=(network.hub(),))) as session, Pipeline(network) as pipe:
+        session.declare_subscriber(keys.key(up.rig, keys.CAMERA_TRUTH), lambda s: col.on_truth(s.payload.to_bytes()))
+        session.declare_subscriber(keys.key(up.rig, keys.SERVO_COMMAND),
+                                   lambda s: col.on_command(s.payload.to_bytes()))
+        start_services(pipe, session, up, mcap_path=None, meta={})
+        time.sleep(0.5)
+        session.put(keys.key(up.rig, keys.SERVO_GOAL), goal.keypoints.encode())
+        time.sleep(1.0)
+        col.reset()
+        _wait_frames(col, b.frames, timeout_s=b.frames / b.rate_hz * 3 + 10)
+        frames, commands = col.snapshot()
+        result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "rate_hz": b.rate_hz,
+                  "frames": len(frames), "dropped_frames": len(frames - set(commands)),
+                  "latency_ms": latency_ms(list(commands.values()))}
+        ladder = []
+        for rate in b.ladder:
+            pipe.stop("camera")
+            network.ports.pop("camera", None)
+            pipe.start("camera", ["--profile", b.profile, "--rate-hz", str(rate),
+                                  "--markers" if up.markers else "--no-markers"])
+            pipe.wait_ready(session)
+            time.sleep(1.0)
+            col.reset()
+            t0 = time.monotonic()
+            time.sleep(b.ladder_s)
+            time.sleep(0.3)  # the last frames in flight
+            frames, commands = col.snapshot()
+            achieved = len(frames) / (time.monotonic() - t0 - 0.3)
+            delivered = len(frames & set(commands)) / max(1, len(frames))
+            ok = delivered >= 0.99 and achieved >= 0.95 * rate
+            ladder.append({"rate_hz": rate, "camera_fps": round(achieved, 1),
+                           "delivered_pct": round(100 * delivered, 1), "sustained": ok})
+            if not ok:
+                break
+        result["ladder"] = ladder
+        result["max_fps"] = max((r["rate_hz"] for r in ladder if r["sustained"]), default=0.0)
+    return result
+
+
+def format_table(r: dict) -> str:
+    lines = [f"keyservo bench: {r['profile']} detector={r['detector']} inpaint={r['inpaint']} "
+             f"at {r['rate_hz']:g} Hz, {r['frames']} frames, {r['dropped_frames']} dropped",
+             f"{'stage':<12}{'p50 ms':>9}{'p95 ms':>9}"]
+    for stage, v in r["latency_ms"].items():
+        lines.append(f"{stage:<12}{v['p50']:>9.2f}{v['p95']:>9.2f}")
+    lines.append(f"{'rate Hz':<12}{'camera fps':>11}{'delivered %':>13}  sustained")
+    for row in r["ladder"]:
+        lines.append(f"{row['rate_hz']:<12g}{row['camera_fps']:>11.1f}{row['delivered_pct']:>13.1f}"
+                     f"  {row['sustained']}")
+    lines.append(f"max sustained frame rate: {r['max_fps']:g} Hz")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = ArgumentParser(prog="keyservo bench", description=__doc__.splitlines()[0])
+    add_settings_args(parser, BenchSettings)
+    args = parser.parse_args(argv)
+    try:
+        b = settings_from_namespace(args, BenchSettings)
+        UpSettings(profile=b.profile, detector=b.detector)
+    except ValueError as exc:
+        parser.exit(2, f"keyservo bench: error: {exc}\n")
+    result = run_bench(b)
+    print(json.dumps(result, indent=2) if b.json else format_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""The ``keyservo`` command: one subcommand per job; each keeps its parsing apart from its work."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+
+from common.service import add_service_args
+from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+
+SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")
+COMMANDS = {
+    "up": "start every service locally, drive the arm to a goal, write a run directory",
+    "demo": "`up` with good defaults, then the report",
+    "run": "run one service (for spreading services over machines)",
+    "router": "a Zenoh router process",
+    "record": "record a rig's streams to MCAP",
+    "replay": "republish an MCAP recording with its timing",
+    "score": "compute summary.json from a recording",
+    "report": "plots for a run directory",
+    "goal": "publish goal keypoints detected in an image",
+    "bench": "latency per stage and the sustained frame rate",
+}
+
+
+def _up(argv: list[str], *, demo: bool = False) -> int:
+    from keyservo.up import UpSettings, run_up
+
+    prog = "keyservo demo" if demo else "keyservo up"
+    parser = ArgumentParser(prog=prog, description=COMMANDS["demo" if demo else "up"])
+    add_settings_args(parser, UpSettings)
+    args = parser.parse_args(argv)
+    try:
+        settings = settings_from_namespace(args, UpSettings)
+    except ValueError as exc:
+        parser.exit(2, f"{prog}: error: {exc}\n")
+    run_dir = run_up(settings)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    print(f"converged={summary['converged']} final_error_px={summary['final_error_px']} "
+          f"final_truth_error_px={summary.get('final_truth_error_px')} frames={summary['frames']}")
+    print(f"run directory: {run_dir.resolve()}")
+    return 0
+
+
+def _run(argv: list[str]) -> int:
+    if not argv or argv[0] not in SERVICES:
+        print(f"keyservo run: error: name a service: {', '.join(SERVICES)}", file=sys.stderr)
+        return 2
+    return importlib.import_module(f"services.{argv[0]}.__main__").main(argv[1:])
+
+
+def _router(argv: list[str]) -> int:
+    import signal
+    import threading
+
+    from common.zenoh_session import ZenohSettings, open_session
+
+    parser = ArgumentParser(prog="keyservo router", description=COMMANDS["router"])
+    parser.add_argument("--listen", "-l", action="append", default=[], metavar="EP",
+                        help="default tcp/0.0.0.0:7447 (repeatable)")
+    parser.add_argument("--connect", "-e", action="append", default=[], metavar="EP")
+    args = parser.parse_args(argv)
+    try:
+        zs = ZenohSettings(mode="router", listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
+                           connect=tuple(args.connect))
+    except ValueError as exc:
+        parser.exit(2, f"keyservo router: error: {exc}\n")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with open_session(zs):
+        print(f"zenoh router listening on {', '.join(zs.listen)}", flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def _record(argv: list[str]) -> int:
+    from common.service import Service, options_from_args
+    from services.recorder.stage import RecorderSettings, RecorderStage
+
+    parser = ArgumentParser(prog="keyservo record", description=COMMANDS["record"])
+    parser.add_argument("out", metavar="OUT.mcap")
+    add_service_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        options = options_from_args(args)
+        stage = RecorderStage(RecorderSettings(out=args.out))
+    except ValueError as exc:
+        parser.exit(2, f"keyservo record: error: {exc}\n")
+    with Service("recorder", options) as service:
+        stage.run(service)
+    return 0
+
+
+def _bench(argv: list[str]) -> int:
+    from keyservo.bench import main
+    return main(argv)
+
+
+def _module_main(module: str):
+    return lambda argv: importlib.import_module(module).main(argv)
+
+
+HANDLERS = {
+    "up": _up,
+    "demo": lambda argv: _up(argv, demo=True),
+    "run": _run,
+    "router": _router,
+    "record": _record,
+    "replay": _module_main("keyservo.replay"),
+    "score": _module_main("keyservo.score"),
+    "report": _module_main("keyservo.report"),
+    "goal": _module_main("keyservo.goal"),
+    "bench": _bench,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        width = max(map(len, COMMANDS))
+        print("usage: keyservo COMMAND [options]   (keyservo COMMAND --help for its options)\n")
+        print("\n".join(f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()))
+        return 0 if argv else 2
+    handler = HANDLERS.get(argv[0])
+    if handler is None:
+        print(f"keyservo: error: unknown command {argv[0]!r}; choose one of {', '.join(COMMANDS)}",
+              file=sys.stderr)
+        return 2
+    return handler(argv[1:]) or 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""Start the pipeline's services as separate OS processes on one machine.
+
+The processes form a Zenoh peer mesh on loopback: the launcher's own session listens on the hub
+endpoint (``tcp/127.0.0.1:7447`` by default), every service connects to it and listens on a
+port of its own, and gossip links them directly. Any other tool joins with
+``--connect <hub>``.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from common import keys
+from common.zenoh_session import LocalNetwork
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class PipelineError(RuntimeError):
+    """A service failed to start or died."""
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+@dataclass
+class ServiceProcess:
+    name: str
+    proc: subprocess.Popen
+    log_path: Path
+
+
+@dataclass
+class Pipeline:
+    """Launches ``python -m services.<name>`` children and stops them in reverse order."""
+
+    network: LocalNetwork
+    rig: str = keys.DEFAULT_RIG
+    log_dir: Path | None = None
+    children: list[ServiceProcess] = field(default_factory=list)
+
+    def start(self, name: str, args: list[str], *, module: str | None = None) -> ServiceProcess:
+        cmd = [sys.executable, "-m", module or f"services.{name}", "--rig", self.rig,
+               *self.network.for_service(name).to_args(), *args]
+        log_path = (self.log_dir or Path(os.devnull).parent) / f"{name}.log"
+        log = open(log_path, "wb") if self.log_dir else subprocess.DEVNULL
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(), cwd=REPO_ROOT)
+        child = ServiceProcess(name, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def check_alive(self) -> None:
+        for c in self.children:
+            code = c.proc.poll()
+            if code is not None:
+                tail = c.log_path.read_text(errors="replace")[-2000:] if self.log_dir else ""
+                raise PipelineError(f"service {c.name} exited with code {code}\n{tail}")
+
+    def wait_ready(self, session: zenoh.Session, timeout_s: float = 60.0) -> None:
+        """Block until every child has declared its ``alive/<name>`` liveliness token."""
+        want = {c.name for c in self.children}
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.check_alive()
+            seen = {str(r.ok.key_expr).rsplit("/", 1)[-1]
+                    for r in session.liveliness().get(keys.alive(self.rig, "*"), timeout=1.0) if r.ok}
+            if want <= seen:
+                return
+            time.sleep(0.2)
+        raise PipelineError(f"services not alive after {timeout_s:.0f} s: {sorted(want - seen)}")
+
+    def stop(self, name: str | None = None, timeout_s: float = 10.0) -> None:
+        """SIGINT then wait (SIGKILL after ``timeout_s``); all children in reverse order by default."""
+        targets = [c for c in reversed(self.children) if name is None or c.name == name]
+        for c in targets:
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGINT)
+        for c in targets:
+            try:
+                c.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait()
+            self.children.remove(c)
+
+    def __enter__(self) -> Pipeline:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def query_stats(session: zenoh.Session, rig: str, service: str, timeout_s: float = 2.0) -> dict[str, int] | None:
+    """A running service's message counters (received, dropped, bad, published), or None."""
+    import json
+
+    for reply in session.get(keys.stats(rig, service), timeout=timeout_s):
+        if reply.ok:
+            return json.loads(reply.ok.payload.to_string())
+    return None

@@ -1,0 +1,235 @@
+"""``keyservo report RUN_DIR``: figures and a summary table for a recorded run.
+
+Reads ``RUN_DIR/session.mcap`` and writes ``RUN_DIR/report/``:
+
+* ``error_norm.png``: ‖e(t)‖ = servo/status error_px over time, log y, the convergence threshold
+  (metadata converge_px) as a line, servo phases shaded;
+* ``keypoint_trajectories.png``: the track keypoints' image paths over the first camera frame, with start
+  (first track message) and goal (last servo/goal) markers;
+* ``feature_errors.png``: each coordinate of e = p − p* (servo/status feature_error) over time;
+* ``summary.md``: the summary (``RUN_DIR/summary.json`` when present, else scored from the log) as a table.
+
+Figures are drawn with matplotlib's Agg canvas (no display, no pyplot state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+
+from keyservo.score import REPORTED_STATUS, RunLog, ScoreError, load_run, summarize_log
+
+PHASE_COLORS = {"idle": "#dddddd", "excite": "#ffd59e", "servo": "#c6dbef", "converged": "#c7e9c0",
+                "hold": "#fcbba1"}
+
+
+class ReportError(ValueError):
+    """A run directory that cannot be reported on."""
+
+
+def _t0(log: RunLog) -> int:
+    times = [s.t_ns for s in log.statuses] + [t for t, _ in log.track]
+    return min(times) if times else 0
+
+
+def _no_data(ax: Axes, what: str) -> None:
+    ax.text(0.5, 0.5, f"no {what} in the log", ha="center", va="center", transform=ax.transAxes)
+
+
+def plot_error_norm(log: RunLog, path: Path) -> Path:
+    """‖e‖ over time on a log scale, threshold line, phases shaded."""
+    fig = Figure(figsize=(8, 4.5), dpi=100)
+    ax = fig.add_subplot()
+    st = log.statuses
+    if st:
+        t0 = _t0(log)
+        t = np.array([(s.t_ns - t0) / 1e9 for s in st])
+        err = np.maximum(np.array([s.error_px for s in st]), 1e-3)
+        seen: dict[str, None] = {}
+        start = 0
+        for i in range(1, len(st) + 1):
+            if i == len(st) or st[i].phase != st[start].phase:
+                end = t[i] if i < len(st) else t[-1]
+                ax.axvspan(t[start], end, color=PHASE_COLORS.get(st[start].phase, "#eeeeee"), lw=0, alpha=0.8)
+                seen[st[start].phase] = None
+                start = i
+        ax.plot(t, err, color="k", lw=1.5, label="‖e‖")
+        ax.set_yscale("log")
+        conv = log.meta_float("converge_px")
+        handles: list[Any] = [ax.lines[0]]
+        if conv is not None and conv > 0:
+            handles.append(ax.axhline(conv, color="tab:red", ls="--", lw=1, label=f"threshold {conv:g} px"))
+        handles += [Patch(color=PHASE_COLORS.get(p, "#eeeeee"), label=p) for p in seen]
+        ax.legend(handles=handles, loc="upper right", fontsize=8)
+    else:
+        _no_data(ax, "servo/status messages")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("feature error ‖e‖ (px)")
+    ax.set_title(f"{log.metadata.get('profile', 'run')}: feature error norm")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _track_arrays(log: RunLog) -> np.ndarray | None:
+    """(T, K, 2) track positions with NaN where a keypoint was not reported."""
+    if not log.track:
+        return None
+    k = len(log.track[0][1].xy)
+    rows = []
+    for _, m in log.track:
+        if len(m.xy) != k:
+            continue
+        rep = np.asarray(m.visible, bool) & np.isin(m.status, REPORTED_STATUS)
+        rows.append(np.where(rep[:, None], m.xy, np.nan))
+    return np.stack(rows)
+
+
+def plot_trajectories(log: RunLog, path: Path) -> Path:
+    """Track keypoint paths over the first camera frame, with start and goal markers."""
+    fig = Figure(figsize=(6.5, 6.5), dpi=100)
+    ax = fig.add_subplot()
+    if log.first_frame is not None:
+        ax.imshow(log.first_frame[..., ::-1])  # bgr8 -> rgb
+    xy = _track_arrays(log)
+    if xy is not None:
+        colors = [f"C{i % 10}" for i in range(xy.shape[1])]
+        for k in range(xy.shape[1]):
+            ax.plot(xy[:, k, 0], xy[:, k, 1], "-", color=colors[k], lw=1.5, label=f"kp {k}")
+            ok = np.flatnonzero(np.isfinite(xy[:, k, 0]))
+            if ok.size:
+                ax.plot(*xy[ok[0], k], "o", color=colors[k], mec="w", ms=8)
+        ax.plot([], [], "o", color="gray", mec="w", ms=8, label="start")
+    else:
+        _no_data(ax, "track/keypoints")
+    if log.goal is not None:
+        g = log.goal.xy
+        ax.plot(g[:, 0], g[:, 1], "*", color="yellow", mec="k", ms=14, ls="none", label="goal")
+    if log.first_frame is None:
+        ax.invert_yaxis()
+        ax.set_aspect("equal")
+    ax.set_title("track keypoints over the first frame")
+    ax.set_xlabel("x (px)")
+    ax.set_ylabel("y (px)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8, framealpha=0.8)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def plot_feature_errors(log: RunLog, path: Path) -> Path:
+    """Each coordinate of e = p − p* over time."""
+    fig = Figure(figsize=(8, 4.5), dpi=100)
+    ax = fig.add_subplot()
+    st = [s for s in log.statuses if s.feature_error is not None]
+    sizes = {s.feature_error.size for s in st}  # type: ignore[union-attr]
+    if st and len(sizes) == 1:
+        t0 = _t0(log)
+        t = np.array([(s.t_ns - t0) / 1e9 for s in st])
+        e = np.stack([s.feature_error for s in st])  # type: ignore[misc]
+        ctrl = log.control_indices()
+        n_c = e.shape[1] // 2
+        names = ctrl if ctrl is not None and len(ctrl) == n_c else list(range(n_c))
+        for j in range(e.shape[1]):
+            ax.plot(t, e[:, j], color=f"C{(j // 2) % 10}", ls="-" if j % 2 == 0 else "--", lw=1.2,
+                    label=f"kp {names[j // 2]} {'xy'[j % 2]}" if j // 2 < len(names) else f"e{j}")
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.legend(loc="upper right", fontsize=7, ncol=2)
+    else:
+        _no_data(ax, "servo/status feature_error")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("e = p − p* (px)")
+    ax.set_title("feature error per coordinate")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    rows: list[tuple[str, Any]] = []
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            rows += _flatten(v, f"{prefix}{k}.")
+        else:
+            rows.append((f"{prefix}{k}", v))
+    return rows
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """The summary as a two-column markdown table."""
+    def cell(v: Any) -> str:
+        if v is None:
+            return "–"
+        if isinstance(v, (list, dict)):
+            return json.dumps(v).replace("|", "\\|") if v else "–"
+        return str(v)
+
+    lines = [f"# Run summary: {summary.get('profile') or 'run'}", "", "| field | value |", "|---|---|"]
+    lines += [f"| {k} | {cell(v)} |" for k, v in _flatten(summary)]
+    return "\n".join(lines) + "\n"
+
+
+def make_report(run_dir: str | Path) -> list[Path]:
+    """Write ``run_dir/report/`` (three PNGs and summary.md) from ``run_dir/session.mcap``."""
+    run = Path(run_dir)
+    session = run / "session.mcap"
+    if not session.is_file():
+        raise ReportError(f"{session} not found; pass a run directory written by `keyservo up` "
+                          "(runs/<stamp>-<profile>)")
+    try:
+        log = load_run(session)
+    except ScoreError as exc:
+        raise ReportError(str(exc)) from None
+    summary: dict[str, Any] | None = None
+    sj = run / "summary.json"
+    if sj.is_file():
+        try:
+            loaded = json.loads(sj.read_text())
+            summary = loaded if isinstance(loaded, dict) else None
+        except (OSError, ValueError):
+            summary = None
+    if summary is None:
+        summary = summarize_log(log)
+    out = run / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    written = [plot_error_norm(log, out / "error_norm.png"),
+               plot_trajectories(log, out / "keypoint_trajectories.png"),
+               plot_feature_errors(log, out / "feature_errors.png")]
+    md = out / "summary.md"
+    md.write_text(summary_markdown(summary))
+    written.append(md)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry: ``argv`` is what follows ``keyservo report``."""
+    ap = argparse.ArgumentParser(prog="keyservo report", description="Draw a recorded run's report.")
+    ap.add_argument("run_dir", help="a run directory holding session.mcap")
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        paths = make_report(args.run_dir)
+    except ReportError as exc:
+        print(f"keyservo report: {exc}", file=sys.stderr)
+        return 2
+    for p in paths:
+        print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,1 @@
+"""camera: publishes ``camera/image`` (and ``camera/truth`` in sim). Backends: sim, video."""

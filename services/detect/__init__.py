@@ -1,0 +1,1 @@
+"""detect: keypoints from images. Backends share :class:`services.detect.backends.KeypointBackend`."""

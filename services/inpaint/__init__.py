@@ -1,0 +1,1 @@
+"""inpaint: ``camera/image`` → ``inpaint/image`` (occlusion removal before detection)."""

@@ -1,0 +1,1 @@
+"""recorder: every ``keyservo/<rig>/**`` sample into one MCAP file."""

@@ -1,0 +1,341 @@
+"""Per-keypoint tracking: one Kalman filter per keypoint, an outlier gate and neighbour-velocity substitutes.
+
+Model (the paper, Sec. "Estimating Missing and Inaccurate Keypoints Using UKF"). Each keypoint has the
+state s = [x, y, vx, vy, ax, ay] (px, px/s, px/s²) and a constant-acceleration transition over Δt::
+
+    x' = x + vx·Δt + ½·ax·Δt²      vx' = vx + ax·Δt      ax' = ax
+    y' = y + vy·Δt + ½·ay·Δt²      vy' = vy + ay·Δt      ay' = ay
+
+i.e. s' = F(Δt)·s. The measurement is z = [x, y, vx, vy] = H·s, H = [I₄ 0], where the measured velocity
+is the finite difference of accepted positions, v = (z_k − z_last)/(n·Δt) with n the frames since the
+last accepted position. P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
+R = diag(.1, .1, 30, 30), Δt = 1/loop rate.
+
+Three filters share that model: ``ukf`` (default; filterpy ``UnscentedKalmanFilter`` with
+``MerweScaledSigmaPoints``), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman
+filter whose Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is
+linear the three agree to rounding; the UKF is the paper's choice and the default.
+
+Per frame, for every keypoint already seen: predict, then
+
+1. **Gate.** A detection is accepted when it lies within ``gate_px`` of the reference position, else
+   it is *gated* (rejected). The reference is the last accepted position when the previous frame was
+   accepted (the paper's rule), and the filter's predicted position when it was not. The second
+   half is the re-acquisition rule: after a gap the keypoint may be far from where it was last
+   accepted, but the prediction (carried by neighbour velocities, below) follows it.
+2. **Lock-out escape.** If the prediction has drifted off anyway, a keypoint could be gated forever.
+   So when ``reacquire_frames`` consecutive detections are each gated yet each lies within
+   ``gate_px`` of the previous frame's detection (a self-consistent track, unlike a one-off outlier),
+   the filter is re-initialised at the detection (status measured, velocity from the last two
+   detections, covariance P₀). No keypoint with a steady detection stays gated for longer than
+   ``reacquire_frames`` frames.
+3. **Substitute.** A gated or missing keypoint is updated with z = [x̂⁻, ŷ⁻, v_nb], its predicted
+   position plus the velocity of the nearest keypoint (to the prediction) whose detection was
+   accepted this frame, v_nb being that keypoint's measured (finite-difference) velocity: it reacts
+   a frame or more sooner than the neighbour's filtered velocity. With no such keypoint, the
+   filter's own predicted velocity. Status is ``KP_GATED`` for a rejected detection and
+   ``KP_PREDICTED`` for a missing one. With the paper's R (velocity variance 30) the substitute's
+   velocity follows its neighbours' with a time constant of a few frames.
+
+A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
+first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
+A detection flagged visible but not finite is treated as missing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
+
+FILTERS = ("ukf", "kf", "ekf")
+DIM_X, DIM_Z = 6, 4
+
+
+class TrackError(ValueError):
+    """Base class of the track stage's errors."""
+
+
+class InvalidFilter(TrackError):
+    """``filter`` names no known filter."""
+
+
+class InvalidTimestep(TrackError):
+    """``dt`` is not a positive finite number."""
+
+
+class InvalidGate(TrackError):
+    """``gate_px`` or ``reacquire_frames`` is out of range."""
+
+
+class InvalidCovariance(TrackError):
+    """A diagonal of P₀, Q or R has the wrong length or a non-positive entry."""
+
+
+class InvalidSigmaPoints(TrackError):
+    """The Merwe sigma-point parameters are out of range."""
+
+
+class InvalidMeasurement(TrackError):
+    """``xy`` or ``visible`` has the wrong shape."""
+
+
+@dataclass
+class TrackSettings:
+    """Settings of the per-keypoint tracker (defaults: the paper's values).
+
+    ``alpha``, ``beta``, ``kappa`` are Van der Merwe's sigma-point parameters. Defaults α = 0.1,
+    β = 2 (optimal for Gaussians), κ = 0. For a linear model any valid choice gives the KF answer;
+    α = 0.1 keeps the centre weight W₀ = 1 − 1/α² ≈ −99 moderate (α = 1e-3 gives ≈ −10⁶ and loses
+    precision in P).
+    """
+
+    filter: str = "ukf"
+    dt: float = 0.1
+    gate_px: float = 20.0
+    p0: tuple[float, ...] = (50.0, 50.0, 30.0, 30.0, 10.0, 10.0)
+    q: tuple[float, ...] = (0.2, 0.2, 1.0, 1.0, 0.2, 0.2)
+    r: tuple[float, ...] = (0.1, 0.1, 30.0, 30.0)
+    alpha: float = 0.1
+    beta: float = 2.0
+    kappa: float = 0.0
+    reacquire_frames: int = 5
+
+    def __post_init__(self) -> None:
+        if self.filter not in FILTERS:
+            raise InvalidFilter(f"filter {self.filter!r} unknown; use one of {FILTERS}")
+        if not _positive(self.dt):
+            raise InvalidTimestep(f"dt {self.dt!r} must be a positive number of seconds (1 / loop rate)")
+        if not _positive(self.gate_px):
+            raise InvalidGate(f"gate_px {self.gate_px!r} must be a positive number of pixels")
+        if isinstance(self.reacquire_frames, bool) or not isinstance(self.reacquire_frames, int) \
+                or self.reacquire_frames < 2:
+            raise InvalidGate(f"reacquire_frames {self.reacquire_frames!r} must be an int >= 2 "
+                              "(1 would accept every outlier)")
+        for name, n in (("p0", DIM_X), ("q", DIM_X), ("r", DIM_Z)):
+            val = tuple(getattr(self, name))
+            if len(val) != n or not all(_positive(v) for v in val):
+                raise InvalidCovariance(f"{name} {val!r} must be {n} positive variances "
+                                        f"(the diagonal of {name.upper()})")
+            setattr(self, name, tuple(float(v) for v in val))
+        if not (_positive(self.alpha) and self.alpha <= 1.0):
+            raise InvalidSigmaPoints(f"alpha {self.alpha!r} must be in (0, 1]; 0.1 is a safe choice")
+        if not (np.isfinite(self.beta) and self.beta >= 0):
+            raise InvalidSigmaPoints(f"beta {self.beta!r} must be >= 0; 2 is optimal for Gaussians")
+        if not (np.isfinite(self.kappa) and self.kappa > -DIM_X):
+            raise InvalidSigmaPoints(f"kappa {self.kappa!r} must be > -{DIM_X}; 0 or {3 - DIM_X} are usual")
+
+
+def _positive(v: object) -> bool:
+    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) \
+        and bool(np.isfinite(v)) and float(v) > 0  # type: ignore[arg-type]
+
+
+def transition_matrix(dt: float) -> np.ndarray:
+    """F(Δt) of the constant-acceleration model, s' = F·s (also ∂f/∂s)."""
+    f = np.eye(DIM_X)
+    f[0, 2] = f[1, 3] = f[2, 4] = f[3, 5] = dt
+    f[0, 4] = f[1, 5] = 0.5 * dt * dt
+    return f
+
+
+def transition(s: np.ndarray, dt: float) -> np.ndarray:
+    """f(s, Δt): the constant-acceleration step, written out as in the paper."""
+    x, y, vx, vy, ax, ay = s
+    return np.array([x + vx * dt + 0.5 * ax * dt * dt, y + vy * dt + 0.5 * ay * dt * dt,
+                     vx + ax * dt, vy + ay * dt, ax, ay])
+
+
+MEASUREMENT_MATRIX = np.hstack([np.eye(DIM_Z), np.zeros((DIM_Z, DIM_X - DIM_Z))])
+
+
+def measurement(s: np.ndarray) -> np.ndarray:
+    """h(s) = [x, y, vx, vy]."""
+    return np.asarray(s)[:DIM_Z].copy()
+
+
+def _measurement_jacobian(s: np.ndarray) -> np.ndarray:
+    return MEASUREMENT_MATRIX
+
+
+class KeypointFilter:
+    """One keypoint's filter: a thin adapter giving ukf/kf/ekf the same init/predict/update."""
+
+    def __init__(self, settings: TrackSettings) -> None:
+        self.kind = settings.filter
+        self._p0 = np.diag(settings.p0)
+        dt = settings.dt
+        f: Any
+        if self.kind == "ukf":
+            pts = MerweScaledSigmaPoints(DIM_X, alpha=settings.alpha, beta=settings.beta, kappa=settings.kappa)
+            f = UnscentedKalmanFilter(DIM_X, DIM_Z, dt, hx=measurement, fx=transition, points=pts)
+        elif self.kind == "kf":
+            f = KalmanFilter(dim_x=DIM_X, dim_z=DIM_Z)
+            f.F, f.H = transition_matrix(dt), MEASUREMENT_MATRIX.copy()
+        else:
+            f = ExtendedKalmanFilter(dim_x=DIM_X, dim_z=DIM_Z)
+            f.F = transition_matrix(dt)
+        f.Q = np.diag(settings.q)
+        f.R = np.diag(settings.r)
+        self._f = f
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.asarray(self._f.x, float).reshape(DIM_X)
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.asarray(self._f.P, float)
+
+    def init(self, xy: np.ndarray, v: np.ndarray | None = None) -> None:
+        s = np.zeros(DIM_X)
+        s[:2] = xy
+        if v is not None:
+            s[2:4] = v
+        self._set(s, self._p0.copy())
+
+    def _set(self, s: np.ndarray, p: np.ndarray) -> None:
+        self._f.x = s.reshape(-1, 1) if self.kind != "ukf" else s.copy()
+        self._f.P = p
+
+    def predict(self) -> np.ndarray:
+        """Prior state s⁻ = f(s)."""
+        self._f.predict()
+        self._symmetrise()
+        return self.x
+
+    def update(self, z: np.ndarray) -> None:
+        z = np.asarray(z, float)
+        if self.kind == "ukf":
+            self._f.update(z)
+        elif self.kind == "kf":
+            self._f.update(z.reshape(-1, 1))
+        else:
+            self._f.update(z.reshape(-1, 1), HJacobian=_measurement_jacobian,
+                           Hx=lambda s: measurement(np.ravel(s)).reshape(-1, 1))
+        self._symmetrise()
+
+    def _symmetrise(self) -> None:
+        p = self._f.P
+        self._f.P = 0.5 * (p + p.T)
+
+
+@dataclass
+class TrackResult:
+    """One frame's tracker output for K keypoints.
+
+    ``xy`` (K, 2) px and ``velocity`` (K, 2) px/s: the posterior estimates (NaN for a keypoint never
+    seen); ``status`` (K,) uint8, one of KP_MEASURED / KP_PREDICTED / KP_GATED / KP_MISSING;
+    ``visible`` (K,) bool, False only for a keypoint never seen.
+    """
+
+    xy: np.ndarray
+    velocity: np.ndarray
+    status: np.ndarray
+    visible: np.ndarray
+
+
+class KeypointTracker:
+    """K independent keypoint filters with the outlier gate and neighbour-velocity substitutes.
+
+    See the module docstring for the model and the per-frame rules.
+    """
+
+    def __init__(self, n_keypoints: int, settings: TrackSettings | None = None) -> None:
+        if isinstance(n_keypoints, bool) or not isinstance(n_keypoints, (int, np.integer)) or n_keypoints < 1:
+            raise InvalidMeasurement(f"n_keypoints {n_keypoints!r} must be a positive int")
+        self.n = int(n_keypoints)
+        self.settings = settings if settings is not None else TrackSettings()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every keypoint (all filters uninitialised)."""
+        k = self.n
+        self._filters = [KeypointFilter(self.settings) for _ in range(k)]
+        self._seen = np.zeros(k, bool)
+        self._last_acc = np.full((k, 2), np.nan)      # last accepted position
+        self._age = np.zeros(k, int)                  # frames since the last accepted position
+        self._last_raw = np.full((k, 2), np.nan)      # previous frame's detection (NaN if none)
+        self._gated_run = np.zeros(k, int)            # consecutive self-consistent gated detections
+
+    def update(self, xy: np.ndarray, visible: np.ndarray) -> TrackResult:
+        """Advance every filter one frame with detections ``xy`` (K, 2) px and flags ``visible`` (K,)."""
+        xy = np.asarray(xy, float)
+        visible = np.asarray(visible)
+        if xy.shape != (self.n, 2) or visible.shape != (self.n,):
+            raise InvalidMeasurement(f"xy {xy.shape} / visible {visible.shape}: expected ({self.n}, 2) / "
+                                     f"({self.n},); build the tracker with the stream's keypoint count")
+        visible = visible.astype(bool) & np.isfinite(xy).all(axis=1)
+        s = self.settings
+        k = self.n
+        status = np.full(k, KP_MISSING, np.uint8)
+        prior = np.full((k, DIM_X), np.nan)
+        for i in np.flatnonzero(self._seen):
+            prior[i] = self._filters[i].predict()
+        self._age[self._seen] += 1
+
+        accepted = np.zeros(k, bool)   # accepted and updated with a real measurement this frame
+        v_meas = np.full((k, 2), np.nan)  # their finite-difference velocities
+        for i in range(k):
+            if not visible[i]:
+                self._gated_run[i] = 0
+                continue
+            z = xy[i]
+            if not self._seen[i]:
+                self._filters[i].init(z)
+                self._seen[i] = True
+                self._accept(i, z)
+                status[i] = KP_MEASURED
+                continue
+            ref = self._last_acc[i] if self._age[i] == 1 else prior[i, :2]
+            if np.linalg.norm(z - ref) <= s.gate_px:
+                v = (z - self._last_acc[i]) / (self._age[i] * s.dt)
+                self._filters[i].update(np.concatenate([z, v]))
+                self._accept(i, z)
+                accepted[i] = True
+                v_meas[i] = v
+                status[i] = KP_MEASURED
+                continue
+            prev = self._last_raw[i]
+            consistent = bool(np.isfinite(prev).all() and np.linalg.norm(z - prev) <= s.gate_px)
+            self._gated_run[i] = self._gated_run[i] + 1 if consistent else 1
+            if self._gated_run[i] >= s.reacquire_frames:
+                self._filters[i].init(z, (z - prev) / s.dt)
+                self._accept(i, z)
+                status[i] = KP_MEASURED
+            else:
+                status[i] = KP_GATED
+
+        substitute = self._seen & (status != KP_MEASURED)
+        for i in np.flatnonzero(substitute):
+            v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas)
+            if v_nb is None:
+                v_nb = prior[i, 2:4]
+            self._filters[i].update(np.concatenate([prior[i, :2], v_nb]))
+            if status[i] == KP_MISSING:
+                status[i] = KP_PREDICTED
+
+        self._last_raw = np.where(visible[:, None], xy, np.nan)
+        out_xy = np.full((k, 2), np.nan)
+        out_v = np.full((k, 2), np.nan)
+        for i in np.flatnonzero(self._seen):
+            st = self._filters[i].x
+            out_xy[i], out_v[i] = st[:2], st[2:4]
+        return TrackResult(xy=out_xy, velocity=out_v, status=status, visible=self._seen.copy())
+
+    def _accept(self, i: int, z: np.ndarray) -> None:
+        self._last_acc[i] = z
+        self._age[i] = 0
+        self._gated_run[i] = 0
+
+    def _neighbour_velocity(self, at: np.ndarray, accepted: np.ndarray, v_meas: np.ndarray) -> np.ndarray | None:
+        """Measured velocity of the accepted keypoint nearest to ``at``, or None if none was accepted."""
+        idx = np.flatnonzero(accepted)
+        if idx.size == 0:
+            return None
+        pos = np.array([self._filters[j].x[:2] for j in idx])
+        return v_meas[idx[int(np.argmin(np.linalg.norm(pos - at, axis=1)))]]

@@ -1,0 +1,119 @@
+"""Codec round trips and strict validation of every message type."""
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import (
+    KP_GATED,
+    Frame,
+    JointCommand,
+    JointState,
+    Keypoints,
+    MessageError,
+    ServoStatus,
+    decode_any,
+    encode_array,
+)
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64, min_value=-1e6, max_value=1e6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(k=st.integers(0, 12), seed=st.integers(0, 2**31 - 1), seq=st.integers(0, 2**40))
+def test_keypoints_round_trip(k, seed, seq):
+    rng = np.random.default_rng(seed)
+    vis = rng.random(k) > 0.3
+    xy = rng.uniform(0, 480, (k, 2))
+    xy[~vis] = np.nan
+    msg = Keypoints(seq=seq, stamps={"capture": 1, "detect": 2}, kind="track", xy=xy, visible=vis,
+                    confidence=rng.random(k).astype(np.float32), status=np.full(k, KP_GATED, np.uint8),
+                    jacobian=rng.normal(size=(2 * k, 3)))
+    back = Keypoints.decode(msg.encode())
+    assert back.seq == seq and back.stamps == msg.stamps and back.kind == "track"
+    np.testing.assert_array_equal(back.xy[vis], xy[vis])
+    np.testing.assert_array_equal(back.visible, vis)
+    np.testing.assert_array_equal(back.status, msg.status)
+    np.testing.assert_array_equal(back.jacobian, msg.jacobian)
+
+
+@settings(max_examples=30, deadline=None)
+@given(q=st.lists(finite, min_size=0, max_size=7))
+def test_joint_state_and_command_round_trip(q):
+    names = [f"j{i}" for i in range(len(q))]
+    js = JointState(seq=3, names=names, q=np.array(q, float), qdot=np.array(q, float) * 0.5)
+    back = JointState.decode(js.encode())
+    assert back.names == names
+    np.testing.assert_array_equal(back.q, js.q)
+    cmd = JointCommand(seq=4, names=names, qdot=np.array(q, float))
+    np.testing.assert_array_equal(JointCommand.decode(cmd.encode()).qdot, cmd.qdot)
+
+
+def test_frame_and_status_round_trip():
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    f = Frame(seq=9, stamps={"capture": 5}, image=img, source="sim")
+    back = decode_any(f.encode())
+    assert isinstance(back, Frame) and back.source == "sim"
+    np.testing.assert_array_equal(back.image, img)
+    s = ServoStatus(seq=1, phase="servo", error_px=3.5, cond=12.0, jhat=np.eye(4, 2), dq=np.zeros(2),
+                    feature_error=np.ones(4))
+    sb = ServoStatus.decode(s.encode())
+    assert sb.phase == "servo" and sb.error_px == 3.5
+    np.testing.assert_array_equal(sb.jhat, s.jhat)
+
+
+def _tamper(msg, **changes):
+    obj = msgpack.unpackb(msg.encode(), raw=False)
+    obj.update(changes)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+GOOD_KP = Keypoints(seq=1, kind="detect", xy=np.ones((3, 2)))
+
+
+@pytest.mark.parametrize("payload", [
+    b"", b"\x00\x01garbage", msgpack.packb([1, 2, 3]), msgpack.packb({"schema": "keyservo.Frame/1"}),
+    _tamper(GOOD_KP, schema="keyservo.Keypoints/99"),
+    _tamper(GOOD_KP, seq=-1), _tamper(GOOD_KP, seq=True), _tamper(GOOD_KP, stamps={"a": "x"}),
+    _tamper(GOOD_KP, kind="nonsense"),
+    _tamper(GOOD_KP, xy=encode_array(np.ones((3, 3)))),                      # wrong shape
+    _tamper(GOOD_KP, xy=encode_array(np.ones((3, 2), np.float32))),          # wrong dtype
+    _tamper(GOOD_KP, xy=encode_array(np.full((3, 2), np.nan))),              # NaN where visible
+    _tamper(GOOD_KP, xy=encode_array(np.full((3, 2), np.inf))),
+    _tamper(GOOD_KP, visible=encode_array(np.ones(4, bool))),                # length mismatch
+    _tamper(GOOD_KP, xy={"dtype": "float64", "shape": [3, 2], "data": b"short"}),
+    _tamper(GOOD_KP, xy={"dtype": "object", "shape": [1], "data": b"x"}),
+])
+def test_bad_keypoints_raise_message_error(payload):
+    with pytest.raises(MessageError):
+        Keypoints.decode(payload)
+
+
+@pytest.mark.parametrize("bad", [np.array([np.nan]), np.array([np.inf]), np.array([-math.inf])])
+def test_non_finite_commands_rejected(bad):
+    cmd = JointCommand(names=["a"], qdot=np.zeros(1))
+    with pytest.raises(MessageError):
+        JointCommand.decode(_tamper(cmd, qdot=encode_array(bad)))
+
+
+def test_names_must_match_values():
+    cmd = JointCommand(names=["a", "b"], qdot=np.zeros(1))
+    with pytest.raises(MessageError):
+        JointCommand.decode(cmd.encode())
+
+
+def test_frame_rejects_wrong_channels_and_encoding():
+    f = Frame(image=np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(MessageError):
+        Frame.decode(_tamper(f, image=encode_array(np.zeros((4, 4), np.uint8))))
+    with pytest.raises(MessageError):
+        Frame.decode(_tamper(f, encoding="rgb16"))
+
+
+def test_decode_any_unknown_schema():
+    with pytest.raises(MessageError):
+        decode_any(msgpack.packb({"schema": "other/1", "seq": 0, "stamps": {}}))

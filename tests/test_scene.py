@@ -1,0 +1,237 @@
+"""The simulated rig: rendering, markers, truth against OpenCV, the truth Jacobian, goal sampling."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from common.profiles import ProfileError  # noqa: E402
+from common.scene import Scene, SceneError, SceneSettings, marker_texture, sample_goal  # noqa: E402
+
+PANDA = ("panda-2j3kp", "panda-3j5kp", "panda-4j6kp")
+SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+
+
+def _detector() -> cv2.aruco.ArucoDetector:
+    return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                   cv2.aruco.DetectorParameters())
+
+
+def _aruco_centres(image: np.ndarray) -> dict[int, np.ndarray]:
+    """id -> intersection of the quad's diagonals, corners refined with cornerSubPix."""
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    corners, ids, _ = _detector().detectMarkers(gray)
+    out: dict[int, np.ndarray] = {}
+    for quad, i in zip(corners, [] if ids is None else ids.ravel()):   # OpenCV 5: empty, not None
+        c = cv2.cornerSubPix(gray, quad.reshape(4, 1, 2).astype(np.float32), (2, 2), (-1, -1), SUBPIX)
+        p0, p1, p2, p3 = c.reshape(4, 2).astype(float)
+        t = np.linalg.solve(np.column_stack([p2 - p0, p1 - p3]), p1 - p0)
+        out[int(i)] = p0 + t[0] * (p2 - p0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def planar() -> Scene:
+    with Scene(SceneSettings(profile="planar3")) as scene:
+        yield scene
+
+
+@pytest.fixture(scope="module")
+def panda() -> Scene:
+    with Scene(SceneSettings(profile="panda-3j5kp")) as scene:
+        yield scene
+
+
+# ---- settings
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(background="clutter"), "not implemented yet"),
+    (dict(background="white"), "choose one of"),
+    (dict(occluder="small"), "not implemented yet"),
+    (dict(occluder="huge"), "choose one of"),
+    (dict(light_scale=-1.0), "light_scale"),
+    (dict(width=4), "width and height"),
+])
+def test_bad_settings_raise_scene_error(kwargs: dict[str, object], message: str) -> None:
+    with pytest.raises(SceneError, match=message):
+        SceneSettings(**kwargs)  # type: ignore[arg-type]
+
+
+def test_unknown_profile_raises_profile_error() -> None:
+    with pytest.raises(ProfileError, match="choose one of"):
+        SceneSettings(profile="nope")
+
+
+# ---- rendering
+
+def test_render_is_bgr_uint8_on_black(planar: Scene) -> None:
+    img = planar.render()
+    assert img.shape == (480, 480, 3) and img.dtype == np.uint8
+    assert img[:8, :8].max() == 0 and img[:8, -8:].max() == 0         # black backdrop
+    arm = img[img.sum(axis=2) > 150].astype(float)
+    assert len(arm) > 500
+    # the capsules are (0.85, 0.85, 0.82) RGB: blue is the weakest, so it must come first in BGR
+    assert arm[:, 0].mean() < arm[:, 2].mean()
+
+
+def test_render_into_out_and_check_its_shape(planar: Scene) -> None:
+    out = np.zeros((480, 480, 3), np.uint8)
+    assert planar.render(out) is out
+    assert out.max() > 0
+    with pytest.raises(SceneError, match="shape"):
+        planar.render(np.zeros((480, 479, 3), np.uint8))
+
+
+def test_light_scale_dims_the_arm() -> None:
+    means = []
+    for scale in (0.4, 1.0):
+        with Scene(SceneSettings(profile="planar3", light_scale=scale)) as scene:
+            means.append(scene.render(markers=False).mean())
+    assert means[0] < 0.8 * means[1]
+
+
+def test_marker_texture_has_white_ring_and_decodes() -> None:
+    tex = marker_texture(7)
+    cell = tex.shape[0] // 8
+    ring = np.concatenate([tex[:cell].ravel(), tex[-cell:].ravel(), tex[:, :cell].ravel(), tex[:, -cell:].ravel()])
+    assert (ring == 255).all()
+    assert (tex[cell:2 * cell, cell:-cell] == 0).all()                # the marker's own black border
+    padded = cv2.copyMakeBorder(tex, 40, 40, 40, 40, cv2.BORDER_CONSTANT, value=0)
+    _, ids, _ = _detector().detectMarkers(padded)
+    assert ids is not None and ids.ravel().tolist() == [7]
+
+
+# ---- markers and truth
+
+@pytest.mark.parametrize("profile", ["planar3", *PANDA])
+def test_every_marker_is_detected_at_home(profile: str) -> None:
+    with Scene(SceneSettings(profile=profile)) as scene:
+        found = _aruco_centres(scene.render())
+        assert sorted(found) == list(range(len(scene.profile.markers)))
+        truth = scene.truth()
+        err = [np.linalg.norm(found[i] - truth[i]) for i in found]
+        assert np.mean(err) < 0.5
+
+
+@pytest.mark.parametrize("profile", ["planar3", "panda-4j6kp"])
+def test_truth_matches_aruco_centres_over_random_goals(profile: str) -> None:
+    with Scene(SceneSettings(profile=profile)) as scene:
+        rng = np.random.default_rng(7)
+        errors = []
+        for _ in range(6):
+            scene.set_q(sample_goal(scene, rng))
+            found = _aruco_centres(scene.render())
+            assert sorted(found) == list(range(len(scene.profile.markers)))
+            truth = scene.truth()
+            errors += [np.linalg.norm(found[i] - truth[i]) for i in found]
+        assert np.mean(errors) < 0.5
+        assert np.max(errors) < 1.5
+
+
+def test_markers_off_hides_plates_but_keeps_truth(planar: Scene) -> None:
+    with Scene(SceneSettings(profile="planar3", markers=False)) as bare:
+        q = np.array([0.5, 0.7, 0.4])
+        bare.set_q(q)
+        planar.set_q(q)
+        assert _aruco_centres(bare.render()) == {}
+        np.testing.assert_allclose(bare.truth(), planar.truth())
+        clean = planar.render(markers=False)                             # a marker scene's clean twin
+        assert _aruco_centres(clean) == {}
+        assert np.abs(clean.astype(int) - bare.render().astype(int)).mean() < 0.5
+        with pytest.raises(SceneError, match="markers=False"):
+            bare.render(markers=True)
+    planar.set_q(planar.profile.home)
+
+
+def test_truth_agrees_with_opencv_projection(panda: Scene) -> None:
+    """truth() = OpenCV's pinhole model with K and the camera pose (MuJoCo's projection - 0.5 px)."""
+    d, cam = panda.data, panda.model.camera("cam").id
+    rot_cv = np.diag([1.0, -1.0, -1.0]) @ d.cam_xmat[cam].reshape(3, 3).T
+    rvec, _ = cv2.Rodrigues(rot_cv)
+    tvec = -rot_cv @ d.cam_xpos[cam]
+    sites = np.array([d.site(f"kp{m.id}").xpos for m in panda.profile.markers])
+    uv, _ = cv2.projectPoints(sites, rvec, tvec, panda.intrinsics, None)
+    np.testing.assert_allclose(panda.truth(), uv.reshape(-1, 2), atol=1e-9)
+    f = 240 / np.tan(np.radians(panda.model.cam_fovy[cam]) / 2)
+    np.testing.assert_allclose(panda.intrinsics, [[f, 0, 239.5], [0, f, 239.5], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("profile", ["planar3", "panda-2j3kp", "panda-4j6kp"])
+def test_jacobian_matches_finite_differences(profile: str) -> None:
+    with Scene(SceneSettings(profile=profile, markers=False)) as scene:
+        p = scene.profile
+        q = sample_goal(scene, np.random.default_rng(11))
+        scene.set_q(q)
+        jac = scene.jacobian()
+        assert jac.shape == (2 * len(p.markers), len(p.active))
+        numeric = np.zeros_like(jac)
+        h = 1e-6
+        for col, idx in enumerate(p.active_index):
+            dq = np.zeros_like(q)
+            dq[idx] = h
+            scene.set_q(q + dq)
+            plus = scene.truth().ravel()
+            scene.set_q(q - dq)
+            numeric[:, col] = (plus - scene.truth().ravel()) / (2 * h)
+        np.testing.assert_allclose(jac, numeric, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_marker_facing_drops_out_of_plane() -> None:
+    with Scene(SceneSettings(profile="panda-4j6kp", markers=False)) as scene:
+        assert (scene.marker_facing() > 0.95).all()                    # home: plates face the camera
+        q = np.array(scene.profile.home)
+        q[0] = 1.2                                                     # joint 1 turns the arm away
+        scene.set_q(q)
+        assert scene.marker_facing().max() < 0.6
+
+
+def test_collision_and_occlusion_checks(planar: Scene) -> None:
+    planar.set_q(planar.profile.home)
+    assert not planar.in_collision()
+    assert not planar.marker_occluded().any()
+    planar.set_q([0.0, 2.6, 2.6])                                       # folded back onto itself
+    assert planar.in_collision()
+    planar.set_q(planar.profile.home)
+
+
+def test_set_q_checks_its_input(planar: Scene) -> None:
+    with pytest.raises(SceneError, match="3 finite values"):
+        planar.set_q([0.1, 0.2])
+    with pytest.raises(SceneError, match="3 finite values"):
+        planar.set_q([0.1, np.nan, 0.2])
+
+
+# ---- goals
+
+@pytest.mark.parametrize("profile", ["planar3", "panda-2j3kp", "panda-4j6kp"])
+def test_sample_goal_is_valid_and_deterministic(profile: str) -> None:
+    with Scene(SceneSettings(profile=profile, markers=False)) as scene:
+        p = scene.profile
+        home = np.array(p.home)
+        scene.set_q(home)
+        p_home = scene.truth()[list(p.control)].ravel()
+        goals = [sample_goal(scene, np.random.default_rng(3)) for _ in range(2)]
+        np.testing.assert_array_equal(goals[0], goals[1])
+        np.testing.assert_array_equal(scene.q, home)                   # the scene is left as it was
+        rng = np.random.default_rng(4)
+        for _ in range(3):
+            q = sample_goal(scene, rng)
+            act = list(p.active_index)
+            inactive = [i for i in range(len(q)) if i not in act]
+            np.testing.assert_array_equal(q[inactive], home[inactive])
+            assert (q[act] >= p.goal_low).all() and (q[act] <= p.goal_high).all()
+            scene.set_q(q)
+            uv = scene.truth()
+            assert (uv >= 40).all() and (uv <= 479 - 40).all()
+            assert 40 <= np.linalg.norm(uv[list(p.control)].ravel() - p_home) <= 200
+            assert (scene.marker_facing() >= 0.6).all() and not scene.in_collision()
+
+
+def test_sample_goal_gives_up_with_advice(planar: Scene) -> None:
+    with pytest.raises(SceneError, match="no goal"):
+        sample_goal(planar, np.random.default_rng(0), min_step_px=5000, max_step_px=6000, tries=20)

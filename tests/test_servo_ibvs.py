@@ -1,0 +1,336 @@
+"""Tests for services.servo.ibvs: the update step, the inverse, saturation, and closed-loop convergence
+against a nonlinear numpy plant (a 3-link arm seen by a pinhole camera, one-frame delay, ±0.3 px noise)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.servo.ibvs import (
+    AdaptiveIBVS,
+    GoalNotSet,
+    InvalidDamping,
+    InvalidExcitation,
+    InvalidGain,
+    InvalidGamma,
+    InvalidSeed,
+    InvalidShape,
+    InvalidThreshold,
+    InvalidTimestep,
+    InvalidVelocityLimit,
+    InvalidWindow,
+    ServoSettings,
+    damped_pinv,
+    excitation_pattern,
+    jacobian_update,
+    saturate,
+)
+
+# --- the plant: 3 pitch joints in the x-z plane (optionally a base yaw first), 5 points, pinhole camera
+
+
+FOCAL, CENTRE, DEPTH, CAM_X, CAM_Z = 500.0, 240.0, 1.5, 0.3, 0.35
+LINKS = (0.30, 0.25, 0.20)
+
+
+def project(q: np.ndarray) -> np.ndarray:
+    """Features p (10,) px of the 5 points (mid link 1, joint 2, mid link 2, joint 3, tip).
+
+    Three entries: a planar arm facing the camera. Four: q[0] is a base yaw about the vertical axis,
+    which moves the points out of the plane (toward or away from the camera)."""
+    q = np.asarray(q, float)
+    yaw, pitch = (q[0], q[1:]) if len(q) == 4 else (0.0, q)
+    x, z, a = 0.0, 0.1, 0.0
+    pts = []
+    for i, (length, qi) in enumerate(zip(LINKS, pitch)):
+        a += qi
+        if i < 2:
+            pts.append((x + 0.5 * length * np.cos(a), z + 0.5 * length * np.sin(a)))
+        x, z = x + length * np.cos(a), z + length * np.sin(a)
+        pts.append((x, z))
+    r, h = np.array(pts).T
+    wx, wy, wz = r * np.cos(yaw), r * np.sin(yaw), h
+    depth = wy + DEPTH
+    return np.stack([CENTRE + FOCAL * (wx - CAM_X) / depth, CENTRE - FOCAL * (wz - CAM_Z) / depth], 1).ravel()
+
+
+def plant_jacobian(q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    q = np.asarray(q, float)
+    return np.stack([(project(q + h * e) - project(q - h * e)) / (2 * h) for e in np.eye(len(q))], 1)
+
+
+def sample_start_goal(rng: np.random.Generator, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """A start and a goal pose whose features are 40 to 200 px apart (‖p(goal) − p(start)‖)."""
+    while True:
+        q0 = np.array([rng.uniform(0.4, 1.3), rng.uniform(-1.4, -0.4), rng.uniform(-1.2, 0.2)])
+        dq = rng.uniform(-0.5, 0.5, 3)
+        if n_joints == 4:
+            q0, dq = np.r_[rng.uniform(0.2, 0.5), q0], np.r_[rng.uniform(-0.2, 0.2), dq]
+        if 40.0 <= np.linalg.norm(project(q0 + dq) - project(q0)) <= 200.0:
+            return q0, q0 + dq
+
+
+def overshoot_pct(traj: np.ndarray, goal: np.ndarray) -> float:
+    """DESIGN.md's overshoot: mean over coordinates with |Δ| > 10 px of max(0, max_t (s−s0)/Δ − 1)·100."""
+    s0 = traj[0]
+    delta = goal - s0
+    m = np.abs(delta) > 10.0
+    return float(np.mean(np.maximum(0.0, ((traj[:, m] - s0[m]) / delta[m]).max(0) - 1.0)) * 100.0)
+
+
+def closed_loop(q0: np.ndarray, q1: np.ndarray, seed: int, settings: ServoSettings | None = None,
+                steps: int = 150, extra_latency: float = 0.0) -> dict:
+    """Run the servo on the plant. The command issued at step k moves the arm during frame k, so it
+    shows in p at step k+1 (one-frame delay); ``extra_latency`` (0..1) of each frame still runs
+    the previous command. Noise ±0.3 px uniform on every feature."""
+    rng = np.random.default_rng(seed)
+    settings = settings or ServoSettings()
+    ctrl = AdaptiveIBVS(len(q0), 10, settings)
+    goal = project(q1)
+    ctrl.set_goal(goal)
+    q, prev = q0.astype(float), np.zeros(len(q0))
+    truth, converged_at, servo_at = [], None, None
+    for k in range(steps):
+        s = project(q)
+        truth.append(s)
+        out = ctrl.step(s + rng.uniform(-0.3, 0.3, s.shape))
+        assert np.all(np.abs(out.qdot) <= settings.qdot_max + 1e-12)
+        if out.phase != "excite" and servo_at is None:
+            servo_at = k
+        if out.phase == "converged":
+            converged_at = k
+            break
+        q = q + settings.dt * (extra_latency * prev + (1 - extra_latency) * out.qdot)
+        prev = out.qdot
+    traj = np.array(truth)
+    return {"converged_at": converged_at, "servo_at": servo_at, "final_px": float(np.linalg.norm(project(q) - goal)),
+            "overshoot": overshoot_pct(traj[servo_at:], goal), "ctrl": ctrl, "q": q}
+
+
+# --- unit tests
+
+
+def test_projection_jacobian_matches_finite_differences_of_a_second_step() -> None:
+    rng = np.random.default_rng(11)
+    q = np.array([0.3, 0.8, -0.9, -0.4])
+    j = plant_jacobian(q)
+    for _ in range(3):
+        dq = rng.normal(0, 1e-4, 4)
+        np.testing.assert_allclose(project(q + dq) - project(q), j @ dq, atol=1e-4)
+
+
+def test_jacobian_update_reduces_the_window_residual() -> None:
+    rng = np.random.default_rng(0)
+    j_true = rng.normal(0, 200, (10, 3))
+    j = j_true + rng.normal(0, 100, (10, 3))
+    dq = rng.normal(0, 0.02, (10, 3))
+    dp = dq @ j_true.T + rng.normal(0, 0.2, (10, 10))
+    before = np.linalg.norm(dq @ j.T - dp)
+    for gamma in (0.2, 0.5, 1.0, 1.9):
+        after = np.linalg.norm(dq @ jacobian_update(j, dq, dp, gamma).T - dp)
+        assert after < before
+    # repeated steps converge to the least-squares fit
+    jj = j
+    for _ in range(2000):
+        jj = jacobian_update(jj, dq, dp, 1.0)
+    np.testing.assert_allclose(jj, np.linalg.lstsq(dq, dp, rcond=None)[0].T, atol=1e-6)
+    # no excitation: no change
+    np.testing.assert_array_equal(jacobian_update(j, np.zeros((5, 3)), rng.normal(size=(5, 10)), 0.5), j)
+
+
+def test_jacobian_update_is_a_descent_step_with_the_sign_the_paper_misprints() -> None:
+    j_true = np.array([[100.0, 0.0], [0.0, 50.0]])
+    dq = np.array([[0.01, 0.0], [0.0, 0.01]])
+    dp = dq @ j_true.T
+    j = jacobian_update(np.zeros((2, 2)), dq, dp, 1.0)
+    np.testing.assert_allclose(j, j_true, atol=1e-9)
+
+
+def test_damped_pinv_equals_pinv_when_mu_is_zero() -> None:
+    rng = np.random.default_rng(1)
+    j = rng.normal(0, 100, (10, 4))
+    np.testing.assert_allclose(damped_pinv(j, 0.0), np.linalg.pinv(j), atol=1e-12)
+    mu = 30.0
+    u, s, vt = np.linalg.svd(j, full_matrices=False)
+    np.testing.assert_allclose(damped_pinv(j, mu), vt.T @ np.diag(s / (s**2 + mu**2)) @ u.T, atol=1e-12)
+
+
+def test_saturation_keeps_direction() -> None:
+    v = np.array([2.0, -0.5, 1.0])
+    out = saturate(v, 0.5)
+    assert np.max(np.abs(out)) == pytest.approx(0.5)
+    np.testing.assert_allclose(out / np.linalg.norm(out), v / np.linalg.norm(v))
+    small = np.array([0.1, -0.2])
+    np.testing.assert_array_equal(saturate(small, 0.5), small)
+
+
+def test_excitation_pattern_returns_to_start_and_excites_every_joint() -> None:
+    for n in (2, 3, 4):
+        pat = excitation_pattern(n, 24, 0.2, seed=3)
+        assert pat.shape == (24, n)
+        np.testing.assert_allclose(pat.sum(0), 0.0, atol=1e-12)
+        assert np.linalg.matrix_rank(pat) == n
+        assert ((pat != 0).sum(1) <= 1).all()          # one joint at a time
+        assert np.abs(pat).max() == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.5, 1.0])
+def test_excitation_identifies_a_linear_plant_even_with_extra_latency(latency: float) -> None:
+    """Steady pairs only: the initial Ĵ is exact for a linear plant with up to a frame of extra lag."""
+    rng = np.random.default_rng(4)
+    j_true = rng.normal(0, 200, (6, 3))
+    settings = ServoSettings()
+    ctrl = AdaptiveIBVS(3, 6, settings)
+    ctrl.set_goal(np.zeros(6))
+    p, prev = np.full(6, 100.0), np.zeros(3)
+    while True:
+        out = ctrl.step(p)
+        if out.phase != "excite":
+            break
+        p = p + j_true @ (settings.dt * (latency * prev + (1 - latency) * out.qdot))
+        prev = out.qdot
+    np.testing.assert_allclose(ctrl.jhat, j_true, rtol=1e-9, atol=1e-9)
+    assert np.isfinite(ctrl.cond)
+
+
+# --- closed loop on the nonlinear plant
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_closed_loop_converges_on_the_planar_3_link_arm(seed: int) -> None:
+    q0, q1 = sample_start_goal(np.random.default_rng(seed), 3)
+    r = closed_loop(q0, q1, seed=100 + seed)
+    assert r["converged_at"] is not None and r["converged_at"] <= 80, r
+    assert r["final_px"] <= 2.5
+    assert r["overshoot"] <= 10.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_closed_loop_converges_with_an_out_of_plane_base_joint(seed: int) -> None:
+    q0, q1 = sample_start_goal(np.random.default_rng(50 + seed), 4)
+    r = closed_loop(q0, q1, seed=200 + seed)
+    assert r["converged_at"] is not None and r["converged_at"] <= 80, r
+    assert r["final_px"] <= 2.5
+    assert r["overshoot"] <= 10.0
+
+
+def test_closed_loop_tolerates_a_frame_of_extra_latency() -> None:
+    q0, q1 = sample_start_goal(np.random.default_rng(7), 3)
+    r = closed_loop(q0, q1, seed=7, extra_latency=1.0)
+    assert r["converged_at"] is not None and r["converged_at"] <= 100, r
+    assert r["overshoot"] <= 15.0
+
+
+def test_the_estimate_points_the_right_way_after_excitation() -> None:
+    q0, q1 = sample_start_goal(np.random.default_rng(3), 3)
+    ctrl = AdaptiveIBVS(3, 10, ServoSettings())
+    ctrl.set_goal(project(q1))
+    rng = np.random.default_rng(3)
+    q = q0.copy()
+    while ctrl.phase == "excite":
+        out = ctrl.step(project(q) + rng.uniform(-0.3, 0.3, 10))
+        q = q + 0.1 * out.qdot
+    j = plant_jacobian(q0)
+    assert np.linalg.norm(ctrl.jhat - j) / np.linalg.norm(j) < 0.15
+
+
+# --- phases, hold, validation
+
+
+def test_converged_commands_zero_and_rearms_when_the_error_grows() -> None:
+    s = ServoSettings(excite_steps=4)
+    ctrl = AdaptiveIBVS(2, 4, s)
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
+    goal = np.array([10.0, 20.0, 30.0, 40.0])
+    ctrl.set_goal(goal)
+    q = np.zeros(2)
+    for _ in range(60):
+        out = ctrl.step(goal + j @ (q - np.array([0.2, -0.1])))
+        q = q + s.dt * out.qdot
+    assert out.phase == "converged" and not out.qdot.any() and out.error_px <= s.converge_px
+    # a small disturbance inside the hysteresis band keeps it converged, a bigger one re-arms
+    assert ctrl.step(goal + np.array([2.5, 0.0, 0.0, 0.0])).phase == "converged"
+    out2 = ctrl.step(goal + np.array([10.0, 0.0, 0.0, 0.0]))
+    assert out2.phase == "servo" and out2.qdot.any()
+    # set_goal re-arms from converged too
+    ctrl.step(goal)
+    ctrl.set_goal(goal + 50.0)
+    assert ctrl.step(goal).phase == "servo"
+
+
+def test_a_stall_triggers_a_fresh_excitation_and_the_loop_recovers() -> None:
+    """The arm is blocked for a while (commands have no effect): the error stops falling, the servo
+    re-excites after ``stall_steps``, and converges once the arm moves again."""
+    s = ServoSettings()
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
+    ctrl = AdaptiveIBVS(2, 4, s)
+    goal = np.zeros(4)
+    ctrl.set_goal(goal)
+    q = np.array([0.4, -0.3])
+    phases = []
+    for k in range(150):
+        out = ctrl.step(j @ q)
+        phases.append(out.phase)
+        if not 26 <= k < 60:
+            q = q + s.dt * out.qdot
+    first_servo = phases.index("servo")
+    assert "excite" in phases[first_servo:first_servo + s.stall_steps + 15]
+    assert phases[-1] == "converged"
+
+
+def test_hold_returns_zero_keeps_state_and_skips_the_gap_pair() -> None:
+    s = ServoSettings(excite_steps=4)
+    ctrl = AdaptiveIBVS(2, 4, s)
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
+    ctrl.set_goal(np.zeros(4))
+    q = np.array([0.3, 0.2])
+    for _ in range(8):
+        out = ctrl.step(j @ q)
+        q = q + s.dt * out.qdot
+    jhat, phase = ctrl.jhat.copy(), ctrl.phase
+    assert not ctrl.hold().any() and ctrl.hold().shape == (2,)
+    assert ctrl.phase == phase
+    np.testing.assert_array_equal(ctrl.jhat, jhat)
+    q = q + np.array([0.2, -0.2])       # the arm drifted while held: must not become a data pair
+    ctrl.step(j @ q)
+    np.testing.assert_array_equal(ctrl.jhat, jhat)
+
+
+def test_step_before_goal_and_wrong_shapes_raise() -> None:
+    ctrl = AdaptiveIBVS(3, 10, ServoSettings())
+    with pytest.raises(GoalNotSet):
+        ctrl.step(np.zeros(10))
+    with pytest.raises(InvalidShape):
+        ctrl.set_goal(np.zeros(8))
+    ctrl.set_goal(np.zeros(10))
+    with pytest.raises(InvalidShape):
+        ctrl.step(np.full(10, np.nan))
+    with pytest.raises(InvalidShape):
+        AdaptiveIBVS(3, 9, ServoSettings())
+    with pytest.raises(InvalidExcitation):
+        AdaptiveIBVS(4, 10, ServoSettings(excite_steps=6))
+    assert ctrl.cond == float("inf") and not ctrl.jhat.any()
+
+
+@pytest.mark.parametrize("kwargs, error", [
+    ({"gain": 0.0}, InvalidGain),
+    ({"gain": 12.0}, InvalidGain),              # gain·dt ≥ 1
+    ({"window": 0}, InvalidWindow),
+    ({"window": 2.5}, InvalidWindow),
+    ({"gamma": 2.0}, InvalidGamma),
+    ({"gamma": 0.0}, InvalidGamma),
+    ({"damping": -1.0}, InvalidDamping),
+    ({"qdot_max": 0.0}, InvalidVelocityLimit),
+    ({"dt": -0.1}, InvalidTimestep),
+    ({"excite_steps": 1}, InvalidExcitation),
+    ({"excite_amplitude": 0.0}, InvalidExcitation),
+    ({"excite_amplitude": 1.0, "qdot_max": 0.5}, InvalidExcitation),
+    ({"min_excitation": 0.0}, InvalidExcitation),
+    ({"converge_px": 0.0}, InvalidThreshold),
+    ({"rearm_factor": 0.5}, InvalidThreshold),
+    ({"seed": -1}, InvalidSeed),
+    ({"seed": 1.5}, InvalidSeed),
+])
+def test_bad_settings_raise(kwargs: dict, error: type[Exception]) -> None:
+    with pytest.raises(error):
+        ServoSettings(**kwargs)

@@ -1,0 +1,205 @@
+"""Tests for services.track.filters: model, gate, substitutes, re-acquisition, settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
+from services.track.filters import (
+    FILTERS,
+    InvalidCovariance,
+    InvalidFilter,
+    InvalidGate,
+    InvalidMeasurement,
+    InvalidSigmaPoints,
+    InvalidTimestep,
+    KeypointTracker,
+    TrackSettings,
+    transition,
+    transition_matrix,
+)
+
+DT = 0.1
+
+
+def _noise(rng: np.random.Generator, shape: tuple[int, ...], amp: float = 0.3) -> np.ndarray:
+    return rng.uniform(-amp, amp, shape)
+
+
+def test_transition_matches_its_finite_difference_jacobian() -> None:
+    rng = np.random.default_rng(7)
+    f = transition_matrix(DT)
+    for _ in range(5):
+        s = rng.normal(0, 50, 6)
+        h = 1e-5
+        fd = np.stack([(transition(s + h * e, DT) - transition(s - h * e, DT)) / (2 * h) for e in np.eye(6)], 1)
+        np.testing.assert_allclose(fd, f, atol=1e-7)
+        np.testing.assert_allclose(transition(s, DT), f @ s, atol=1e-9)
+
+
+def test_the_three_filters_agree_on_a_linear_model() -> None:
+    truth = np.array([100.0, 200.0]) + np.outer(np.arange(40), [2.0, -1.5])
+    outs = {}
+    for kind in FILTERS:
+        tr = KeypointTracker(1, TrackSettings(filter=kind))
+        r = np.random.default_rng(3)
+        outs[kind] = np.array([tr.update(p[None] + _noise(r, (1, 2)), np.ones(1, bool)).xy[0] for p in truth])
+    np.testing.assert_allclose(outs["ukf"], outs["kf"], atol=1e-6)
+    np.testing.assert_allclose(outs["ekf"], outs["kf"], atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_constant_velocity_keypoint_is_tracked_with_small_lag(kind: str) -> None:
+    rng = np.random.default_rng(0)
+    v = np.array([30.0, -20.0])                     # px/s
+    tr = KeypointTracker(1, TrackSettings(filter=kind))
+    for k in range(40):
+        true = np.array([200.0, 300.0]) + v * k * DT
+        res = tr.update((true + _noise(rng, (2,)))[None], np.ones(1, bool))
+        assert res.status[0] == KP_MEASURED
+        if k >= 15:
+            assert np.linalg.norm(res.xy[0] - true) < 0.6
+            assert np.linalg.norm(res.velocity[0] - v) < 6.0
+
+
+def test_a_single_50px_outlier_is_gated_and_the_output_stays_on_track() -> None:
+    rng = np.random.default_rng(1)
+    v = np.array([20.0, 10.0])
+    tr = KeypointTracker(1, TrackSettings())
+    for k in range(40):
+        true = np.array([150.0, 150.0]) + v * k * DT
+        det = true + _noise(rng, (2,))
+        if k == 20:
+            det = det + np.array([50.0, 0.0])
+        res = tr.update(det[None], np.ones(1, bool))
+        expected = KP_GATED if k == 20 else KP_MEASURED
+        assert res.status[0] == expected, k
+        if k >= 10:
+            assert np.linalg.norm(res.xy[0] - true) < 1.0, k
+
+
+def _rigid_turn(hide: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Three keypoints on one rigid body moving at 30 px/s, turning 90° at frame 25; keypoints in
+    ``hide`` vanish from frame 20. Returns keypoint 1's position error and velocity per frame."""
+    rng = np.random.default_rng(2)
+    offsets = np.array([[0.0, 0.0], [40.0, 5.0], [80.0, -5.0]])
+    pos = np.array([100.0, 200.0])
+    tr = KeypointTracker(3, TrackSettings())
+    errs, vels = [], []
+    for k in range(60):
+        pos = pos + (np.array([30.0, 0.0]) if k < 25 else np.array([0.0, 30.0])) * DT
+        true = pos + offsets
+        vis = np.ones(3, bool)
+        if k >= 20:
+            vis[hide] = False
+        res = tr.update(true + _noise(rng, (3, 2)), vis)
+        if k >= 20:
+            assert res.status[1] == KP_PREDICTED and res.visible[1]
+        errs.append(np.linalg.norm(res.xy[1] - true[1]))
+        vels.append(res.velocity[1])
+    return np.array(errs), np.array(vels)
+
+
+def test_a_missing_keypoint_is_predicted_and_moves_with_its_neighbours() -> None:
+    """Keypoint 1 vanishes, then the body turns. Its substitute velocity comes from the visible
+    neighbours, so it turns with them; dead reckoning (everything hidden) goes straight on."""
+    err, vel = _rigid_turn(hide=[1])
+    err_dr, _ = _rigid_turn(hide=[0, 1, 2])
+    assert err[:20].max() < 1.0
+    assert err[20:25].max() < 2.0                        # before the turn: plain prediction
+    assert err.max() < 30.0 and err_dr[-1] > 100.0       # after it: follows the neighbours
+    assert err[-1] < 0.7 * err.max()                     # and closes in again
+    np.testing.assert_allclose(vel[-10:].mean(axis=0), [0.0, 30.0], atol=6.0)
+
+
+def test_reacquisition_after_a_gap_near_the_prediction_is_immediate() -> None:
+    """Reappearing 60 px from its last accepted position but on the predicted track: accepted."""
+    rng = np.random.default_rng(4)
+    v = np.array([60.0, 0.0])
+    tr = KeypointTracker(2, TrackSettings())
+    for k in range(40):
+        true = np.array([[100.0, 100.0], [140.0, 100.0]]) + v * k * DT
+        vis = np.array([True, not 15 <= k < 25])
+        res = tr.update(true + _noise(rng, (2, 2)), vis)
+        err = np.linalg.norm(res.xy[1] - true[1])
+        if k == 25:
+            assert res.status[1] == KP_MEASURED
+        assert err < (3.0 if 15 <= k < 25 else 1.0), k
+
+
+def test_reacquisition_when_the_prediction_is_off_cannot_lock_out_forever() -> None:
+    """Alone (no neighbours), the keypoint reverses direction during a gap, so it reappears far from
+    both its last accepted position and the prediction. It is gated only until the steady detections
+    have been seen ``reacquire_frames`` times, then re-initialised and tracked."""
+    rng = np.random.default_rng(5)
+    settings = TrackSettings(reacquire_frames=4)
+    tr = KeypointTracker(1, settings)
+    pos = np.array([200.0, 200.0])
+    statuses = []
+    for k in range(50):
+        pos = pos + (np.array([40.0, 0.0]) if k < 15 else np.array([-40.0, 0.0])) * DT
+        vis = np.array([not 10 <= k < 20])
+        res = tr.update((pos + _noise(rng, (2,)))[None], vis)
+        statuses.append(int(res.status[0]))
+        if k >= 30:
+            assert res.status[0] == KP_MEASURED and np.linalg.norm(res.xy[0] - pos) < 1.0, k
+    after = statuses[20:]
+    assert after[:settings.reacquire_frames - 1] == [KP_GATED] * (settings.reacquire_frames - 1)
+    assert after[settings.reacquire_frames - 1] == KP_MEASURED
+
+
+def test_a_keypoint_never_seen_is_missing_and_nan() -> None:
+    tr = KeypointTracker(2, TrackSettings())
+    xy = np.array([[10.0, 10.0], [np.nan, np.nan]])
+    for _ in range(3):
+        res = tr.update(xy, np.array([True, False]))
+    assert res.status.dtype == np.uint8
+    assert res.status[1] == KP_MISSING and not res.visible[1] and np.isnan(res.xy[1]).all()
+    assert res.status[0] == KP_MEASURED and res.visible[0]
+    # a detection flagged visible but NaN counts as missing
+    res = tr.update(np.array([[np.nan, 1.0], [np.nan, np.nan]]), np.array([True, True]))
+    assert res.status[0] == KP_PREDICTED and res.status[1] == KP_MISSING
+
+
+def test_no_visible_neighbour_falls_back_to_own_prediction() -> None:
+    tr = KeypointTracker(2, TrackSettings())
+    for k in range(20):
+        tr.update(np.array([[100.0 + 3 * k, 50.0], [200.0 + 3 * k, 50.0]]), np.ones(2, bool))
+    res = tr.update(np.full((2, 2), np.nan), np.zeros(2, bool))
+    assert (res.status == KP_PREDICTED).all()
+    np.testing.assert_allclose(res.xy[:, 0], [160.0, 260.0], atol=1.0)
+
+
+def test_reset_forgets_everything() -> None:
+    tr = KeypointTracker(1, TrackSettings())
+    tr.update(np.array([[5.0, 5.0]]), np.ones(1, bool))
+    tr.reset()
+    res = tr.update(np.array([[np.nan, np.nan]]), np.zeros(1, bool))
+    assert res.status[0] == KP_MISSING and not res.visible[0]
+
+
+@pytest.mark.parametrize("kwargs, error", [
+    ({"filter": "pf"}, InvalidFilter),
+    ({"dt": 0.0}, InvalidTimestep),
+    ({"dt": float("nan")}, InvalidTimestep),
+    ({"gate_px": -1.0}, InvalidGate),
+    ({"reacquire_frames": 1}, InvalidGate),
+    ({"p0": (1.0, 1.0)}, InvalidCovariance),
+    ({"q": (0.2, 0.2, 1, 1, 0.2, 0.0)}, InvalidCovariance),
+    ({"r": (0.1, 0.1, 30, -30)}, InvalidCovariance),
+    ({"alpha": 0.0}, InvalidSigmaPoints),
+    ({"beta": -1.0}, InvalidSigmaPoints),
+    ({"kappa": -6.0}, InvalidSigmaPoints),
+])
+def test_bad_settings_raise(kwargs: dict, error: type[Exception]) -> None:
+    with pytest.raises(error):
+        TrackSettings(**kwargs)
+
+
+def test_wrong_shapes_raise() -> None:
+    tr = KeypointTracker(3, TrackSettings())
+    with pytest.raises(InvalidMeasurement):
+        tr.update(np.zeros((2, 2)), np.ones(2, bool))
+    with pytest.raises(InvalidMeasurement):
+        KeypointTracker(0, TrackSettings())
