@@ -32,7 +32,7 @@ class BenchSettings:
     inpaint: str = "off"
     frames: int = 200
     rate_hz: float = 10.0
-    ladder: tuple[float, ...] = (10.0, 15.0, 20.0, 30.0, 40.0, 60.0)
+    ladder: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0, 120.0)
     ladder_s: float = 5.0
     json: bool = False
 
@@ -109,9 +109,11 @@ def run_bench(b: BenchSettings) -> dict:
             col.reset()
             t0 = time.monotonic()
             time.sleep(b.ladder_s)
-            time.sleep(0.3)  # the last frames in flight
-            frames, commands = col.snapshot()
-            achieved = len(frames) / (time.monotonic() - t0 - 0.3)
+            frames, _ = col.snapshot()
+            window = time.monotonic() - t0
+            time.sleep(0.5)  # the commands of the last frames are still in flight
+            _, commands = col.snapshot()
+            achieved = len(frames) / window
             delivered = len(frames & set(commands)) / max(1, len(frames))
             ok = delivered >= 0.99 and achieved >= 0.95 * rate
             ladder.append({"rate_hz": rate, "camera_fps": round(achieved, 1),

@@ -53,6 +53,7 @@ class ServoStage:
         self.goal: np.ndarray | None = None
         self._last_track_t = 0.0
         self._holding = False
+        self._last_error_px = 0.0
 
     def on_goal(self, service: Service, kp: Keypoints) -> None:
         if kp.kind != "goal":
@@ -77,6 +78,7 @@ class ServoStage:
             return
         self._holding = False
         step = self.ibvs.step(p)
+        self._last_error_px = step.error_px
         cmd = JointCommand(seq=kp.seq, stamps=dict(kp.stamps), names=list(self.profile.active), qdot=step.qdot)
         cmd.stamp("servo")
         service.publish(keys.SERVO_COMMAND, cmd)
@@ -93,7 +95,8 @@ class ServoStage:
         cmd.stamp("servo")
         service.publish(keys.SERVO_COMMAND, cmd)
         service.publish(keys.SERVO_STATUS, ServoStatus(seq=seq, stamps=dict(cmd.stamps), phase="hold",
-                                                       error_px=0.0, cond=self.ibvs.cond, dq=qdot))
+                                                       error_px=self._last_error_px, cond=self.ibvs.cond,
+                                                       dq=qdot))
 
     def watch(self, service: Service) -> None:
         """Hold when the tracked keypoints are stale."""

@@ -1,0 +1,62 @@
+"""Closed-loop table: ``keyservo up`` over profiles × seeds, one row per run (medians at the end).
+
+    .venv/bin/python bench/control_matrix.py --profiles planar3 panda-3j5kp --seeds 1 2 3 --detector aruco
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+COLUMNS = ("converged", "final_error_px", "final_truth_error_px", "final_joint_error_rad",
+           "rise_s", "settling_s", "overshoot_pct", "ee_rise_s", "ee_settling_s", "ee_overshoot_pct", "frames")
+
+
+def run_one(profile: str, seed: int, detector: str, out_root: Path, duration: float) -> dict:
+    out = out_root / f"{profile}-s{seed}"
+    cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", profile, "--detector", detector, "--goal",
+           "random", "--seed", str(seed), "--duration", str(duration), "--out", str(out), "--quiet",
+           "--no-report"]
+    subprocess.run(cmd, check=True, capture_output=True)
+    s = json.loads((out / "summary.json").read_text())
+    return {"profile": profile, "seed": seed, **{k: s.get(k) for k in COLUMNS[:4]}, **s["control"],
+            "frames": s["frames"]}
+
+
+def fmt(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--profiles", nargs="+", default=["planar3", "panda-2j3kp", "panda-3j5kp", "panda-4j6kp"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3, 4, 5])
+    ap.add_argument("--detector", default="aruco")
+    ap.add_argument("--duration", type=float, default=90.0)
+    ap.add_argument("--out", type=Path, default=Path("runs/control_matrix"))
+    args = ap.parse_args()
+    rows = []
+    print("| profile | seed | " + " | ".join(COLUMNS) + " |")
+    print("|" + "---|" * (len(COLUMNS) + 2))
+    for p in args.profiles:
+        for seed in args.seeds:
+            r = run_one(p, seed, args.detector, args.out, args.duration)
+            rows.append(r)
+            print(f"| {p} | {seed} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |", flush=True)
+    for p in args.profiles:
+        sub = [r for r in rows if r["profile"] == p]
+        med = {c: statistics.median([r[c] for r in sub if isinstance(r.get(c), (int, float))
+                                     and not isinstance(r.get(c), bool)] or [float("nan")]) for c in COLUMNS[1:]}
+        conv = sum(bool(r["converged"]) for r in sub)
+        print(f"| {p} | median | {conv}/{len(sub)} | " + " | ".join(fmt(med[c]) for c in COLUMNS[1:]) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""The keyservo command: bad arguments get one line that says what to change."""
+
+import subprocess
+import sys
+
+import pytest
+
+from keyservo.pipeline import REPO_ROOT, child_env
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "keyservo.cli", *args], env=child_env(), cwd=REPO_ROOT,
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("args, hint", [
+    (["up", "--profile", "nope"], "choose one of"),
+    (["up", "--detector", "sift"], "aruco"),
+    (["up", "--duration", "-1"], "--duration"),
+    (["run", "teleport"], "camera"),
+    (["run", "camera", "--rate-hz", "-3"], "--rate-hz"),
+    (["run", "camera", "--backend", "video"], "--source"),
+    (["run", "servo", "--gain", "0"], "gain"),
+    (["run", "track", "--gate-px", "-1"], "gate"),
+    (["run", "detect", "--connect", "localhost"], "tcp/"),
+    (["score", "/no/such/file.mcap"], "file"),
+    (["replay", "/no/such/file.mcap"], "no such file"),
+    (["frobnicate"], "choose one of"),
+])
+def test_bad_arguments_get_one_line(args, hint):
+    out = run(*args)
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, out.stderr
+    assert hint in lines[0]
+
+
+def test_help_lists_every_command():
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in ("up", "demo", "run", "router", "record", "replay", "score", "report", "goal", "bench"):
+        assert cmd in out.stdout
