@@ -25,6 +25,7 @@ COMMANDS = {
 
 
 def _up(argv: list[str], *, demo: bool = False) -> int:
+    from keyservo.pipeline import PipelineError
     from keyservo.up import UpSettings, run_up
 
     prog = "keyservo demo" if demo else "keyservo up"
@@ -35,7 +36,14 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
         settings = settings_from_namespace(args, UpSettings)
     except ValueError as exc:
         parser.exit(2, f"{prog}: error: {exc}\n")
-    run_dir = run_up(settings)
+    try:
+        run_dir = run_up(settings)
+    except PipelineError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"converged={summary['converged']} final_error_px={summary['final_error_px']} "
           f"final_truth_error_px={summary.get('final_truth_error_px')} frames={summary['frames']}")

@@ -67,7 +67,7 @@ class Pipeline:
             code = c.proc.poll()
             if code is not None:
                 tail = c.log_path.read_text(errors="replace")[-2000:] if self.log_dir else ""
-                raise PipelineError(f"service {c.name} exited with code {code}\n{tail}")
+                raise PipelineError(f"service {c.name} exited with code {code} (log: {c.log_path})\n{tail}")
 
     def wait_ready(self, session: zenoh.Session, timeout_s: float = 60.0) -> None:
         """Block until every child has declared its ``alive/<name>`` liveliness token."""

@@ -22,7 +22,7 @@ from common import keys
 from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import Scene, SceneSettings
-from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
+from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.goal import Goal, image_goal, random_goal
 from keyservo.pipeline import Pipeline
 from services.detect.backends import BACKENDS, make_backend
@@ -64,6 +64,9 @@ class UpSettings:
         if self.goal != "random" and not Path(self.goal).is_file():
             raise ValueError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
         keys.check_rig(self.rig)
+        ZenohSettings(listen=(self.listen,))  # validates the endpoint
+        if not self.listen.rsplit(":", 1)[-1].isdigit():
+            raise ValueError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
 
     @property
     def markers(self) -> bool:
@@ -142,7 +145,7 @@ class Progress:
         self.converged_since: float | None = None
         self._last_counts: Counter[str] = Counter()
         self._last_t = time.monotonic()
-        self._tty = sys.stderr.isatty()
+        self.tty = sys.stderr.isatty()
 
     def on_sample(self, stream: str, payload: bytes) -> None:
         with self.lock:
@@ -177,7 +180,7 @@ class Progress:
         if self.quiet:
             return
         text = self.line(elapsed)
-        sys.stderr.write(("\r" + text + "   ") if self._tty else text + "\n")
+        sys.stderr.write(("\r" + text + "   ") if self.tty else text + "\n")
         sys.stderr.flush()
 
 
@@ -190,10 +193,14 @@ def run_up(s: UpSettings) -> Path:
     (run_dir / "logs").mkdir(exist_ok=True)
     goal = make_goal(s)
     mcap_path = run_dir / "session.mcap"
-    network = LocalNetwork(hub_port=int(s.listen.rsplit(":", 1)[1]) if s.listen else free_port())
+    network = LocalNetwork(hub_port=int(s.listen.rsplit(":", 1)[1]))
     progress = Progress(s.quiet)
-    hub = ZenohSettings(mode="peer", listen=(s.listen,))
-    with open_session(hub) as session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe:
+    try:
+        session = open_session(ZenohSettings(mode="peer", listen=(s.listen,)))
+    except Exception as exc:  # zenoh raises ZError for a port in use
+        raise ValueError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
+                         "Pick a free endpoint with --listen tcp/127.0.0.1:PORT") from None
+    with session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe:
         for stream in (*PROGRESS_STREAMS, keys.SERVO_STATUS):
             session.declare_subscriber(keys.key(s.rig, stream),
                                        lambda smp, st=stream: progress.on_sample(st, smp.payload.to_bytes()))
@@ -202,19 +209,22 @@ def run_up(s: UpSettings) -> Path:
         time.sleep(0.5)  # let subscriptions propagate through the mesh
         t0 = time.monotonic()
         next_goal = next_show = t0
-        while (elapsed := time.monotonic() - t0) < s.duration:
-            pipe.check_alive()
-            now = time.monotonic()
-            if now >= next_goal:  # republished: a restarted servo picks it up; the servo ignores repeats
-                goal.keypoints.stamp("goal")
-                goal_pub.put(goal.keypoints.encode())
-                next_goal = now + 1.0
-            if now >= next_show:
-                progress.show(elapsed)
-                next_show = now + (0.5 if progress._tty else 2.0)
-            if progress.converged_for() >= s.converged_hold_s:
-                break
-            time.sleep(0.05)
+        try:
+            while (elapsed := time.monotonic() - t0) < s.duration:
+                pipe.check_alive()
+                now = time.monotonic()
+                if now >= next_goal:  # republished for late joiners; the servo ignores repeats
+                    goal.keypoints.stamp("goal")
+                    goal_pub.put(goal.keypoints.encode())
+                    next_goal = now + 1.0
+                if now >= next_show:
+                    progress.show(elapsed)
+                    next_show = now + (0.5 if progress.tty else 2.0)
+                if progress.converged_for() >= s.converged_hold_s:
+                    break
+                time.sleep(0.05)
+        except KeyboardInterrupt:  # Ctrl-C ends the run early; it is still scored
+            sys.stderr.write("\ninterrupted: stopping the services\n")
         progress.show(time.monotonic() - t0)
         if not s.quiet:
             sys.stderr.write("\n")

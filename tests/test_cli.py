@@ -40,3 +40,14 @@ def test_help_lists_every_command():
     assert out.returncode == 0
     for cmd in ("up", "demo", "run", "router", "record", "replay", "score", "report", "goal", "bench"):
         assert cmd in out.stdout
+
+
+def test_up_on_a_busy_endpoint_says_how_to_pick_another(tmp_path):
+    from common.zenoh_session import ZenohSettings, free_port, loopback, open_session
+
+    ep = loopback(free_port())
+    with open_session(ZenohSettings(listen=(ep,))):
+        out = run("up", "--profile", "planar3", "--listen", ep, "--out", str(tmp_path / "run"), "--quiet")
+    assert out.returncode == 2, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--listen" in lines[0]
