@@ -21,7 +21,30 @@ COMMANDS = {
     "report": "plots for a run directory",
     "goal": "publish goal keypoints detected in an image",
     "bench": "latency per stage and the sustained frame rate",
+    "datagen": "render a labelled keypoint dataset (markers on, removed, clean twins)",
+    "train": "train detector | marker-inpainter | inpainter",
+    "eval": "eval detector: accuracy on fresh marker-free renders",
 }
+
+TRAINERS = {"detector": "keyservo.train_detector", "marker-inpainter": "keyservo.train_marker_inpainter"}
+EVALUATORS = {"detector": "keyservo.eval_detector"}
+
+
+def _sub(verb: str, table: dict[str, str], later: tuple[str, ...] = ()):
+    """``keyservo VERB WHAT …``: dispatch to the module that does WHAT."""
+
+    def handler(argv: list[str]) -> int:
+        what = argv[0] if argv else ""
+        if what in later:
+            print(f"keyservo {verb}: error: {what!r} arrives with the occlusion issue; available: "
+                  f"{', '.join(table)}", file=sys.stderr)
+            return 2
+        if what not in table:
+            print(f"keyservo {verb}: error: name what to {verb}: {', '.join(table)}", file=sys.stderr)
+            return 2
+        return importlib.import_module(table[what]).main(argv[1:])
+
+    return handler
 
 
 def _up(argv: list[str], *, demo: bool = False) -> int:
@@ -102,11 +125,6 @@ def _record(argv: list[str]) -> int:
     return 0
 
 
-def _bench(argv: list[str]) -> int:
-    from keyservo.bench import main
-    return main(argv)
-
-
 def _module_main(module: str):
     return lambda argv: importlib.import_module(module).main(argv)
 
@@ -121,7 +139,10 @@ HANDLERS = {
     "score": _module_main("keyservo.score"),
     "report": _module_main("keyservo.report"),
     "goal": _module_main("keyservo.goal"),
-    "bench": _bench,
+    "bench": _module_main("keyservo.bench"),
+    "datagen": _module_main("keyservo.datagen"),
+    "train": _sub("train", TRAINERS, later=("inpainter",)),
+    "eval": _sub("eval", EVALUATORS),
 }
 
 

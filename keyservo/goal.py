@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         profile = get_profile(args.profile)
-        backend = make_backend(args.detector, len(profile.markers))
+        backend = make_backend(args.detector, len(profile.markers), profile=profile.name)
         if args.image:
             goal = image_goal(args.image, backend, profile)
         else:

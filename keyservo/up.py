@@ -37,6 +37,7 @@ PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOIN
 class UpSettings:
     profile: str = "panda-3j5kp"
     detector: str = "aruco"
+    model: str = ""               # learned detector weights; default models/<profile>/detector.pt
     inpaint: str = "auto"
     background: str = "black"
     occluder: str = "none"
@@ -90,7 +91,7 @@ class UpSettings:
 
 def make_goal(s: UpSettings) -> Goal:
     profile = get_profile(s.profile)
-    backend = make_backend(s.detector, len(profile.markers))
+    backend = make_backend(s.detector, len(profile.markers), profile=s.profile, model=s.model)
     if s.goal != "random":
         return image_goal(s.goal, backend, profile)
     with Scene(s.scene()) as scene:
@@ -124,7 +125,8 @@ def start_services(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_p
     pipe.start("robot_sim", prof)
     if s.inpaint_on:
         pipe.start("inpaint", [])
-    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if s.inpaint_on else "camera"])
+    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if s.inpaint_on else "camera",
+                          *(["--model", s.model] if s.model else [])])
     pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz)])
     pipe.start("servo", [*prof, "--dt", str(1.0 / s.camera_hz)])
     pipe.wait_ready(session)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -26,12 +27,24 @@ class KeypointBackend(Protocol):
 BACKENDS = ("aruco", "learned")
 
 
-def make_backend(name: str, n_keypoints: int, **options: object) -> KeypointBackend:
-    """Build a backend by name; raises ValueError naming the valid choices."""
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+
+
+def default_model_path(profile: str) -> Path:
+    """Where the committed detector of a profile lives: ``models/<profile>/detector.pt``."""
+    return MODELS_DIR / profile / "detector.pt"
+
+
+def make_backend(name: str, n_keypoints: int, *, profile: str = "", model: str = "") -> KeypointBackend:
+    """Build a backend by name; raises ValueError naming the valid choices or the missing model."""
     if name == "aruco":
         from services.detect.aruco import ArucoBackend
         return ArucoBackend(n_keypoints)
     if name == "learned":
-        raise ValueError("detector 'learned' needs a trained model; it arrives with the markerless issue. "
-                         "Use --backend aruco")
+        from services.detect.learned import LearnedBackend
+        path = Path(model) if model else default_model_path(profile)
+        if not path.is_file():
+            raise ValueError(f"no detector model at {path}; train one with `keyservo train detector` "
+                             "or pass --model PATH")
+        return LearnedBackend(n_keypoints, path)
     raise ValueError(f"unknown detector backend {name!r}; choose one of {', '.join(BACKENDS)}")

@@ -32,7 +32,7 @@ class DetectStage:
     def __init__(self, settings: DetectSettings) -> None:
         self.settings = settings
         n = len(get_profile(settings.profile).markers)
-        self.backend = make_backend(settings.backend, n, model=settings.model)
+        self.backend = make_backend(settings.backend, n, profile=settings.profile, model=settings.model)
 
     def process(self, frame: Frame) -> Keypoints:
         det = self.backend.detect(frame.image)
