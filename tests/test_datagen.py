@@ -1,0 +1,288 @@
+"""keyservo.datagen: the traversal law and path, the frame pipeline, resumability, markers off, undetected counts."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import types
+
+import cv2
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from common.dataset import load_dataset  # noqa: E402
+from common.profiles import get_profile  # noqa: E402
+from keyservo import datagen  # noqa: E402
+from keyservo.datagen import (  # noqa: E402
+    DatagenError,
+    DatagenSettings,
+    Sweep,
+    Traversal,
+    joint_speeds,
+    label_error_stats,
+    marker_masks,
+    run_datagen,
+    scale_quad,
+    square_boxes,
+    tight_box,
+    undetected_counts,
+)
+
+FAST = ["--profile", "planar3", "--quiet"]
+
+
+def _settings(out, **kw) -> DatagenSettings:
+    return DatagenSettings(**{"profile": "planar3", "frames": 5, "out": str(out), "quiet": True, **kw})
+
+
+def _labels(out) -> dict[str, dict]:
+    return {p.name: json.loads(p.read_text()) for p in sorted((out / "labels").glob("*.json"))}
+
+
+# --------------------------------------------------------------------------------------------- traversal
+
+
+def test_velocity_law_and_step_counts():
+    v = joint_speeds(np.array([1.0, 2.0, 0.4]), res=10, dt=0.2, v_max=0.6)
+    np.testing.assert_allclose(v, [0.5, 0.6, 0.2])          # M/(res dt) = 0.5, 1.0 -> v_max, 0.2
+    p = get_profile("planar3")
+    s = Sweep.build(p, p.active, res=10, dt=0.2, v_max=0.3)   # ranges 0.7, 1.0, 1.0: M/(res dt) = 0.35, 0.5
+    assert s.steps == (12, 17, 17)                          # v_max binds: n = ceil(M / (v_max dt))
+    assert (s.step <= 0.3 * 0.2 + 1e-12).all()
+
+
+def test_boustrophedon_visits_every_node_once_with_unit_steps():
+    p = get_profile("planar3")
+    s = Sweep(index=(0, 1, 2), low=(0.0, 0.0, 0.0), high=(1.0, 1.0, 1.0), steps=(2, 3, 4))
+    nodes = np.array([s.node(k) for k in range(s.nodes)])
+    assert len({tuple(n) for n in nodes}) == s.nodes == 3 * 4 * 5
+    diff = np.abs(np.diff(nodes, axis=0))
+    assert (diff.sum(axis=1) == 1).all()                    # one joint, one step, every time
+    np.testing.assert_allclose(s.point(0), [0, 0, 0])
+    np.testing.assert_allclose(s.point(1.5), s.point(1) + 0.5 * (s.point(2) - s.point(1)))
+    assert p.name == "planar3"
+
+
+def test_phase_two_adds_joint1_only_for_the_out_of_plane_profile():
+    t4 = Traversal.build(get_profile("panda-4j6kp"), DatagenSettings(profile="panda-4j6kp", frames=10, out="x"))
+    names = [[get_profile("panda-4j6kp").joints[k] for k in ph.index] for ph in t4.phases]
+    assert names == [["panda_joint2", "panda_joint4", "panda_joint6"],
+                     ["panda_joint1", "panda_joint2", "panda_joint4", "panda_joint6"]]
+    assert t4.phase_frames == (5, 5)
+    q_first, phase_first = t4.candidate(0)
+    q_last, phase_last = t4.candidate(9)
+    assert phase_first == 1 and q_first[0] == 0.0           # joint 1 at home in Phase I
+    assert phase_last == 2
+    t3 = Traversal.build(get_profile("panda-3j5kp"), DatagenSettings(frames=10, out="x"))
+    assert len(t3.phases) == 1 and t3.phase_frames == (10,)
+
+
+def test_frame_state_is_deterministic_and_inside_the_box():
+    p = get_profile("planar3")
+    a = Traversal.build(p, _settings("x", frames=50, seed=3))
+    b = Traversal.build(p, _settings("x", frames=50, seed=3))
+    c = Traversal.build(p, _settings("x", frames=50, seed=4))
+    for i in (0, 17, 49):
+        np.testing.assert_array_equal(a.candidate(i, 2)[0], b.candidate(i, 2)[0])
+    assert not np.array_equal(a.candidate(17)[0], c.candidate(17)[0])
+    qs = np.array([a.candidate(i, k)[0] for i in range(50) for k in (0, 5)])
+    assert (qs >= np.array(p.goal_low) - 1e-12).all() and (qs <= np.array(p.goal_high) + 1e-12).all()
+    span = qs.max(axis=0) - qs.min(axis=0)
+    assert (span > 0.6 * (np.array(p.goal_high) - np.array(p.goal_low))).all()   # the sweep covers the box
+
+
+# --------------------------------------------------------------------------------------------- geometry, stats
+
+
+def test_masks_boxes_and_stats():
+    quad = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 20.0], [10.0, 20.0]])
+    big = scale_quad(quad, np.array([15.0, 15.0]), 1.5)
+    np.testing.assert_allclose(tight_box(big), [7.5, 7.5, 22.5, 22.5])
+    mask = marker_masks((40, 40), {0: big, 2: quad + 15})
+    assert set(np.unique(mask)) == {0, 1, 3}
+    assert mask[15, 15] == 1 and mask[30, 30] == 3 and mask[8, 8] == 1 and mask[5, 5] == 0
+    np.testing.assert_allclose(square_boxes(np.array([[50.0, 60.0]]), 20), [[40, 50, 60, 70]])
+    vis = np.array([[True, False], [True, True], [True, False]])
+    assert undetected_counts(vis) == {"0": 0, "1": 2}
+    xy = np.zeros((3, 2, 2))
+    truth = np.zeros((3, 2, 2))
+    truth[:, :, 0] = [[0.1, 99.0], [0.3, 0.2], [0.2, 99.0]]
+    st = label_error_stats(xy, vis, truth)
+    assert st["n"] == 4 and st["max"] == pytest.approx(0.3) and st["mean"] == pytest.approx(0.2)
+    assert st["per_keypoint_mean"] == {"0": pytest.approx(0.2), "1": pytest.approx(0.2)}
+
+
+# --------------------------------------------------------------------------------------------- runs
+
+
+def test_round_trip_markers_on(tmp_path):
+    out = tmp_path / "dg"
+    assert datagen.main([*FAST, "--frames", "4", "--out", str(out), "--also-removed", "telea,none"]) == 0
+    for d in ("images", "raw", "clean", "masks", "removed_telea", "removed_none", "labels"):
+        assert len(list((out / d).iterdir())) == 4, d
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["complete"] and meta["markers"] == "on" and meta["undetected"] == {str(k): 0 for k in range(5)}
+    assert meta["label_error_px"]["mean"] < 0.5 and meta["image_size"] == [480, 480]
+    assert meta["traversal"]["res"] == 10 and meta["also_removed"] == ["none", "telea"]
+    ds = load_dataset(out)
+    assert len(ds) == 4 and ds.n_keypoints == 5 and ds.layout == "keyservo"
+    s = ds[1]
+    assert s.visible.all() and np.linalg.norm(s.keypoints - s.truth, axis=1).max() < 1.0
+    np.testing.assert_allclose(s.bboxes[:, 2:] - s.bboxes[:, :2], 20.0)            # planar: fixed square
+    raw = cv2.imread(str(out / "raw" / "000001.png"))
+    img, clean = s.load_image(), load_dataset(out, variant="clean")[1].load_image()
+    mask = cv2.imread(str(out / "masks" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    assert mask.ndim == 2 and set(np.unique(mask)) == set(range(6))
+    inside, outside = mask > 0, mask == 0
+    assert (img[outside] == raw[outside]).all() and (img[inside] != raw[inside]).any()
+    # Telea leaves the black marker cells behind less than the raw render: closer to the clean twin.
+    err = lambda a: np.abs(a[inside].astype(int) - clean[inside].astype(int)).mean()  # noqa: E731
+    assert err(img) < err(raw)
+    np.testing.assert_array_equal(load_dataset(out, variant="removed_none")[1].load_image(), raw)
+    for fid, ks in enumerate(s.keypoints):
+        assert mask[int(round(ks[1])), int(round(ks[0]))] == fid + 1                # each centre in its own mask
+
+
+def test_resume_skips_done_frames_and_redoes_missing_ones_identically(tmp_path):
+    out = tmp_path / "dg"
+    first = run_datagen(_settings(out))
+    assert (first["written"], first["skipped"]) == (5, 0)
+    before = _labels(out)
+    again = run_datagen(_settings(out))
+    assert (again["written"], again["skipped"]) == (0, 5)
+    (out / "labels" / "000002.json").unlink()
+    (out / "clean" / "000004.png").unlink()                                   # a frame missing an output
+    (out / "images" / ".000003.png.999.tmp").write_bytes(b"half a png")       # left by a killed writer
+    third = run_datagen(_settings(out))
+    assert (third["written"], third["skipped"]) == (2, 3)
+    assert _labels(out) == before                                             # same states, same labels
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_a_run_killed_mid_frame_leaves_no_half_frame(tmp_path, monkeypatch):
+    out = tmp_path / "dg"
+    real = datagen.write_label
+    calls = {"n": 0}
+
+    def dying(path, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt            # as if killed between the images and the label
+        real(path, **kw)
+
+    monkeypatch.setattr(datagen, "write_label", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run_datagen(_settings(out))
+    assert sorted(_labels(out)) == ["000000.json", "000001.json", "000002.json"]
+    assert (out / "images" / "000003.png").is_file()                          # images written, label not
+    assert not json.loads((out / "meta.json").read_text())["complete"]
+    monkeypatch.setattr(datagen, "write_label", real)
+    resumed = run_datagen(_settings(out))
+    assert (resumed["written"], resumed["skipped"]) == (2, 3)
+    assert json.loads((out / "meta.json").read_text())["complete"]
+
+
+def test_other_settings_error_names_the_setting(tmp_path, capsys):
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, frames=2))
+    with pytest.raises(SystemExit) as e:
+        datagen.main([*FAST, "--frames", "2", "--out", str(out), "--seed", "7"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "seed" in err and "new --out" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--markers", "maybe"], "choose on or off"),
+    (["--mask-scale", "0.5"], "--mask-scale"),
+    (["--removal", "no-such"], "MODULE:FUNC"),
+    (["--res", "0"], "--res"),
+    ([], "--out DIR is required"),
+])
+def test_bad_settings_give_one_line_errors(argv, words, capsys, tmp_path):
+    base = [*FAST] + ([] if argv == [] else ["--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit) as e:
+        datagen.main(base + argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1
+
+
+def test_markers_off_is_the_marker_free_image_set(tmp_path):
+    out = tmp_path / "off"
+    summary = run_datagen(_settings(out, frames=3, markers="off"))
+    assert sorted(p.name for p in out.iterdir()) == ["images", "labels", "meta.json"]
+    assert summary["label_error_px"] is None and summary["undetected"] == {str(k): 0 for k in range(5)}
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["markers"] == "off" and meta["removal"] == "none"
+    ds = load_dataset(out)
+    for s in ds:
+        assert s.visible.all()
+        np.testing.assert_allclose(s.keypoints, s.truth, atol=1e-3)
+    # same state as the markers-on run of the same seed, without plates: no ArUco marker in the image
+    from services.detect.aruco import ArucoBackend
+    assert ArucoBackend(5).detect_corners(ds[0].load_image()) == {}
+    on = tmp_path / "on"
+    run_datagen(_settings(on, frames=3))
+    assert load_dataset(on)[2].q.tolist() == ds[2].q.tolist()
+
+
+def test_undetected_markers_are_counted_not_dropped(tmp_path, monkeypatch):
+    from services.detect.aruco import ArucoBackend
+
+    real = ArucoBackend.detect_corners
+    monkeypatch.setattr(ArucoBackend, "detect_corners",
+                        lambda self, img: {k: v for k, v in real(self, img).items() if k != 1})
+    out = tmp_path / "dg"
+    summary = run_datagen(_settings(out, frames=3))
+    assert summary["undetected"] == {"0": 0, "1": 3, "2": 0, "3": 0, "4": 0}
+    assert json.loads((out / "meta.json").read_text())["undetected"]["1"] == 3
+    ds = load_dataset(out)
+    assert len(ds) == 3 and not ds[0].visible[1] and ds[0].visible[[0, 2, 3, 4]].all()
+    assert ds[0].keypoints[1].tolist() == [0.0, 0.0] and ds[0].bboxes[1].tolist() == [0, 0, 0, 0]
+    assert summary["label_error_px"]["n"] == 3 * 4
+    mask = cv2.imread(str(out / "masks" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    t = ds[0].truth[1]
+    assert mask[int(round(t[1])), int(round(t[0]))] == 2     # still masked where the sim projects it
+
+
+def test_removal_by_module_function(tmp_path, monkeypatch):
+    mod = types.ModuleType("fake_marker_inpaint")
+    seen = []
+
+    def paint_grey(image, mask):
+        seen.append((mask.dtype, set(np.unique(mask))))
+        out = image.copy()
+        out[mask > 0] = 128
+        return out
+
+    mod.paint_grey = paint_grey
+    mod.broken = lambda image, mask: image[:10]
+    monkeypatch.setitem(sys.modules, "fake_marker_inpaint", mod)
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, frames=2, removal="fake_marker_inpaint:paint_grey",
+                          also_removed="grey=fake_marker_inpaint:paint_grey"))
+    assert seen[0] == (np.uint8, {0, 255})
+    mask = cv2.imread(str(out / "masks" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    for d in ("images", "removed_grey"):
+        img = cv2.imread(str(out / d / "000000.png"))
+        assert (img[mask > 0] == 128).all()
+    with pytest.raises(DatagenError, match="must return uint8 BGR"):
+        run_datagen(_settings(tmp_path / "b", frames=1, removal="fake_marker_inpaint:broken"))
+    with pytest.raises(DatagenError, match="cannot load"):
+        run_datagen(_settings(tmp_path / "c", frames=1, removal="fake_marker_inpaint:nope"))
+
+
+def test_an_extra_removal_variant_can_be_added_later(tmp_path):
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, frames=2))
+    before = _labels(out)
+    added = run_datagen(_settings(out, frames=2, also_removed="telea"))
+    assert (added["written"], added["skipped"]) == (2, 0)                     # frames redone for the new folder
+    assert len(list((out / "removed_telea").glob("*.png"))) == 2 and _labels(out) == before
+    np.testing.assert_array_equal(cv2.imread(str(out / "removed_telea" / "000001.png")),
+                                  cv2.imread(str(out / "images" / "000001.png")))
+    assert json.loads((out / "meta.json").read_text())["also_removed"] == ["telea"]
