@@ -87,3 +87,18 @@ def test_score_reads_a_recording_after_sigkill(rig_net, tmp_path):
     assert n >= 10
     summary = summarize(path)
     assert summary["frames"] == n
+
+
+def test_markerless_loop_converges_with_the_committed_planar3_detector(tmp_path):
+    """No markers in the scene: the learned detector alone drives the arm to the goal."""
+    from common.zenoh_session import free_port
+    run_dir = tmp_path / "learned"
+    cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", "planar3", "--detector", "learned",
+           "--goal", "random", "--seed", "2", "--duration", "60", "--out", str(run_dir),
+           "--listen", f"tcp/127.0.0.1:{free_port()}", "--quiet", "--no-report"]
+    proc = subprocess.run(cmd, env=child_env(), cwd=REPO_ROOT, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["detector"] == "learned"
+    assert summary["converged"] and summary["final_error_px"] <= 3.0, summary
+    assert summary["final_truth_error_px"] <= 5.0, summary

@@ -1,0 +1,395 @@
+"""The learned keypoint backend: a compact heatmap CNN with sub-pixel offsets, for batch-1 CPU inference.
+
+Pipeline for one BGR frame of W x H pixels (OpenCV convention: pixel centres at integers):
+
+1. resize to S x S with ``cv2.INTER_AREA`` (S = ``input_size``), scale to [0, 1], normalise per channel;
+2. :class:`HeatmapModel` gives, at output stride r (h = w = S / r cells), K heatmap logits and 2K offsets;
+3. decode each keypoint at its heatmap peak with the offsets (sub-pixel), map back to the frame.
+
+Coordinates. An image coordinate x (px) and the continuous cell coordinate c of the output grid
+(cell j has its centre at c = j) are related per axis by::
+
+    c = (x + 0.5) · S / (W · r) − 0.5,        x = (c + 0.5) · r · W / S − 0.5
+
+(the same with y, H). This keeps pixel areas aligned through the resize.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import io
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from services.detect.backends import Detection
+
+CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+class ModelError(ValueError):
+    """A detector checkpoint that is missing, corrupt, or does not fit the rig it is used on."""
+
+
+def default_model_path(profile: str) -> Path:
+    """``models/<profile>/detector.pt`` in this repository: where training writes and the backend looks."""
+    return REPO_ROOT / "models" / profile / "detector.pt"
+
+
+# --------------------------------------------------------------------------------------------- config
+
+
+def _plain(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a :class:`HeatmapModel` and to use it (saved in each weights file)."""
+
+    n_keypoints: int
+    input_size: int = 256                    # S: frames are resized to S x S
+    image_size: tuple[int, int] = (480, 480)  # (W, H) of the frames it was trained on
+    widths: tuple[int, ...] = (16, 32, 48, 64, 96)   # stem (/2), then stages at /4, /8, /16, /32
+    blocks: tuple[int, ...] = (1, 2, 2, 1)   # residual blocks in the stages at /4, /8, /16, /32
+    fpn_width: int = 48                      # channels of the top-down path
+    head_width: int = 32                     # channels of the prediction head at /4
+    sigma: float = 1.0                       # heatmap target width (cells); training only
+    mean: tuple[float, float, float] = (0.1, 0.1, 0.1)   # per channel (B, G, R), on [0, 1] intensities
+    std: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    profile: str = ""
+    labels: str = ""                         # which labels trained it: "aruco" or "truth"
+
+    stride = 4                               # output stride r (fixed by the architecture)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.n_keypoints, int) and 1 <= self.n_keypoints <= 64):
+            raise ModelError(f"n_keypoints must be an integer in 1..64, got {self.n_keypoints!r}")
+        if not (isinstance(self.input_size, int) and self.input_size >= 32 and self.input_size % 32 == 0):
+            raise ModelError(f"input_size must be a multiple of 32 (>= 32), got {self.input_size!r}")
+        if len(self.widths) != 5 or len(self.blocks) != 4 or min(self.widths) < 1 or min(self.blocks) < 0:
+            raise ModelError(f"widths needs 5 positive entries and blocks 4 (>= 0), got {self.widths}, {self.blocks}")
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ModelError(f"image_size must be (W, H), got {self.image_size}")
+        if self.sigma <= 0 or len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
+            raise ModelError("sigma and std must be positive, mean and std need 3 entries")
+
+    @property
+    def grid(self) -> int:
+        """Cells per side of the output heatmaps."""
+        return self.input_size // self.stride
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        return _from_dict(cls, d)
+
+
+def _from_dict(cls: Any, d: dict[str, Any]) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ModelError(f"checkpoint config has unknown field(s) {unknown}; it was written by a newer "
+                         "keyservo: update this checkout or retrain with `keyservo train detector`")
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except TypeError as exc:
+        raise ModelError(f"checkpoint config is incomplete ({exc}); retrain with `keyservo train detector`") \
+            from None
+
+
+# --------------------------------------------------------------------------------------------- model
+
+
+def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class _Residual(nn.Module):
+    """Basic residual block: x + BN(conv(ReLU(BN(conv(x))))), then ReLU."""
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.a = _conv_bn_relu(c, c)
+        self.b = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(x + self.b(self.a(x)))
+
+
+class HeatmapModel(nn.Module):
+    """Keypoint heatmaps with sub-pixel offsets at output stride 4 (a CenterNet-style head on a small FPN).
+
+    Layout: a stride-2 stem, four residual stages at strides 4, 8, 16 and 32, and a top-down path
+    (1x1 lateral convolutions, nearest upsampling, addition) back to stride 4, where a 3x3 head
+    predicts, per keypoint k and cell (i, j):
+
+    * a heatmap logit z_k,ij, with H_k,ij = σ(z_k,ij);
+    * an offset (ox, oy)_k,ij in cells, towards the keypoint.
+
+    Training targets, for the keypoint at continuous cell coordinates (cx, cy) (see the module
+    docstring for the frame ↔ cell map): the Gaussian ``Y_ij = exp(−((j − cx)² + (i − cy)²) / 2σ²)``
+    with the nearest cell set to exactly 1 (penalty-reduced focal loss on H, as in CenterNet), and
+    ``(ox, oy)_ij = (cx − j, cy − i)`` (L1 loss) on the 3x3 cells around the nearest cell. A
+    keypoint outside the frame has an all-zero target: no peak.
+
+    Decoding (:func:`decode`): the peak (i*, j*) = argmax H_k; every cell n of the 3x3 around it
+    votes for ``(j_n + ox_n, i_n + oy_n)``; the estimate is the H-weighted mean of the votes, and
+    the keypoint's confidence is H_k,i*j* ∈ [0, 1].
+
+    Input: (B, 3, S, S) normalised BGR; output: (B, K, S/4, S/4) logits and (B, 2K, S/4, S/4) offsets,
+    channels (ox_0, oy_0, ox_1, oy_1, ...).
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        w, nb, f, k = config.widths, config.blocks, config.fpn_width, config.n_keypoints
+        self.stem = _conv_bn_relu(3, w[0], 2)
+        self.stages = nn.ModuleList(
+            nn.Sequential(_conv_bn_relu(w[i], w[i + 1], 2), *[_Residual(w[i + 1]) for _ in range(nb[i])])
+            for i in range(4))
+        self.lateral = nn.ModuleList(nn.Conv2d(w[i + 1], f, 1) for i in range(4))
+        self.head = nn.Sequential(_conv_bn_relu(f, config.head_width), nn.Conv2d(config.head_width, 3 * k, 1))
+        nn.init.constant_(self.head[-1].bias[:k], -4.0)      # start with H ≈ 0.02: few false peaks
+        nn.init.zeros_(self.head[-1].bias[k:])
+        nn.init.normal_(self.head[-1].weight, std=1e-3)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        feats = []
+        x = self.stem(x)
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(x)
+        p = self.lateral[3](feats[3])
+        for i in (2, 1, 0):
+            p = F.interpolate(p, size=feats[i].shape[-2:], mode="nearest") + self.lateral[i](feats[i])
+        out = self.head(p)
+        k = self.config.n_keypoints
+        return out[:, :k], out[:, k:]
+
+
+def count_macs(model: HeatmapModel) -> int:
+    """Multiply-accumulates of the convolutions for one S x S input."""
+    total = [0]
+
+    def hook(mod: nn.Module, _inp: Any, out: torch.Tensor) -> None:
+        assert isinstance(mod, nn.Conv2d)
+        total[0] += out.numel() * mod.in_channels // mod.groups * mod.kernel_size[0] * mod.kernel_size[1]
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    s = model.config.input_size
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        model(torch.zeros(1, 3, s, s))
+    model.train(was_training)
+    for h in handles:
+        h.remove()
+    return total[0]
+
+
+# --------------------------------------------------------------------------------------------- geometry
+
+
+def frame_to_cells(xy: np.ndarray, config: ModelConfig, image_wh: tuple[int, int]) -> np.ndarray:
+    """Image px (..., 2) → continuous output-cell coordinates: c = (x + 0.5)·S/(W·r) − 0.5."""
+    scale = np.array([config.input_size / (image_wh[0] * config.stride),
+                      config.input_size / (image_wh[1] * config.stride)])
+    return (np.asarray(xy, np.float64) + 0.5) * scale - 0.5
+
+
+def cells_to_frame(c: np.ndarray, config: ModelConfig, image_wh: tuple[int, int]) -> np.ndarray:
+    """Inverse of :func:`frame_to_cells`: x = (c + 0.5)·r·W/S − 0.5."""
+    scale = np.array([image_wh[0] * config.stride / config.input_size,
+                      image_wh[1] * config.stride / config.input_size])
+    return (np.asarray(c, np.float64) + 0.5) * scale - 0.5
+
+
+def decode(logits: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sub-pixel peaks: (B, K, h, w) logits, (B, 2K, h, w) offsets → cells (B, K, 2) as (cx, cy), confidence (B, K).
+
+    See :class:`HeatmapModel`: the H-weighted mean of the 3x3 votes (j_n + ox_n, i_n + oy_n) around the
+    argmax, H = σ(logits); confidence = H at the argmax.
+    """
+    b, k, h, w = logits.shape
+    heat = torch.sigmoid(logits)
+    flat = heat.reshape(b, k, h * w)
+    conf, idx = flat.max(dim=-1)
+    pi, pj = idx // w, idx % w
+    d = torch.arange(-1, 2, device=logits.device)
+    ii = (pi[..., None, None] + d[:, None]).clamp(0, h - 1)                 # (B, K, 3, 1)
+    jj = (pj[..., None, None] + d[None, :]).clamp(0, w - 1)                 # (B, K, 1, 3)
+    lin = (ii * w + jj).reshape(b, k, 9)
+    wts = flat.gather(-1, lin)
+    off = offsets.reshape(b, k, 2, h * w)
+    vx = (lin % w).to(heat.dtype) + off[:, :, 0].gather(-1, lin)
+    vy = (lin // w).to(heat.dtype) + off[:, :, 1].gather(-1, lin)
+    norm = wts.sum(-1).clamp_min(1e-12)
+    cx = (wts * vx).sum(-1) / norm
+    cy = (wts * vy).sum(-1) / norm
+    return torch.stack([cx, cy], dim=-1), conf
+
+
+def resize_input(image_bgr: np.ndarray, size: int) -> np.ndarray:
+    """(H, W, 3) uint8 → (size, size, 3) uint8 with ``cv2.INTER_AREA`` (the training images' resize)."""
+    if image_bgr.shape[:2] == (size, size):
+        return image_bgr
+    return cv2.resize(image_bgr, (size, size), interpolation=cv2.INTER_AREA)
+
+
+# --------------------------------------------------------------------------------------------- files
+
+
+def checkpoint_dict(model: HeatmapModel, *, half: bool = False) -> dict[str, Any]:
+    """What a weights file holds: {"format", "config": plain dict, "state_dict": tensors}.
+
+    ``half`` stores floating-point tensors as float16 (half the file; they load back as float32).
+    """
+    def store(v: torch.Tensor) -> torch.Tensor:
+        v = v.detach().clone()
+        return v.half() if half and v.is_floating_point() else v
+    return {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(),
+            "state_dict": {k: store(v) for k, v in model.state_dict().items()}}
+
+
+def save_model(model: HeatmapModel, path: str | Path, *, half: bool = True) -> Path:
+    """Write the weights file atomically (temp file, then rename); float16 tensors unless ``half=False``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(checkpoint_dict(model, half=half), tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel:
+    """Load a weights file (``torch.load(weights_only=True)``) into an eval-mode :class:`HeatmapModel`.
+
+    Raises :class:`ModelError` (a ValueError) for a missing or corrupt file, a file that is not a
+    keyservo detector, or (when ``n_keypoints`` is given) a model for a different keypoint count.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"no detector model at {path}; train one with `keyservo train detector --data DIR "
+                         f"--out {path}` or pass --model PATH")
+    try:
+        ckpt = torch.load(io.BytesIO(path.read_bytes()), map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated or foreign files
+        raise ModelError(f"{path} is not a readable torch checkpoint ({type(exc).__name__}: {str(exc)[:120]}); "
+                         "retrain it with `keyservo train detector` or restore the file") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "state_dict" not in ckpt:
+        raise ModelError(f"{path} is not a keyservo detector checkpoint (expected format {CHECKPOINT_FORMAT!r}); "
+                         "weights files come from `keyservo train detector`")
+    config = ModelConfig.from_dict(dict(ckpt.get("config") or {}))
+    if n_keypoints is not None and config.n_keypoints != n_keypoints:
+        raise ModelError(f"{path} detects {config.n_keypoints} keypoints (profile {config.profile or '?'}) but "
+                         f"this rig has {n_keypoints}; pass the model trained for this profile "
+                         f"(models/<profile>/detector.pt) or retrain")
+    model = HeatmapModel(config)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        raise ModelError(f"{path}: weights do not fit the architecture in its config ({str(exc)[:160]}); "
+                         "retrain with `keyservo train detector`") from None
+    return model.eval()
+
+
+# --------------------------------------------------------------------------------------------- backend
+
+
+@dataclass(frozen=True)
+class LearnedSettings:
+    threshold: float = 0.3     # visible = confidence >= threshold
+    threads: int = 1           # torch intra-op threads (process-wide); see LearnedBackend
+    fuse: bool = True          # fold each BatchNorm into its convolution (same outputs, faster)
+    warmup: int = 2            # frames run at start-up so the first real frame is not slow
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ModelError(f"threshold must be in [0, 1], got {self.threshold}")
+        if not (isinstance(self.threads, int) and self.threads >= 1):
+            raise ModelError(f"threads must be a positive integer, got {self.threads!r}")
+
+
+def fuse_batchnorm(model: HeatmapModel) -> HeatmapModel:
+    """An eval-mode copy in which every Conv2d followed by a BatchNorm2d is one Conv2d.
+
+    With BN(z) = γ (z − μ) / √(σ² + ε) + β the fused weights are W' = W γ/√(σ² + ε) and
+    b' = (b − μ) γ/√(σ² + ε) + β: the same function with one pass over the activations fewer.
+    """
+    fused = copy.deepcopy(model).eval()
+    for mod in fused.modules():
+        if isinstance(mod, nn.Sequential):
+            for i in range(len(mod) - 1):
+                if isinstance(mod[i], nn.Conv2d) and isinstance(mod[i + 1], nn.BatchNorm2d):
+                    mod[i] = fuse_conv_bn_eval(mod[i], mod[i + 1])
+                    mod[i + 1] = nn.Identity()
+    return fused
+
+
+class LearnedBackend:
+    """:class:`~services.detect.backends.KeypointBackend` for a :class:`HeatmapModel` weights file.
+
+    ``detect`` runs the whole chain for one frame at batch 1 (resize, normalise, network, decode);
+    ``xy`` is NaN where a keypoint is not visible (confidence below ``settings.threshold``).
+
+    It sets torch's thread count for the process (the detect service owns its process). One thread
+    is the default: the model needs ~12 ms a frame on one core, and with two threads OpenMP's
+    barriers stall for whole scheduler slices whenever another process holds the second core
+    (measured: 0.5-0.7 s a frame on this 2-core machine under load, against 12-17 ms with one).
+    """
+
+    def __init__(self, n_keypoints: int, model_path: str | Path, settings: LearnedSettings | None = None) -> None:
+        self.settings = settings = settings or LearnedSettings()
+        self.n_keypoints = n_keypoints
+        torch.set_num_threads(settings.threads)
+        self.model = load_model(model_path, n_keypoints)
+        self.config = cfg = self.model.config
+        self._net = fuse_batchnorm(self.model) if settings.fuse else self.model
+        self._mean = torch.tensor(cfg.mean, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
+        self._inv_std = 1.0 / (torch.tensor(cfg.std, dtype=torch.float32).view(1, 3, 1, 1) * 255.0)
+        blank = np.zeros((cfg.image_size[1], cfg.image_size[0], 3), np.uint8)
+        for _ in range(settings.warmup):
+            self.detect(blank)
+
+    def predict(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One frame → xy (K, 2) frame px and confidence (K,) float32, for every keypoint (no threshold)."""
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"detect needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
+        h, w = image_bgr.shape[:2]
+        small = resize_input(image_bgr, self.config.input_size)
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).unsqueeze(0)
+            logits, offsets = self._net((x.float() - self._mean) * self._inv_std)
+            cells, conf = decode(logits, offsets)
+        xy = cells_to_frame(cells[0].double().numpy(), self.config, (w, h))
+        return xy, np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32)
+
+    def detect(self, image_bgr: np.ndarray) -> Detection:
+        xy, conf = self.predict(image_bgr)
+        visible = conf >= self.settings.threshold
+        xy[~visible] = np.nan
+        return Detection(xy=xy, visible=visible, confidence=conf)
+
+
+def time_detect(backend: LearnedBackend, image_bgr: np.ndarray, n: int = 50) -> np.ndarray:
+    """Wall time (ms) of ``n`` calls of ``backend.detect`` on one frame."""
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        backend.detect(image_bgr)
+        out[i] = (time.perf_counter() - t0) * 1e3
+    return out
