@@ -230,21 +230,20 @@ def parse_label(path: Path, data: Any) -> tuple[np.ndarray, np.ndarray, np.ndarr
             raise DatasetError(f"{path}: keypoint {i} must be [[x, y, v]] with finite numbers, got {kps[i]!r}")
         xy[i] = kp[:2]
         vis[i] = kp[2] > 0 if len(kp) == 3 else True
-    boxes = None
-    if "bboxes" in data:
-        b = data["bboxes"]
-        if not (isinstance(b, list) and len(b) == len(kps) and
-                all(isinstance(r, list) and len(r) == 4 and all(_number(c) for c in r) for r in b)):
-            raise DatasetError(f"{path}: 'bboxes' must be one [x1, y1, x2, y2] per keypoint ({len(kps)})")
-        boxes = np.asarray(b, np.float64)
-    truth = None
-    if "truth" in data:
-        t = data["truth"]
-        if not (isinstance(t, list) and len(t) == len(kps) and
-                all(isinstance(r, list) and len(r) == 2 and all(_number(c) for c in r) for r in t)):
-            raise DatasetError(f"{path}: 'truth' must be one [x, y] per keypoint ({len(kps)})")
-        truth = np.asarray(t, np.float64)
+    boxes = _optional_rows(data, "bboxes", 4, len(kps), path, "[x1, y1, x2, y2]")
+    truth = _optional_rows(data, "truth", 2, len(kps), path, "[x, y]")
     return xy, vis, boxes, truth
+
+
+def _optional_rows(data: dict[str, Any], key: str, width: int, n: int, path: Path, shape: str) -> np.ndarray | None:
+    """``data[key]`` as an (n, width) float array, None when absent; DatasetError when malformed."""
+    if key not in data:
+        return None
+    rows = data[key]
+    if not (isinstance(rows, list) and len(rows) == n and
+            all(isinstance(r, list) and len(r) == width and all(_number(c) for c in r) for r in rows)):
+        raise DatasetError(f"{path}: '{key}' must be one {shape} per keypoint ({n})")
+    return np.asarray(rows, np.float64)
 
 
 def _resolve_image(path: Path, root: Path, image_rgb: Any) -> Path:
