@@ -104,6 +104,7 @@ class Recipe:
     noise: float = 0.02           # noise std ∈ [0, noise]
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
+    refill_jitter: int = 0        # a refilled region also covers its copy shifted by up to this many input px
 
     def model_config(self, n_keypoints: int, image_wh: tuple[int, int], profile: str, labels: str) -> ModelConfig:
         return ModelConfig(n_keypoints=n_keypoints, input_size=self.input_size, image_size=image_wh,
@@ -114,6 +115,9 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {
     "default": Recipe(),
     # planar3-sized smoke test: a tiny net at 128 px that learns in seconds on one core
+    # out-of-plane rigs: the removal trace's outline foreshortens with the plate, so its centre and
+    # shape give the keypoint away; refill more often, over regions whose centre is not the keypoint
+    "jitter": Recipe(refill_p=1.0, refill_jitter=12),
     "smoke": Recipe(input_size=128, widths=(8, 16, 24, 32, 32), blocks=(1, 1, 1, 1), fpn_width=24, head_width=16,
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
 }
@@ -321,13 +325,16 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
 REFILLS = ("blur", "flat", "black", "telea")
 
 
-def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.random.Generator) -> np.ndarray:
+def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.random.Generator,
+                 jitter: int = 0) -> np.ndarray:
     """Repaint each marker's removal region (label i+1 of ``markers``) with chance ``p``, in one of four ways.
 
     ``blur`` (Gaussian, σ 2-4 px), ``flat`` (a grey in 150..255), ``black``, or ``telea`` (OpenCV's
     inpainting at this size). What lies inside a removal region then says nothing about the keypoint,
     so the network learns to place it from the arm around the region, the only part that looks the
-    same at run time (where the region shows the arm itself).
+    same at run time (where the region shows the arm itself). With ``jitter`` > 0 the repainted
+    region is R ∪ (R + d), d uniform in [−jitter, jitter]² px, so its centre and outline no longer
+    mark the keypoint either.
     """
     ids = [int(i) for i in np.unique(markers) if i > 0]
     out = image
@@ -335,6 +342,8 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
         if rng.random() >= p:
             continue
         region = markers == i
+        if jitter > 0:
+            region = region | shift_image(region, *(int(v) for v in rng.integers(-jitter, jitter + 1, size=2)))
         how = REFILLS[int(rng.integers(len(REFILLS)))]
         if out is image:
             out = image.copy()
@@ -347,6 +356,15 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
             out[region] = 0
         else:
             out = cv2.inpaint(out, region.astype(np.uint8) * 255, 3, cv2.INPAINT_TELEA)
+    return out
+
+
+def shift_image(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """``a`` (H, W, ...) moved by (dx, dy) px, zero (False) where it moved in from outside."""
+    h, w = a.shape[:2]
+    out = np.zeros_like(a)
+    out[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)] = a[max(-dy, 0):h + min(-dy, 0),
+                                                                  max(-dx, 0):w + min(-dx, 0)]
     return out
 
 
@@ -364,14 +382,10 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
     for i in range(b):
         img = images[i]
         if masks is not None and recipe.refill_p > 0:
-            img = refill_masks(img, masks[i], recipe.refill_p, rng)
+            img = refill_masks(img, masks[i], recipe.refill_p, rng, recipe.refill_jitter)
         if recipe.shift_px > 0 and rng.random() < recipe.shift_p:
             dx, dy = (int(v) for v in rng.integers(-recipe.shift_px, recipe.shift_px + 1, size=2))
-            shifted = np.zeros_like(img)
-            ys, yd = (slice(0, s - dy), slice(dy, s)) if dy >= 0 else (slice(-dy, s), slice(0, s + dy))
-            xs, xd = (slice(0, s - dx), slice(dx, s)) if dx >= 0 else (slice(-dx, s), slice(0, s + dx))
-            shifted[yd, xd] = img[ys, xs]
-            img = shifted
+            img = shift_image(img, dx, dy)
             labels[i] += np.array([dx, dy]) * px
         f = img.astype(np.float32) * (1.0 / 255.0)
         if rng.random() < recipe.blur_p:
@@ -604,9 +618,22 @@ def model_card_path(out: Path) -> Path:
     return out.with_suffix(".md")
 
 
+def reproducing_argv(argv: Sequence[str]) -> list[str]:
+    """``argv`` without ``--resume`` and ``--stop-after N``: resuming is bit-for-bit, so one run reproduces it."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--stop-after":
+            skip = True
+        elif a != "--resume" and not a.startswith("--stop-after="):
+            out.append(a)
+    return out
+
+
 def write_model_card(out: Path, settings: TrainSettings, recipe: Recipe, meta: dict[str, Any],
                      summary: dict[str, Any], argv: Sequence[str] | None) -> Path:
-    cmd = "keyservo train detector " + " ".join(shlex.quote(a) for a in (argv if argv is not None else []))
+    cmd = "keyservo train detector " + " ".join(shlex.quote(a) for a in reproducing_argv(argv or []))
     h = summary["history"]
     lines = [
         f"# Keypoint detector: {meta.get('profile', '?')}",
@@ -625,7 +652,9 @@ def write_model_card(out: Path, settings: TrainSettings, recipe: Recipe, meta: d
         f"peak lr {recipe.lr}. Removal decoys: "
         + (f"up to {round(recipe.decoys * summary['keypoints'])} a frame, painted by `{summary['decoy_removal']}`."
            if summary["decoy_removal"] != "none" else "none.")
-        + (f" Removal regions refilled with chance {recipe.refill_p}." if summary["refill"] else ""),
+        + (f" Removal regions refilled with chance {recipe.refill_p}"
+           + (f", each also over its copy shifted by up to {recipe.refill_jitter} input px"
+              if recipe.refill_jitter else "") + "." if summary["refill"] else ""),
         "",
         "```json",
         json.dumps(dataclasses.asdict(recipe)),

@@ -183,6 +183,24 @@ def test_refill_changes_only_the_removal_regions():
     assert refill_masks(img, markers, 0.0, rng) is img
 
 
+def test_jittered_refill_covers_the_region_and_moves_its_centre():
+    img = np.zeros((64, 64, 3), np.uint8)
+    markers = np.zeros((64, 64), np.uint8)
+    markers[24:40, 24:40] = 1                              # centre (31.5, 31.5)
+    rng = np.random.default_rng(1)
+    offsets = []
+    for _ in range(30):
+        out = refill_masks(img, markers, 1.0, rng, jitter=6)
+        painted = out[..., 0] == out[32, 32, 0]            # the repainted region is one flat colour here
+        if out[32, 32, 0] == 0:
+            continue                                       # a black refill is invisible on black
+        assert painted[markers == 1].all()                 # still covers the whole removal region
+        assert painted.sum() <= (16 + 6) ** 2
+        ys, xs = np.nonzero(painted)
+        offsets.append(np.hypot(xs.mean() - 31.5, ys.mean() - 31.5))
+    assert max(offsets) > 1.0                              # its centre no longer marks the keypoint
+
+
 def test_marker_removed_datasets_load_with_decoys_and_masks(mini_data, tmp_path):
     data = tmp_path / "on"
     shutil.copytree(mini_data, data)
@@ -253,3 +271,8 @@ def test_eval_json_has_the_contract_fields(capsys, smoke_run):
     figures = json.loads(capsys.readouterr().out)
     assert set(figures) == {"within5_pct", "within10_pct", "mean_px", "rmse_px", "detection_pct", "failure_pct",
                             "ms_p50"}
+
+
+def test_model_card_command_drops_resume_and_stop_after():
+    argv = ["--data", "d", "--epochs", "10", "--stop-after", "4", "--resume", "--stop-after=2", "--seed", "0"]
+    assert train_detector.reproducing_argv(argv) == ["--data", "d", "--epochs", "10", "--seed", "0"]
