@@ -105,6 +105,7 @@ class Recipe:
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
     refill_jitter: int = 0        # a refilled region also covers its copy shifted by up to this many input px
+    refill_box: int = 0           # > 0: a refilled region becomes its bounding box, each side out by U{0..this} px
 
     def model_config(self, n_keypoints: int, image_wh: tuple[int, int], profile: str, labels: str) -> ModelConfig:
         return ModelConfig(n_keypoints=n_keypoints, input_size=self.input_size, image_size=image_wh,
@@ -118,6 +119,7 @@ RECIPES: dict[str, Recipe] = {
     # out-of-plane rigs: the removal trace's outline foreshortens with the plate, so its centre and
     # shape give the keypoint away; refill more often, over regions whose centre is not the keypoint
     "jitter": Recipe(refill_p=1.0, refill_jitter=12),
+    "box": Recipe(refill_p=1.0, refill_box=10),
     "smoke": Recipe(input_size=128, widths=(8, 16, 24, 32, 32), blocks=(1, 1, 1, 1), fpn_width=24, head_width=16,
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
 }
@@ -326,7 +328,7 @@ REFILLS = ("blur", "flat", "black", "telea")
 
 
 def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.random.Generator,
-                 jitter: int = 0) -> np.ndarray:
+                 jitter: int = 0, box: int = 0) -> np.ndarray:
     """Repaint each marker's removal region (label i+1 of ``markers``) with chance ``p``, in one of four ways.
 
     ``blur`` (Gaussian, σ 2-4 px), ``flat`` (a grey in 150..255), ``black``, or ``telea`` (OpenCV's
@@ -334,7 +336,8 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
     so the network learns to place it from the arm around the region, the only part that looks the
     same at run time (where the region shows the arm itself). With ``jitter`` > 0 the repainted
     region is R ∪ (R + d), d uniform in [−jitter, jitter]² px, so its centre and outline no longer
-    mark the keypoint either.
+    mark the keypoint either. With ``box`` > 0 it is R's bounding box grown by U{0..box} px on
+    each side independently: neither its outline nor its centre then shows the plate.
     """
     ids = [int(i) for i in np.unique(markers) if i > 0]
     out = image
@@ -344,6 +347,11 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
         region = markers == i
         if jitter > 0:
             region = region | shift_image(region, *(int(v) for v in rng.integers(-jitter, jitter + 1, size=2)))
+        if box > 0:
+            ys, xs = np.nonzero(region)
+            g = rng.integers(0, box + 1, size=4)
+            region = np.zeros_like(region)
+            region[max(ys.min() - g[0], 0):ys.max() + 1 + g[1], max(xs.min() - g[2], 0):xs.max() + 1 + g[3]] = True
         how = REFILLS[int(rng.integers(len(REFILLS)))]
         if out is image:
             out = image.copy()
@@ -382,7 +390,7 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
     for i in range(b):
         img = images[i]
         if masks is not None and recipe.refill_p > 0:
-            img = refill_masks(img, masks[i], recipe.refill_p, rng, recipe.refill_jitter)
+            img = refill_masks(img, masks[i], recipe.refill_p, rng, recipe.refill_jitter, recipe.refill_box)
         if recipe.shift_px > 0 and rng.random() < recipe.shift_p:
             dx, dy = (int(v) for v in rng.integers(-recipe.shift_px, recipe.shift_px + 1, size=2))
             img = shift_image(img, dx, dy)
