@@ -104,8 +104,6 @@ class Recipe:
     noise: float = 0.02           # noise std ∈ [0, noise]
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
-    refill_jitter: int = 0        # a refilled region also covers its copy shifted by up to this many input px
-    refill_box: int = 0           # > 0: a refilled region becomes its bounding box, each side out by U{0..this} px
 
     def model_config(self, n_keypoints: int, image_wh: tuple[int, int], profile: str, labels: str) -> ModelConfig:
         return ModelConfig(n_keypoints=n_keypoints, input_size=self.input_size, image_size=image_wh,
@@ -116,10 +114,6 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {
     "default": Recipe(),
     # planar3-sized smoke test: a tiny net at 128 px that learns in seconds on one core
-    # out-of-plane rigs: the removal trace's outline foreshortens with the plate, so its centre and
-    # shape give the keypoint away; refill more often, over regions whose centre is not the keypoint
-    "jitter": Recipe(refill_p=1.0, refill_jitter=12),
-    "box": Recipe(refill_p=1.0, refill_box=10),
     "smoke": Recipe(input_size=128, widths=(8, 16, 24, 32, 32), blocks=(1, 1, 1, 1), fpn_width=24, head_width=16,
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
 }
@@ -327,17 +321,13 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
 REFILLS = ("blur", "flat", "black", "telea")
 
 
-def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.random.Generator,
-                 jitter: int = 0, box: int = 0) -> np.ndarray:
+def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.random.Generator) -> np.ndarray:
     """Repaint each marker's removal region (label i+1 of ``markers``) with chance ``p``, in one of four ways.
 
     ``blur`` (Gaussian, σ 2-4 px), ``flat`` (a grey in 150..255), ``black``, or ``telea`` (OpenCV's
     inpainting at this size). What lies inside a removal region then says nothing about the keypoint,
     so the network learns to place it from the arm around the region, the only part that looks the
-    same at run time (where the region shows the arm itself). With ``jitter`` > 0 the repainted
-    region is R ∪ (R + d), d uniform in [−jitter, jitter]² px, so its centre and outline no longer
-    mark the keypoint either. With ``box`` > 0 it is R's bounding box grown by U{0..box} px on
-    each side independently: neither its outline nor its centre then shows the plate.
+    same at run time (where the region shows the arm itself).
     """
     ids = [int(i) for i in np.unique(markers) if i > 0]
     out = image
@@ -345,13 +335,6 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
         if rng.random() >= p:
             continue
         region = markers == i
-        if jitter > 0:
-            region = region | shift_image(region, *(int(v) for v in rng.integers(-jitter, jitter + 1, size=2)))
-        if box > 0:
-            ys, xs = np.nonzero(region)
-            g = rng.integers(0, box + 1, size=4)
-            region = np.zeros_like(region)
-            region[max(ys.min() - g[0], 0):ys.max() + 1 + g[1], max(xs.min() - g[2], 0):xs.max() + 1 + g[3]] = True
         how = REFILLS[int(rng.integers(len(REFILLS)))]
         if out is image:
             out = image.copy()
@@ -390,7 +373,7 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
     for i in range(b):
         img = images[i]
         if masks is not None and recipe.refill_p > 0:
-            img = refill_masks(img, masks[i], recipe.refill_p, rng, recipe.refill_jitter, recipe.refill_box)
+            img = refill_masks(img, masks[i], recipe.refill_p, rng)
         if recipe.shift_px > 0 and rng.random() < recipe.shift_p:
             dx, dy = (int(v) for v in rng.integers(-recipe.shift_px, recipe.shift_px + 1, size=2))
             img = shift_image(img, dx, dy)
@@ -660,9 +643,7 @@ def write_model_card(out: Path, settings: TrainSettings, recipe: Recipe, meta: d
         f"peak lr {recipe.lr}. Removal decoys: "
         + (f"up to {round(recipe.decoys * summary['keypoints'])} a frame, painted by `{summary['decoy_removal']}`."
            if summary["decoy_removal"] != "none" else "none.")
-        + (f" Removal regions refilled with chance {recipe.refill_p}"
-           + (f", each also over its copy shifted by up to {recipe.refill_jitter} input px"
-              if recipe.refill_jitter else "") + "." if summary["refill"] else ""),
+        + (f" Removal regions refilled with chance {recipe.refill_p}." if summary["refill"] else ""),
         "",
         "```json",
         json.dumps(dataclasses.asdict(recipe)),

@@ -105,9 +105,6 @@ CONFIGS: dict[str, TrainConfig] = {
                                             box_min=6, box_max=20)),
     # the committed weights: about 20 minutes on 2 cores
     "default": TrainConfig(),
-    # twice the context per window (192 px, 4x the pixels), for rigs whose plates hide what places the
-    # keypoint (panda-4j6kp: the housings under the plates show the joint-1 rotation); ~2x default's time
-    "context": TrainConfig(name="context", crop=192, crops_per_epoch=2560),
 }
 
 

@@ -183,42 +183,6 @@ def test_refill_changes_only_the_removal_regions():
     assert refill_masks(img, markers, 0.0, rng) is img
 
 
-def test_jittered_refill_covers_the_region_and_moves_its_centre():
-    img = np.zeros((64, 64, 3), np.uint8)
-    markers = np.zeros((64, 64), np.uint8)
-    markers[24:40, 24:40] = 1                              # centre (31.5, 31.5)
-    rng = np.random.default_rng(1)
-    offsets = []
-    for _ in range(30):
-        out = refill_masks(img, markers, 1.0, rng, jitter=6)
-        painted = out[..., 0] == out[32, 32, 0]            # the repainted region is one flat colour here
-        if out[32, 32, 0] == 0:
-            continue                                       # a black refill is invisible on black
-        assert painted[markers == 1].all()                 # still covers the whole removal region
-        assert painted.sum() <= (16 + 6) ** 2
-        ys, xs = np.nonzero(painted)
-        offsets.append(np.hypot(xs.mean() - 31.5, ys.mean() - 31.5))
-    assert max(offsets) > 1.0                              # its centre no longer marks the keypoint
-
-
-def test_box_refill_repaints_a_grown_bounding_box():
-    img = np.zeros((64, 64, 3), np.uint8)
-    markers = np.zeros((64, 64), np.uint8)
-    markers[20:30, 25:31] = 1
-    rng = np.random.default_rng(0)
-    boxes = set()
-    for _ in range(40):
-        out = refill_masks(img, markers, 1.0, rng, box=5)
-        ys, xs = np.nonzero(out[..., 0])
-        if not len(ys):
-            continue                                       # black, blur or Telea on black: invisible
-        y0, y1, x0, x1 = ys.min(), ys.max(), xs.min(), xs.max()
-        assert len(ys) == (y1 - y0 + 1) * (x1 - x0 + 1)   # a full rectangle
-        assert 15 <= y0 <= 20 and 29 <= y1 <= 34 and 20 <= x0 <= 25 and 30 <= x1 <= 35
-        boxes.add((y0, y1, x0, x1))
-    assert len(boxes) > 1                                  # its extent (and centre) varies
-
-
 def test_marker_removed_datasets_load_with_decoys_and_masks(mini_data, tmp_path):
     data = tmp_path / "on"
     shutil.copytree(mini_data, data)
