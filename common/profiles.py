@@ -157,8 +157,10 @@ PANDA_GOAL_BOX: Mapping[str, tuple[float, float]] = types.MappingProxyType({
 
 # Plate poses made by ``common.scene.place_plate`` at PANDA_HOME (anchors on the arm's centre
 # plane: shoulder column, joint-2 housing, mid upper arm, elbow housing, forearm at 35 % and 62 %,
-# wrist housing, hand), for a 0.09 m plate (the planar rigs) and a 0.10 m plate (the out-of-plane
-# rig; the paper uses larger markers there): (body, front-face centre, plate quaternion), body frame.
+# wrist housing, hand), for a 0.09 m plate (the planar rigs) and a 0.06 m plate (the out-of-plane
+# rig): (body, front-face centre, plate quaternion), body frame. Out of plane, a keypoint's sideways
+# shift under joint 1 shows only on the housing under its own plate, so a marker-removed training
+# image must leave most of it visible (0.10 m plates: 3.9 px mean error, 0.06 m: see the model card).
 _PlatePose = tuple[str, tuple[float, float, float], tuple[float, float, float, float]]
 _PANDA_PLATES: Mapping[str, _PlatePose] = types.MappingProxyType({
     "base_9": ("panda_link1", (0.0, -0.074925, -0.133), (0.707107, 0.707107, 0.0, 0.0)),
@@ -169,14 +171,14 @@ _PANDA_PLATES: Mapping[str, _PlatePose] = types.MappingProxyType({
     "fore2_9": ("panda_link5", (0.03135, -0.050314, -0.14592), (0.320741, 0.320741, -0.630179, 0.630179)),
     "wrist_9": ("panda_link6", (-0.000003, 0.000048, 0.060761), (0.90687, -0.000348, -0.000193, -0.42141)),
     "hand_9": ("panda_link7", (0.084502, 0.000005, 0.07443), (0.242748, -0.664146, 0.242711, -0.664134)),
-    "base_10": ("panda_link1", (0.0, -0.0777, -0.133), (0.707107, 0.707107, 0.0, 0.0)),
-    "shoulder_10": ("panda_link1", (0.0, -0.134382, 0.0), (0.707107, 0.707107, 0.0, 0.0)),
-    "upper_10": ("panda_link2", (0.0, -0.1738, -0.059997), (0.0, 0.988771, -0.149438, 0.0)),
-    "elbow_10": ("panda_link4", (0.0, 0.0, 0.116042), (0.453596, 0.0, 0.0, 0.891207)),
-    "fore1_10": ("panda_link5", (0.053625, -0.059968, -0.2496), (0.320741, 0.320741, -0.630179, 0.630179)),
-    "fore2_10": ("panda_link5", (0.03135, -0.053005, -0.14592), (0.320741, 0.320741, -0.630179, 0.630179)),
-    "wrist_10": ("panda_link6", (-0.000003, 0.000048, 0.060833), (0.90687, -0.000348, -0.000193, -0.42141)),
-    "hand_10": ("panda_link7", (0.085619, 0.000005, 0.07443), (0.242748, -0.664146, 0.242711, -0.664134)),
+    "base_6": ("panda_link1", (0.0, -0.06853, -0.133), (0.707107, 0.707107, 0.0, 0.0)),
+    "shoulder_6": ("panda_link1", (0.0, -0.13433, 0.0), (0.707107, 0.707107, 0.0, 0.0)),
+    "upper_6": ("panda_link2", (0.0, -0.1738, -0.060174), (0.0, 0.988771, -0.149438, 0.0)),
+    "elbow_6": ("panda_link4", (0.0, 0.0, 0.115916), (0.453596, 0.0, 0.0, 0.891207)),
+    "fore1_6": ("panda_link5", (0.053625, -0.058595, -0.2496), (0.320741, 0.320741, -0.630179, 0.630179)),
+    "fore2_6": ("panda_link5", (0.03135, -0.031251, -0.14592), (0.320741, 0.320741, -0.630179, 0.630179)),
+    "wrist_6": ("panda_link6", (-3e-06, 4.8e-05, 0.060759), (0.90687, -0.000348, -0.000193, -0.42141)),
+    "hand_6": ("panda_link7", (0.083723, 5e-06, 0.07443), (0.242748, -0.664146, 0.242711, -0.664134)),
 })
 
 
@@ -204,7 +206,7 @@ PANDA_2J3KP = _panda("panda-2j3kp", (2, 4), ("upper", "elbow", "fore2", "hand"),
 PANDA_3J5KP = _panda("panda-3j5kp", (2, 4, 6), ("upper", "elbow", "fore2", "wrist", "hand"), (0, 1, 2, 3, 4), 0.09)
 PANDA_4J6KP = _panda("panda-4j6kp", (1, 2, 4, 6),
                      ("base", "shoulder", "upper", "elbow", "fore1", "fore2", "wrist", "hand"),
-                     (2, 3, 4, 5, 6, 7), 0.10)
+                     (2, 3, 4, 5, 6, 7), 0.06)
 
 _ALL: tuple[Profile, ...] = (PLANAR3, PANDA_2J3KP, PANDA_3J5KP, PANDA_4J6KP)
 
