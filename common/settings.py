@@ -42,7 +42,7 @@ def add_settings_args(parser: argparse.ArgumentParser, cls: type) -> None:
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
         default = f.default if f.default is not dataclasses.MISSING else None
-        helptext = f.metadata.get("help", "") + (f" (default {default})" if default is not None else "")
+        helptext = f.metadata.get("help", "") + (f" (default {default})" if default not in (None, "") else "")
         if tp is bool:
             g.add_argument(_flag(f.name), dest=f.name, action=argparse.BooleanOptionalAction, default=None,
                            help=helptext)

@@ -15,7 +15,7 @@ import json
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ import numpy as np
 
 from common.metrics import keypoint_metrics
 from common.profiles import get_profile
-from common.settings import ArgumentParser
+from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
 
 EVAL_SEED = 910_000          # training datasets use small seeds; keep evaluation apart from them
 
@@ -31,13 +31,13 @@ EVAL_SEED = 910_000          # training datasets use small seeds; keep evaluatio
 @dataclass(frozen=True)
 class EvalSettings:
     profile: str = "panda-3j5kp"
-    model: str = ""            # default: models/<profile>/detector.pt
+    model: str = field(default="", metadata={"help": "weights file (default models/<profile>/detector.pt)"})
     frames: int = 200
-    seed: int = EVAL_SEED
-    background: str = "black"
+    seed: int = field(default=EVAL_SEED, metadata={"help": "goal sampling seed"})
+    background: str = field(default="black", metadata={"help": "black|clutter"})
     light_scale: float = 1.0
-    threshold: float = 0.3     # visible = confidence >= threshold
-    threads: int = 1           # torch threads for detect (the backend's default; see LearnedBackend)
+    threshold: float = field(default=0.3, metadata={"help": "visible = confidence >= threshold"})
+    threads: int = field(default=1, metadata={"help": "torch threads (the detect backend's default)"})
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -73,13 +73,10 @@ def evaluate(settings: EvalSettings, *, return_arrays: bool = False) -> dict[str
     With ``return_arrays`` the result also holds ``"pred"``, ``"reported"``, ``"truth"`` and ``"ms"``.
     Runs torch with ``settings.threads`` threads (the caller's count is restored).
     """
-    import torch
+    from keyservo.torch_threads import torch_threads
 
-    threads = torch.get_num_threads()
-    try:
+    with torch_threads(settings.threads):
         return _evaluate(settings, return_arrays)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _evaluate(settings: EvalSettings, return_arrays: bool) -> dict[str, Any]:
@@ -112,26 +109,15 @@ def _evaluate(settings: EvalSettings, return_arrays: bool) -> dict[str, Any]:
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog="keyservo eval detector",
                        description="Score a learned detector on fresh marker-free renders against the sim truth.")
-    p.add_argument("--profile", default=EvalSettings.profile)
-    p.add_argument("--model", default="", help="weights file (default models/<profile>/detector.pt)")
-    p.add_argument("--frames", type=int, default=EvalSettings.frames)
-    p.add_argument("--seed", type=int, default=EvalSettings.seed, help=f"goal sampling seed (default {EVAL_SEED})")
-    p.add_argument("--background", default="black", help="black|clutter")
-    p.add_argument("--light-scale", type=float, default=1.0)
-    p.add_argument("--threshold", type=float, default=EvalSettings.threshold)
-    p.add_argument("--threads", type=int, default=EvalSettings.threads, help="torch threads (default 1)")
+    add_settings_args(p, EvalSettings)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
-        settings = EvalSettings(profile=args.profile, model=args.model, frames=args.frames, seed=args.seed,
-                                background=args.background, light_scale=args.light_scale, threshold=args.threshold,
-                                threads=args.threads)
-        result = evaluate(settings)
+        result = evaluate(settings_from_namespace(args, EvalSettings))
     except ValueError as exc:            # SceneError, ProfileError, ModelError are ValueErrors
         print(f"keyservo eval detector: error: {exc}", file=sys.stderr)
         return 2

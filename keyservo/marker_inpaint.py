@@ -43,6 +43,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from common.dataset import atomic_torch_save
+from keyservo.torch_threads import torch_threads
+
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "marker_inpainter.pt"
 FORMAT = "keyservo.marker_inpainter/1"
 _SSIM_SIGMA = 1.5
@@ -175,15 +178,10 @@ def count_parameters(model: nn.Module) -> int:
 
 def save_weights(path: Path | str, model: MarkerInpainter, meta: dict[str, Any] | None = None) -> Path:
     """Write ``{"format", "config", "state_dict", "meta"}`` (tensors only, no pickled classes)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "config": model.config.to_dict(),
                "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
                "meta": json.loads(json.dumps(meta or {}))}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    return path
+    return atomic_torch_save(path, payload)
 
 
 def load_model(path: Path | str | None = None) -> tuple[MarkerInpainter, dict[str, Any]]:
@@ -258,14 +256,8 @@ class MarkerRemover:
         out = image_bgr.copy()
         if not union.any():
             return out
-        before = torch.get_num_threads()
-        if self.threads is not None and before != self.threads:
-            torch.set_num_threads(self.threads)
-        try:
+        with torch_threads(self.threads):
             self._paint(image_bgr, union, out)
-        finally:
-            if torch.get_num_threads() != before:
-                torch.set_num_threads(before)
         return out
 
     def _paint(self, image_bgr: np.ndarray, union: np.ndarray, out: np.ndarray) -> None:

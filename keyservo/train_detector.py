@@ -54,7 +54,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.dataset import atomic_torch_save
 from common.settings import ArgumentParser
+from keyservo.marker_inpaint import count_parameters, telea
+from keyservo.torch_threads import torch_threads
 from services.detect.learned import (
     HeatmapModel,
     ModelConfig,
@@ -63,6 +66,7 @@ from services.detect.learned import (
     decode,
     default_model_path,
     frame_to_cells,
+    resize_input,
     save_model,
 )
 
@@ -198,6 +202,11 @@ def load_samples(data: str | Path, variant: str, labels: str
 KNOWN_REMOVALS = {"telea": "telea", "net": "keyservo.marker_inpaint:remove_markers"}  # removed_<name> variants
 
 
+def is_marker_removed(meta: dict[str, Any], variant: str) -> bool:
+    """Whether ``variant`` of a dataset with this meta.json holds marker-removed images (``images``, ``removed_*``)."""
+    return meta.get("markers") == "on" and (variant == "images" or variant.startswith("removed_"))
+
+
 def decoy_remover_spec(meta: dict[str, Any], variant: str, spec: str) -> str:
     """The marker removal to paint decoys with: ``spec`` unless it is ``auto``.
 
@@ -208,7 +217,7 @@ def decoy_remover_spec(meta: dict[str, Any], variant: str, spec: str) -> str:
     """
     if spec != "auto":
         return spec
-    if meta.get("markers") != "on" or not (variant == "images" or variant.startswith("removed_")):
+    if not is_marker_removed(meta, variant):
         return "none"
     if variant == "images":
         return str(meta.get("removal", "none")).rpartition("=")[2]
@@ -279,8 +288,8 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
         remover = load_remover(target)
     rng = np.random.default_rng([seed, 7])
     n_max = int(round(decoys * xy.shape[1]))
-    removed = meta.get("markers") == "on" and (variant == "images" or variant.startswith("removed_"))
-    masks = np.zeros((len(paths), input_size, input_size), np.uint8) if keep_masks and removed else None
+    masks = (np.zeros((len(paths), input_size, input_size), np.uint8)
+             if keep_masks and is_marker_removed(meta, variant) else None)
     wh: tuple[int, int] | None = None
     it: Any = paths
     if progress:
@@ -309,7 +318,7 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
                               int(rng.integers(0, n_max + 1)), rng)
             if mask.any():
                 img = np.ascontiguousarray(remover(img, mask))
-        images[i] = cv2.resize(img, (input_size, input_size), interpolation=cv2.INTER_AREA)
+        images[i] = resize_input(img, input_size)
     assert wh is not None
     xy = np.where(known[..., None], xy, np.nan)
     return TrainingSet(images, xy, known, wh, str(meta.get("profile", "")), meta, target, masks)
@@ -346,7 +355,7 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
         elif how == "black":
             out[region] = 0
         else:
-            out = cv2.inpaint(out, region.astype(np.uint8) * 255, 3, cv2.INPAINT_TELEA)
+            out = telea(out, region.astype(np.uint8) * 255)
     return out
 
 
@@ -482,12 +491,8 @@ def train(settings: TrainSettings, argv: Sequence[str] | None = None) -> dict[st
 
     Uses ``settings.threads`` torch threads while it runs (the caller's count is restored).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(settings.threads)
-    try:
+    with torch_threads(settings.threads):
         return _train(settings, argv)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train(settings: TrainSettings, argv: Sequence[str] | None) -> dict[str, Any]:
@@ -575,9 +580,9 @@ def _train(settings: TrainSettings, argv: Sequence[str] | None) -> dict[str, Any
     summary: dict[str, Any] = {
         "out": str(out), "state": str(state_path), "frames": n, "keypoints": k, "epochs": epochs,
         "steps": epochs * steps_per_epoch, "wall_s": wall_s, "load_s": load_s,
-        "params": sum(p.numel() for p in model.parameters()), "macs": count_macs(model),
+        "params": count_parameters(model), "macs": count_macs(model),
         "final_loss": history[-1]["loss"] if history else None, "history": history,
-        "decoy_removal": ds.decoy_removal, "refill": ds.masks is not None and recipe.refill_p > 0,
+        "decoy_removal": ds.decoy_removal, "refill": ds.masks is not None,
     }
     if settings.eval_frames > 0:
         from keyservo.eval_detector import EvalSettings, evaluate
@@ -592,13 +597,10 @@ def _train(settings: TrainSettings, argv: Sequence[str] | None) -> dict[str, Any
 def _save_state(path: Path, model: HeatmapModel, opt: torch.optim.Optimizer, sched: Any,
                 rng: np.random.Generator, epoch: int, epochs: int, history: list[dict[str, float]], wall_s: float,
                 config: ModelConfig) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": STATE_FORMAT, "config": config.to_dict(), "epoch": epoch, "epochs": epochs,
-                "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                "numpy_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                "history": history, "wall_s": wall_s}, tmp)
-    tmp.replace(path)
+    atomic_torch_save(path, {"format": STATE_FORMAT, "config": config.to_dict(), "epoch": epoch, "epochs": epochs,
+                             "model": model.state_dict(), "optimizer": opt.state_dict(),
+                             "scheduler": sched.state_dict(), "numpy_rng": rng.bit_generator.state,
+                             "torch_rng": torch.get_rng_state(), "history": history, "wall_s": wall_s})
 
 
 def _fmt(v: float | None, spec: str) -> str:

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from common.dataset import atomic_torch_save
 from keyservo.marker_inpaint import (
     DEFAULT_WEIGHTS,
     InpainterConfig,
@@ -272,12 +273,6 @@ class TrainResult:
     evaluations: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-
 
 def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
           resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True,
@@ -352,7 +347,7 @@ def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_WEIGH
             left = (end_epoch - epoch - 1) * (wall - wall_at_start) / (epoch + 1 - start_epoch)
             print(f"epoch {epoch + 1}: loss {metrics['loss']:.4f}  val PSNR in holes {metrics['val_psnr']:.2f} dB "
                   f"(Telea {metrics['val_telea_psnr']:.2f})  wall {wall:.0f} s  eta {left:.0f} s", file=sys.stderr)
-        _checkpoint(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
+        atomic_torch_save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
                                 "step": step, "wall_s": wall, "history": history, "config": cfg.to_dict(),
                                 "seed": seed})
     model = model.to(memory_format=torch.contiguous_format).eval()

@@ -118,8 +118,10 @@ def test_every_marker_is_detected_at_home(profile: str) -> None:
         assert np.mean(err) < 0.5
 
 
-@pytest.mark.parametrize("profile", ["planar3", "panda-4j6kp"])
-def test_truth_matches_aruco_centres_over_random_goals(profile: str) -> None:
+# panda-4j6kp's 6 cm plates: the hand plate, the smallest in the image, is missed now and then at a slant,
+# and a slanted small quad's centre can be off by up to ~2 px; the 9 cm plates of planar3 never are
+@pytest.mark.parametrize(("profile", "misses", "max_px"), [("planar3", 0, 1.5), ("panda-4j6kp", 1, 2.0)])
+def test_truth_matches_aruco_centres_over_random_goals(profile: str, misses: int, max_px: float) -> None:
     with Scene(SceneSettings(profile=profile)) as scene:
         rng = np.random.default_rng(7)
         errors, k = [], len(scene.profile.markers)
@@ -129,11 +131,9 @@ def test_truth_matches_aruco_centres_over_random_goals(profile: str) -> None:
             assert set(found) <= set(range(k))
             truth = scene.truth()
             errors += [np.linalg.norm(found[i] - truth[i]) for i in found]
-        # panda-4j6kp's 6 cm plates: the hand plate, the smallest in the image, is missed now and then at a
-        # slant, and a slanted small quad's centre can be off by up to ~2 px
-        assert len(errors) >= 6 * k - 1
+        assert len(errors) >= 6 * k - misses
         assert np.mean(errors) < 0.5
-        assert np.max(errors) < 2.0
+        assert np.max(errors) < max_px
 
 
 def test_markers_off_hides_plates_but_keeps_truth(planar: Scene) -> None:

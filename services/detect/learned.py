@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import io
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from common.dataset import atomic_torch_save
 from services.detect.backends import Detection
 
 CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"
@@ -94,20 +94,15 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        return _from_dict(cls, d)
-
-
-def _from_dict(cls: Any, d: dict[str, Any]) -> Any:
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ModelError(f"checkpoint config has unknown field(s) {unknown}; it was written by a newer "
-                         "keyservo: update this checkout or retrain with `keyservo train detector`")
-    try:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-    except TypeError as exc:
-        raise ModelError(f"checkpoint config is incomplete ({exc}); retrain with `keyservo train detector`") \
-            from None
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ModelError(f"checkpoint config has unknown field(s) {unknown}; it was written by a newer "
+                             "keyservo: update this checkout or retrain with `keyservo train detector`")
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        except TypeError as exc:
+            raise ModelError(f"checkpoint config is incomplete ({exc}); retrain with `keyservo train detector`") \
+                from None
 
 
 # --------------------------------------------------------------------------------------------- model
@@ -267,12 +262,7 @@ def checkpoint_dict(model: HeatmapModel, *, half: bool = False) -> dict[str, Any
 
 def save_model(model: HeatmapModel, path: str | Path, *, half: bool = True) -> Path:
     """Write the weights file atomically (temp file, then rename); float16 tensors unless ``half=False``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(checkpoint_dict(model, half=half), tmp)
-    tmp.replace(path)
-    return path
+    return atomic_torch_save(path, checkpoint_dict(model, half=half))
 
 
 def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel:
@@ -384,12 +374,3 @@ class LearnedBackend:
         xy[~visible] = np.nan
         return Detection(xy=xy, visible=visible, confidence=conf)
 
-
-def time_detect(backend: LearnedBackend, image_bgr: np.ndarray, n: int = 50) -> np.ndarray:
-    """Wall time (ms) of ``n`` calls of ``backend.detect`` on one frame."""
-    out = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        backend.detect(image_bgr)
-        out[i] = (time.perf_counter() - t0) * 1e3
-    return out
