@@ -1,12 +1,15 @@
 """Closed-loop table: ``keyservo up`` over profiles × seeds, one row per run (medians at the end).
 
     .venv/bin/python bench/control_matrix.py --profiles planar3 panda-3j5kp --seeds 1 2 3 --detector aruco
+    .venv/bin/python bench/control_matrix.py --profiles panda-3j5kp --detector learned \
+        --up-args "--inpaint on --occluder small"       # occluded control (extra `keyservo up` flags)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import subprocess
 import sys
@@ -16,11 +19,11 @@ COLUMNS = ("converged", "final_error_px", "final_truth_error_px", "final_joint_e
            "rise_s", "settling_s", "overshoot_pct", "ee_rise_s", "ee_settling_s", "ee_overshoot_pct", "frames")
 
 
-def run_one(profile: str, seed: int, detector: str, out_root: Path, duration: float) -> dict:
+def run_one(profile: str, seed: int, detector: str, out_root: Path, duration: float, extra: list[str]) -> dict:
     out = out_root / f"{profile}-s{seed}"
     cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", profile, "--detector", detector, "--goal",
            "random", "--seed", str(seed), "--duration", str(duration), "--out", str(out), "--quiet",
-           "--no-report"]
+           "--no-report", *extra]
     subprocess.run(cmd, check=True, capture_output=True)
     s = json.loads((out / "summary.json").read_text())
     return {"profile": profile, "seed": seed, **{k: s.get(k) for k in COLUMNS[:4]}, **s["control"],
@@ -40,13 +43,14 @@ def main() -> int:
     ap.add_argument("--detector", default="aruco")
     ap.add_argument("--duration", type=float, default=90.0)
     ap.add_argument("--out", type=Path, default=Path("runs/control_matrix"))
+    ap.add_argument("--up-args", default="", help="extra `keyservo up` flags, e.g. \"--inpaint on --occluder small\"")
     args = ap.parse_args()
     rows = []
     print("| profile | seed | " + " | ".join(COLUMNS) + " |")
     print("|" + "---|" * (len(COLUMNS) + 2))
     for p in args.profiles:
         for seed in args.seeds:
-            r = run_one(p, seed, args.detector, args.out, args.duration)
+            r = run_one(p, seed, args.detector, args.out, args.duration, shlex.split(args.up_args))
             rows.append(r)
             print(f"| {p} | {seed} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |", flush=True)
     for p in args.profiles:

@@ -26,8 +26,9 @@ derivative with the translational site Jacobian (``mj_jacSite``) on the active j
     ∂(u, v)/∂q = [[f/Z, 0, −f X/Z²], [0, f/Z, −f Y/Z²]] · F Rᵀ · J_site(q)
 
 Rendering: ``mujoco.Renderer`` (``MUJOCO_GL=egl`` for headless), no shadows, reflections,
-skybox, fog or MSAA; the image comes back BGR like OpenCV's. The background is black: nothing
-but the arm and its plates is drawn.
+skybox, fog or MSAA; the image comes back BGR like OpenCV's. The background is black (nothing
+but the arm and its plates is drawn) or ``clutter``; visual-only occluders
+(:mod:`common.scene_objects`) can stand between the camera and the arm.
 """
 
 from __future__ import annotations
@@ -43,15 +44,24 @@ import mujoco
 import numpy as np
 
 from common.profiles import PLANAR3_JOINTS, PLANAR3_LINKS, PLANAR3_RADIUS, CameraSpec, MarkerSpec, Profile, get_profile
+from common.scene_objects import (
+    GEOM_TYPES,
+    HIDDEN_POS,
+    OCCLUDER_SETS,
+    CameraFrame,
+    geom_size,
+    occluder_pose,
+    random_colour,
+)
 
 BACKGROUNDS = ("black", "clutter")
 OCCLUDERS = ("none", "small", "large", "moving")
-IMPLEMENTED_BACKGROUNDS = ("black",)
-IMPLEMENTED_OCCLUDERS = ("none",)
 
 CAMERA_NAME = "cam"
 ARM_VISUAL_GROUP = 0        # geoms drawn in every render
+OCCLUDER_GROUP = 1          # visual-only occluders between the camera and the arm
 MARKER_GROUP = 2            # the plates; hidden when rendering with markers off
+BACKGROUND_GROUP = 4        # the clutter backdrop and its distractors
 COLLISION_GROUP = 3         # collision-only geoms, never drawn
 SITE_GROUP = 5              # marker-centre sites, never drawn
 PLATE_THICKNESS = 0.002     # m
@@ -75,10 +85,11 @@ class SceneSettings:
     width: int = 480
     height: int = 480
     markers: bool = True        # ArUco plates on (data collection) or off (run time); sites stay
-    background: str = "black"   # "black"; "clutter" is not implemented yet
+    background: str = "black"   # "black", or "clutter": a textured backdrop and distractor shapes behind the arm
     light_scale: float = 1.0    # multiplies every light's ambient, diffuse and specular colour
-    occluder: str = "none"      # "none"; "small", "large", "moving" are not implemented yet
-    seed: int = 0               # for the randomised scene options
+    occluder: str = "none"      # "none", or a set of visual-only occluders: "small", "large", "moving"
+    occluder_pool: int = 0      # extra hidden occluders that :meth:`Scene.randomize_occluders` places (datagen)
+    seed: int = 0               # for the randomised scene options (the clutter)
     mesh_reduction: float = 0.8  # share of the Panda's visual-mesh triangles removed (0 = the original meshes)
 
     def __post_init__(self) -> None:
@@ -88,12 +99,10 @@ class SceneSettings:
             raise SceneError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
         if self.background not in BACKGROUNDS:
             raise SceneError(f"background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
-        if self.background not in IMPLEMENTED_BACKGROUNDS:
-            raise SceneError(f"background {self.background!r} is not implemented yet; use 'black'")
         if self.occluder not in OCCLUDERS:
             raise SceneError(f"occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
-        if self.occluder not in IMPLEMENTED_OCCLUDERS:
-            raise SceneError(f"occluder {self.occluder!r} is not implemented yet; use 'none'")
+        if not (isinstance(self.occluder_pool, int) and 0 <= self.occluder_pool <= 16):
+            raise SceneError(f"occluder_pool must be an integer in 0..16, got {self.occluder_pool!r}")
         if not 0.0 <= self.mesh_reduction < 1.0:
             raise SceneError(f"mesh_reduction must be in [0, 1), got {self.mesh_reduction}")
         if not (math.isfinite(self.light_scale) and self.light_scale >= 0):
@@ -182,16 +191,70 @@ def _planar3_spec() -> mujoco.MjSpec:
     return spec
 
 
-def _camera_quat(cam: CameraSpec) -> np.ndarray:
+def _camera_axes(cam: CameraSpec) -> np.ndarray:
+    """3x3: columns the camera's right, up and back axes in the world."""
     x = np.asarray(cam.xyaxes[:3], float)
     y = np.asarray(cam.xyaxes[3:], float)
     x /= np.linalg.norm(x)
     y -= x * (x @ y)
     y /= np.linalg.norm(y)
-    mat = np.column_stack([x, y, np.cross(x, y)])
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def _camera_quat(cam: CameraSpec) -> np.ndarray:
     quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, mat.ravel())
+    mujoco.mju_mat2Quat(quat, _camera_axes(cam).ravel())
     return quat
+
+
+def camera_frame(settings: SceneSettings) -> CameraFrame:
+    cam = get_profile(settings.profile).camera
+    focal = 0.5 * settings.height / math.tan(math.radians(cam.fovy) / 2)
+    return CameraFrame(np.asarray(cam.pos, float), _camera_axes(cam), focal, settings.width, settings.height)
+
+
+def _add_occluders(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame) -> None:
+    """The ``settings.occluder`` set (geoms ``occluder<i>``) and the hidden pool (``pool<i>``)."""
+    for i, o in enumerate(OCCLUDER_SETS[settings.occluder]):
+        pos, quat, size = occluder_pose(cam, o, 0.0)
+        spec.worldbody.add_geom(name=f"occluder{i}", type=GEOM_TYPES[o.shape], size=size, pos=pos.tolist(),
+                                quat=quat.tolist(), rgba=[*o.rgb, 1.0], contype=0, conaffinity=0, mass=0.0,
+                                group=OCCLUDER_GROUP)
+    shapes = ("box", "cylinder", "box", "sphere", "capsule")
+    for i in range(settings.occluder_pool):
+        spec.worldbody.add_geom(name=f"pool{i}", type=GEOM_TYPES[shapes[i % len(shapes)]], size=[0.05, 0.05, 0.05],
+                                pos=list(HIDDEN_POS), rgba=[0.5, 0.5, 0.5, 1.0], contype=0, conaffinity=0, mass=0.0,
+                                group=OCCLUDER_GROUP)
+
+
+def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame) -> None:
+    """A textured backdrop plane facing the camera at 1.6 Z₀ and eight distractor shapes between it and the arm."""
+    from common.clutter import clutter_texture
+
+    rng = np.random.default_rng([settings.seed, 7])
+    img = clutter_texture(rng, 512)
+    tex = spec.add_texture(name="clutter", type=mujoco.mjtTexture.mjTEXTURE_2D, width=img.shape[1],
+                           height=img.shape[0], nchannel=3)
+    tex.data = np.ascontiguousarray(img[::-1, ::-1, ::-1]).tobytes()   # as MuJoCo maps it onto the plane, RGB
+    mat = spec.add_material(name="clutter", specular=0.0, shininess=0.0, reflectance=0.0, texrepeat=[1, 1])
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "clutter"
+    depth = 1.6
+    half = cam.metres(0.5, depth) * 1.2
+    spec.worldbody.add_geom(name="backdrop", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half, half, 0.1],
+                            pos=cam.point(0.5, 0.5, depth).tolist(), quat=cam.quat("box").tolist(),
+                            material="clutter", contype=0, conaffinity=0, group=BACKGROUND_GROUP)
+    shapes = ("box", "cylinder", "sphere", "capsule")
+    for i in range(8):
+        shape = shapes[i % len(shapes)]
+        d = float(rng.uniform(1.15, 1.5))
+        share = float(rng.uniform(0.05, 0.16))
+        w = cam.metres(share, d)
+        h = cam.metres(share * float(rng.uniform(0.7, 1.8)), d)
+        pos = cam.point(float(rng.uniform(0.05, 0.95)), float(rng.uniform(0.05, 0.95)), d)
+        spec.worldbody.add_geom(name=f"distractor{i}", type=GEOM_TYPES[shape], size=geom_size(shape, w, h, w),
+                                pos=pos.tolist(), quat=cam.quat(shape, float(rng.uniform(-40, 40))).tolist(),
+                                rgba=[*random_colour(rng), 1.0], contype=0, conaffinity=0, mass=0.0,
+                                group=BACKGROUND_GROUP)
 
 
 def marker_texture(marker_id: int, cell_px: int = ARUCO_CELL_PX) -> np.ndarray:
@@ -252,6 +315,10 @@ def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
     spec.visual.quality.offsamples = 0          # no MSAA
     for m in profile.markers:
         _add_marker(spec, m, plate=settings.markers)
+    frame = camera_frame(settings)
+    _add_occluders(spec, settings, frame)
+    if settings.background == "clutter":
+        _add_clutter(spec, settings, frame)
     return spec
 
 
@@ -301,6 +368,13 @@ class Scene:
         self._option.sitegroup[:] = 0
         self._option.geomgroup[:] = 0
         self._option.geomgroup[ARM_VISUAL_GROUP] = 1
+        self._option.geomgroup[OCCLUDER_GROUP] = 1
+        self._option.geomgroup[BACKGROUND_GROUP] = 1
+        self.camera_frame = camera_frame(settings)
+        self._moving = [(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"occluder{i}"), o)
+                        for i, o in enumerate(OCCLUDER_SETS[settings.occluder]) if o.period_s > 0]
+        self._pool = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f"pool{i}")
+                               for i in range(settings.occluder_pool)], np.intp)
         self._rgb = np.zeros((settings.height, settings.width, 3), np.uint8)
         self._jacp = np.zeros((3, self.model.nv))
         self.set_q(p.home)
@@ -333,6 +407,45 @@ class Scene:
         self.data.qpos[self._qadr] = q
         self.data.qvel[:] = 0
         mujoco.mj_forward(self.model, self.data)
+
+    # ---- occluders
+    def set_time(self, t: float) -> None:
+        """Move the moving occluders to where they are ``t`` s into the run (no-op without them)."""
+        for gid, o in self._moving:
+            pos, _, _ = occluder_pose(self.camera_frame, o, t)
+            self.model.geom_pos[gid] = pos
+        if self._moving:
+            mujoco.mj_kinematics(self.model, self.data)
+
+    def randomize_occluders(self, rng: np.random.Generator, anchors_px: np.ndarray, *,
+                            min_size: float = 0.06, max_size: float = 0.3) -> int:
+        """Place 1..pool occluders of the pool at random (datagen's 3D occlusion pairs); returns how many.
+
+        Each visible one is centred on a random anchor (image px, e.g. the keypoints) plus up to half its
+        size, is ``U_log(min_size, max_size)`` image heights wide and ``x U(0.6, 2)`` as tall, sits at
+        depth ``U(0.3, 0.8) Z₀``, turned at random, in :func:`random_colour`. The rest are hidden.
+        """
+        if not len(self._pool):
+            raise SceneError("this scene has no occluder pool; build it with SceneSettings(occluder_pool=N)")
+        cam, (w_img, h_img) = self.camera_frame, (self.settings.width, self.settings.height)
+        n = int(rng.integers(1, len(self._pool) + 1))
+        anchors = np.atleast_2d(np.asarray(anchors_px, float))
+        for k, gid in enumerate(self._pool):
+            if k >= n:
+                self.model.geom_pos[gid] = HIDDEN_POS
+                continue
+            shape = {v: n for n, v in GEOM_TYPES.items()}[mujoco.mjtGeom(self.model.geom_type[gid])]
+            share = float(np.exp(rng.uniform(np.log(min_size), np.log(max_size))))
+            tall = share * float(rng.uniform(0.6, 2.0))
+            a = anchors[rng.integers(len(anchors))] + rng.uniform(-0.5, 0.5, 2) * share * h_img
+            depth = float(rng.uniform(0.3, 0.8))
+            w, h = cam.metres(share, depth), cam.metres(tall, depth)
+            self.model.geom_pos[gid] = cam.point(a[0] / w_img, a[1] / h_img, depth)
+            self.model.geom_quat[gid] = cam.quat(shape, float(rng.uniform(-45, 45)), float(rng.uniform(-30, 30)))
+            self.model.geom_size[gid] = geom_size(shape, w, h, w * float(rng.uniform(0.5, 1.5)))
+            self.model.geom_rgba[gid] = [*random_colour(rng), 1.0]
+        mujoco.mj_kinematics(self.model, self.data)
+        return n
 
     # ---- camera
     @property
@@ -404,11 +517,13 @@ class Scene:
         return bool(self.data.ncon > 0)
 
     # ---- rendering
-    def render(self, out: np.ndarray | None = None, *, markers: bool | None = None) -> np.ndarray:
+    def render(self, out: np.ndarray | None = None, *, markers: bool | None = None,
+               occluders: bool = True) -> np.ndarray:
         """(H, W, 3) uint8 BGR image from the fixed camera.
 
         ``markers`` overrides ``settings.markers`` for this frame (False hides the plates, so a
-        marker scene can render its clean twin); ``out`` is an optional preallocated buffer.
+        marker scene can render its clean twin); ``occluders=False`` hides the occluders (the
+        unoccluded twin); ``out`` is an optional preallocated buffer.
         """
         h, w = self.settings.height, self.settings.width
         if out is not None and (out.shape != (h, w, 3) or out.dtype != np.uint8 or not out.flags.c_contiguous):
@@ -428,6 +543,7 @@ class Scene:
                          mujoco.mjtRndFlag.mjRND_SKYBOX, mujoco.mjtRndFlag.mjRND_FOG, mujoco.mjtRndFlag.mjRND_HAZE):
                 flags[flag] = 0
         self._option.geomgroup[MARKER_GROUP] = int(show)
+        self._option.geomgroup[OCCLUDER_GROUP] = int(occluders)
         self._renderer.update_scene(self.data, self._cam, self._option)
         rgb = self._renderer.render(out=self._rgb)
         if out is None:

@@ -30,6 +30,7 @@ class BenchSettings:
     profile: str = "panda-3j5kp"
     detector: str = "aruco"
     inpaint: str = "off"
+    occluder: str = "none"
     frames: int = 200
     rate_hz: float = 10.0
     ladder: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0, 120.0)
@@ -41,6 +42,9 @@ class BenchSettings:
             raise ValueError("--frames must be at least 10")
         if self.inpaint not in ("off", "on"):
             raise ValueError("--inpaint: choose off or on")
+        from common.scene import OCCLUDERS
+        if self.occluder not in OCCLUDERS:
+            raise ValueError(f"--occluder: choose one of {', '.join(OCCLUDERS)}")
 
 
 class Collector:
@@ -79,8 +83,8 @@ def _wait_frames(col: Collector, n: int, timeout_s: float) -> None:
 
 
 def run_bench(b: BenchSettings) -> dict:
-    up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, camera_hz=b.rate_hz, seed=0,
-                    quiet=True)
+    up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
+                    camera_hz=b.rate_hz, seed=0, quiet=True)
     goal = make_goal(up)
     network = LocalNetwork(hub_port=free_port())
     col = Collector()
@@ -95,14 +99,19 @@ def run_bench(b: BenchSettings) -> dict:
         col.reset()
         _wait_frames(col, b.frames, timeout_s=b.frames / b.rate_hz * 3 + 10)
         frames, commands = col.snapshot()
-        result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "rate_hz": b.rate_hz,
-                  "frames": len(frames), "dropped_frames": len(frames - set(commands)),
-                  "latency_ms": latency_ms(list(commands.values()))}
+        ordered = [commands[k] for k in sorted(commands)]
+        third = max(1, len(ordered) // 3)
+        result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "occluder": b.occluder,
+                  "rate_hz": b.rate_hz, "frames": len(frames), "dropped_frames": len(frames - set(commands)),
+                  "latency_ms": latency_ms(ordered),
+                  # a growing queue shows as end-to-end latency rising from the first third to the last
+                  "end_to_end_first_third_ms": latency_ms(ordered[:third])["end_to_end"]["p50"],
+                  "end_to_end_last_third_ms": latency_ms(ordered[-third:])["end_to_end"]["p50"]}
         ladder = []
         for rate in b.ladder:
             pipe.stop("camera")
             network.ports.pop("camera", None)
-            pipe.start("camera", ["--profile", b.profile, "--rate-hz", str(rate),
+            pipe.start("camera", ["--profile", b.profile, "--rate-hz", str(rate), "--occluder", b.occluder,
                                   "--markers" if up.markers else "--no-markers"])
             pipe.wait_ready(session)
             time.sleep(1.0)
@@ -127,10 +136,12 @@ def run_bench(b: BenchSettings) -> dict:
 
 def format_table(r: dict) -> str:
     lines = [f"keyservo bench: {r['profile']} detector={r['detector']} inpaint={r['inpaint']} "
-             f"at {r['rate_hz']:g} Hz, {r['frames']} frames, {r['dropped_frames']} dropped",
+             f"occluder={r['occluder']} at {r['rate_hz']:g} Hz, {r['frames']} frames, {r['dropped_frames']} dropped",
              f"{'stage':<12}{'p50 ms':>9}{'p95 ms':>9}"]
     for stage, v in r["latency_ms"].items():
         lines.append(f"{stage:<12}{v['p50']:>9.2f}{v['p95']:>9.2f}")
+    lines.append(f"end to end p50, first third {r['end_to_end_first_third_ms']:.2f} ms, "
+                 f"last third {r['end_to_end_last_third_ms']:.2f} ms (a growing queue would raise it)")
     lines.append(f"{'rate Hz':<12}{'camera fps':>11}{'delivered %':>13}  sustained")
     for row in r["ladder"]:
         lines.append(f"{row['rate_hz']:<12g}{row['camera_fps']:>11.1f}{row['delivered_pct']:>13.1f}"

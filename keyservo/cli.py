@@ -24,21 +24,19 @@ COMMANDS = {
     "datagen": "render a labelled keypoint dataset (markers on, removed, clean twins)",
     "train": "train detector | marker-inpainter | inpainter",
     "eval": "eval detector: accuracy on fresh marker-free renders",
+    "ablation": "the occlusion ablation: occluded sequences and their twins through every pipeline, scored",
 }
 
-TRAINERS = {"detector": "keyservo.train_detector", "marker-inpainter": "keyservo.train_marker_inpainter"}
+TRAINERS = {"detector": "keyservo.train_detector", "marker-inpainter": "keyservo.train_marker_inpainter",
+            "inpainter": "keyservo.train_inpainter"}
 EVALUATORS = {"detector": "keyservo.eval_detector"}
 
 
-def _sub(verb: str, table: dict[str, str], later: tuple[str, ...] = ()):
+def _sub(verb: str, table: dict[str, str]):
     """``keyservo VERB WHAT …``: dispatch to the module that does WHAT."""
 
     def handler(argv: list[str]) -> int:
         what = argv[0] if argv else ""
-        if what in later:
-            print(f"keyservo {verb}: error: {what!r} arrives with the occlusion issue; available: "
-                  f"{', '.join(table)}", file=sys.stderr)
-            return 2
         if what not in table:
             print(f"keyservo {verb}: error: name what to {verb}: {', '.join(table)}", file=sys.stderr)
             return 2
@@ -141,8 +139,9 @@ HANDLERS = {
     "goal": _module_main("keyservo.goal"),
     "bench": _module_main("keyservo.bench"),
     "datagen": _module_main("keyservo.datagen"),
-    "train": _sub("train", TRAINERS, later=("inpainter",)),
+    "train": _sub("train", TRAINERS),
     "eval": _sub("eval", EVALUATORS),
+    "ablation": _module_main("keyservo.ablation"),
 }
 
 

@@ -106,6 +106,11 @@ class DatagenSettings:
     margin_px: float = field(default=2.0, metadata={"help": "plate corners must stay this far inside the image"})
     bbox: str = field(default="auto", metadata={"help": "auto (square when planar, tight when 3D), square, tight"})
     bb_size: float = field(default=20.0, metadata={"help": "side of the fixed square box, px"})
+    occlusion: str = field(default="off", metadata={
+        "help": "on: also write occluded/ (2D overlays or 3D occluder renders) and occluder_masks/ (markers off)"})
+    render3d_share: float = field(default=0.4, metadata={"help": "share of occluded frames made with 3D occluders"})
+    background: str = field(default="black", metadata={"help": "black|clutter"})
+    occluder: str = field(default="none", metadata={"help": "none|small|large|moving (static scene occluders)"})
     width: int = 480
     height: int = 480
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
@@ -149,6 +154,18 @@ class DatagenSettings:
             raise DatagenError(f"--bbox: choose one of {', '.join(BBOX_MODES)}")
         if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
             raise DatagenError(f"--width/--height must be in 16..4096, got {self.width}x{self.height}")
+        if self.occlusion not in ("on", "off"):
+            raise DatagenError(f"--occlusion {self.occlusion!r}: choose on or off")
+        if self.occlusion == "on" and (self.markers != "off" or self.occluder != "none"):
+            raise DatagenError("--occlusion on occludes marker-free frames with its own occluders: "
+                               "use it with --markers off and --occluder none")
+        if not 0 <= self.render3d_share <= 1:
+            raise DatagenError(f"--render3d-share must be in [0, 1], got {self.render3d_share}")
+        from common.scene import BACKGROUNDS, OCCLUDERS
+        if self.background not in BACKGROUNDS:
+            raise DatagenError(f"--background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        if self.occluder not in OCCLUDERS:
+            raise DatagenError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
 
     def extra_removals(self) -> list[tuple[str, str]]:
         return [_parse_removal(s.strip(), default_name="net") for s in self.also_removed.split(",") if s.strip()]
@@ -445,6 +462,7 @@ class FrameOutput:
     q: np.ndarray
     phase: int
     attempt: int
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[str, Remover],
@@ -459,7 +477,7 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
     k = len(truth)
     images: dict[str, np.ndarray] = {}
     if s.markers == "off":
-        images["images"] = scene.render()
+        images["images"] = scene.render(occluders=s.occlusion == "off")
         w, h = s.width, s.height
         visible = (truth[:, 0] >= 0) & (truth[:, 0] <= w - 1) & (truth[:, 1] >= 0) & (truth[:, 1] <= h - 1)
         xy = truth.copy()
@@ -493,6 +511,33 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
     return FrameOutput(images, xy, visible, boxes, truth, q, phase, attempt)
 
 
+def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> None:
+    """Add ``occluded/`` and ``occluder_masks/`` (255 where the occluder changed the image) to frame ``i``.
+
+    With probability ``render3d_share`` the scene's pool of 3D occluders is placed over the keypoints
+    and rendered; otherwise 1..3 2D overlays of one kind (:mod:`keyservo.occlusion`) are pasted on
+    the clean image, centred on keypoints or arm pixels. The choice and every draw come from
+    ``default_rng([seed, i, 99])``, so a resumed run writes the same frame.
+    """
+    from keyservo.occlusion import occlude
+
+    rng = np.random.default_rng([s.seed, i, 99])
+    clean = f.images["images"]
+    ys, xs = np.nonzero(clean.max(axis=2) > 10)
+    arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=8)] if len(xs) else np.empty((0, 2))
+    anchors = np.vstack([f.truth[f.visible], arm])
+    if rng.random() < s.render3d_share:
+        scene.randomize_occluders(rng, anchors)
+        occluded, kind = scene.render(), "render3d"
+        mask = np.abs(occluded.astype(np.int16) - clean).max(axis=2) > 0
+    else:
+        occluded, mask, kind = occlude(clean, rng, anchors)
+    f.images["occluded"] = occluded
+    f.images["occluder_masks"] = mask.astype(np.uint8) * 255
+    f.extra["occlusion"] = kind
+    f.extra["occluded_share"] = round(float(mask.mean()), 5)
+
+
 def write_frame(out: Path, i: int, f: FrameOutput) -> None:
     """Write the frame's images, then its label (last, atomically: a label means a whole frame)."""
     fid = frame_id(i)
@@ -500,7 +545,7 @@ def write_frame(out: Path, i: int, f: FrameOutput) -> None:
         write_image(out / folder / f"{fid}.png", img)
     write_label(out / LABELS_DIR / f"{fid}.json", frame_id=fid, image_rgb=f"images/{fid}.png",
                 keypoints=f.xy, visible=f.visible, bboxes=f.bboxes, truth=f.truth, q=f.q,
-                extra={"phase": f.phase, "attempt": f.attempt})
+                extra={"phase": f.phase, "attempt": f.attempt, **f.extra})
 
 
 # --------------------------------------------------------------------------------------------- run
@@ -508,7 +553,7 @@ def write_frame(out: Path, i: int, f: FrameOutput) -> None:
 
 def output_folders(s: DatagenSettings) -> list[str]:
     if s.markers == "off":
-        return ["images"]
+        return ["images"] + (["occluded", "occluder_masks"] if s.occlusion == "on" else [])
     return ["images", "raw", "clean", "masks"] + [f"removed_{n}" for n, _ in s.extra_removals()]
 
 
@@ -521,7 +566,9 @@ def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:
                           "phase1_share": s.phase1_share, "margin_px": s.margin_px,
                           "phases": traversal.describe()},
             "bbox": "tight" if s.tight_boxes else "square", "bb_size": s.bb_size,
-            "image_size": [s.width, s.height]}
+            "image_size": [s.width, s.height], "occlusion": s.occlusion,
+            "render3d_share": s.render3d_share if s.occlusion == "on" else None,
+            "background": s.background, "occluder": s.occluder}
 
 
 def _check_resume(out: Path, rec: dict[str, Any]) -> dict[str, Any]:
@@ -571,7 +618,9 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
 
     written = skipped = 0
     t_work = 0.0
-    scene = Scene(SceneSettings(profile=s.profile, width=s.width, height=s.height, markers=s.markers == "on"))
+    scene = Scene(SceneSettings(profile=s.profile, width=s.width, height=s.height, markers=s.markers == "on",
+                                background=s.background, occluder=s.occluder,
+                                occluder_pool=4 if s.occlusion == "on" else 0, seed=s.seed))
     detector = ArucoBackend(len(profile.markers))
     bar = tqdm(total=s.frames, desc=f"datagen {s.profile}", unit="frame", disable=s.quiet, file=sys.stderr)
     try:
@@ -582,7 +631,10 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
             else:
                 t0 = time.perf_counter()
                 q, phase, attempt = find_state(scene, traversal, i, s.margin_px)
-                write_frame(out, i, render_frame(scene, detector, s, removers, q, phase, attempt))
+                frame = render_frame(scene, detector, s, removers, q, phase, attempt)
+                if s.occlusion == "on":
+                    occlude_frame(scene, s, frame, i)
+                write_frame(out, i, frame)
                 t_work += time.perf_counter() - t0
                 written += 1
             bar.update(1)

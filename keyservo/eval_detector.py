@@ -35,6 +35,7 @@ class EvalSettings:
     frames: int = 200
     seed: int = field(default=EVAL_SEED, metadata={"help": "goal sampling seed"})
     background: str = field(default="black", metadata={"help": "black|clutter"})
+    occluder: str = field(default="none", metadata={"help": "none|small|large|moving (moving: t = frame / 10 s)"})
     light_scale: float = 1.0
     threshold: float = field(default=0.3, metadata={"help": "visible = confidence >= threshold"})
     threads: int = field(default=1, metadata={"help": "torch threads (the detect backend's default)"})
@@ -45,15 +46,17 @@ class EvalSettings:
             raise ValueError(f"--frames must be at least 1, got {self.frames}")
 
 
-def render_frames(profile: str, n: int, seed: int, *, background: str = "black",
+def render_frames(profile: str, n: int, seed: int, *, background: str = "black", occluder: str = "none",
                   light_scale: float = 1.0) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Yield ``n`` (image BGR (H, W, 3) uint8, truth (K, 2)) marker-free frames at random reachable poses."""
     from common.scene import Scene, SceneSettings, sample_goal
 
     rng = np.random.default_rng(seed)
-    with Scene(SceneSettings(profile, markers=False, background=background, light_scale=light_scale)) as scene:
-        for _ in range(n):
+    with Scene(SceneSettings(profile, markers=False, background=background, occluder=occluder,
+                             light_scale=light_scale)) as scene:
+        for i in range(n):
             scene.set_q(sample_goal(scene, rng))
+            scene.set_time(i / 10.0)
             yield scene.render(), scene.truth()
 
 
@@ -87,7 +90,8 @@ def _evaluate(settings: EvalSettings, return_arrays: bool) -> dict[str, Any]:
     backend = LearnedBackend(k, path, LearnedSettings(threshold=settings.threshold, threads=settings.threads))
     preds, reps, truths, ms = [], [], [], []
     for image, truth in render_frames(settings.profile, settings.frames, settings.seed,
-                                      background=settings.background, light_scale=settings.light_scale):
+                                      background=settings.background, occluder=settings.occluder,
+                                      light_scale=settings.light_scale):
         t0 = time.perf_counter()
         det = backend.detect(image)
         ms.append((time.perf_counter() - t0) * 1e3)
@@ -97,7 +101,7 @@ def _evaluate(settings: EvalSettings, return_arrays: bool) -> dict[str, Any]:
     pred, rep, tru, msa = np.array(preds), np.array(reps), np.array(truths), np.array(ms)
     out = score_predictions(pred, rep, tru, msa)
     out.update(profile=settings.profile, model=str(path), frames=settings.frames, seed=settings.seed,
-               background=settings.background, light_scale=settings.light_scale)
+               background=settings.background, occluder=settings.occluder, light_scale=settings.light_scale)
     err = np.linalg.norm(pred - tru, axis=-1)
     out["per_keypoint_mean_px"] = [float(np.nanmean(e)) if np.isfinite(e).any() else None for e in err.T]
     out["max_px"] = float(np.nanmax(err)) if np.isfinite(err).any() else None
@@ -133,7 +137,8 @@ def format_result(r: dict[str, Any]) -> str:
     def f(x: float | None, spec: str = ".2f") -> str:
         return "-" if x is None else format(x, spec)
     per = ", ".join(f(x) for x in r["per_keypoint_mean_px"])
-    return (f"{r['profile']}: {r['frames']} frames (seed {r['seed']}, {r['background']}, light x{r['light_scale']})\n"
+    return (f"{r['profile']}: {r['frames']} frames (seed {r['seed']}, {r['background']}, occluder {r['occluder']}, "
+            f"light x{r['light_scale']})\n"
             f"  within 5 px {f(r['within5_pct'])} %  within 10 px {f(r['within10_pct'])} %  "
             f"mean {f(r['mean_px'], '.3f')} px  rmse {f(r['rmse_px'], '.3f')} px  max {f(r['max_px'])} px\n"
             f"  detection {f(r['detection_pct'])} %  failure {f(r['failure_pct'])} %  detect p50 "

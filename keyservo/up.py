@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -21,16 +21,17 @@ import zenoh
 from common import keys
 from common.messages import ServoStatus
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
+from common.scene import BACKGROUNDS, OCCLUDERS, Scene, SceneSettings
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.goal import Goal, image_goal, random_goal
 from keyservo.pipeline import Pipeline
 from services.detect.backends import BACKENDS, make_backend
 from services.servo.ibvs import ServoSettings
+from services.track.filters import FILTERS
 
 INPAINT_MODES = ("off", "on", "auto")
-OCCLUDERS = ("none", "small", "large", "moving")
-PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOINTS, keys.SERVO_COMMAND)
+PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.INPAINT_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOINTS,
+                    keys.SERVO_COMMAND)
 
 
 @dataclass
@@ -38,7 +39,9 @@ class UpSettings:
     profile: str = "panda-3j5kp"
     detector: str = "aruco"
     model: str = ""               # learned detector weights; default models/<profile>/detector.pt
-    inpaint: str = "auto"
+    inpaint: str = "auto"         # off | on | auto (repaint only while the detector is unsure); learned detector
+    inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter.pt
+    track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"
     occluder: str = "none"
     seed: int = 1
@@ -60,6 +63,12 @@ class UpSettings:
             raise ValueError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
         if self.occluder not in OCCLUDERS:
             raise ValueError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"--background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        if self.inpaint == "on" and self.detector != "learned":
+            raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
+        if self.track not in FILTERS:
+            raise ValueError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
         if self.duration <= 0:
             raise ValueError("--duration must be positive seconds")
         if self.goal != "random" and not Path(self.goal).is_file():
@@ -75,8 +84,9 @@ class UpSettings:
         return self.detector == "aruco"
 
     @property
-    def inpaint_on(self) -> bool:
-        return self.inpaint == "on" or (self.inpaint == "auto" and self.occluder != "none")
+    def inpaint_mode(self) -> str:
+        """off, on or auto: what runs; the ArUco baseline never inpaints (its markers must stay)."""
+        return "off" if self.detector != "learned" else self.inpaint
 
     def scene(self) -> SceneSettings:
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
@@ -94,13 +104,13 @@ def make_goal(s: UpSettings) -> Goal:
     backend = make_backend(s.detector, len(profile.markers), profile=s.profile, model=s.model)
     if s.goal != "random":
         return image_goal(s.goal, backend, profile)
-    with Scene(s.scene()) as scene:
+    with Scene(replace(s.scene(), occluder="none")) as scene:   # the goal view is unoccluded
         return random_goal(scene, backend, s.seed)
 
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
-    meta = {"profile": s.profile, "detector": s.detector, "inpaint": "on" if s.inpaint_on else "off",
+    meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode, "track": s.track,
             "background": s.background, "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
             "control": json.dumps(list(profile.control)), "active": json.dumps(list(profile.active)),
             "dt": str(1.0 / s.camera_hz), "converge_px": str(ServoSettings().converge_px)}
@@ -123,11 +133,13 @@ def start_services(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_p
     if mcap_path is not None:
         pipe.start("recorder", ["--out", str(mcap_path), "--metadata", json.dumps(meta)])
     pipe.start("robot_sim", prof)
-    if s.inpaint_on:
-        pipe.start("inpaint", [])
-    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if s.inpaint_on else "camera",
+    inpainting = s.inpaint_mode != "off"
+    if inpainting:
+        pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto",
+                               *(["--model", s.inpainter] if s.inpainter else [])])
+    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if inpainting else "camera",
                           *(["--model", s.model] if s.model else [])])
-    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz)])
+    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
     pipe.start("servo", [*prof, "--dt", str(1.0 / s.camera_hz)])
     pipe.wait_ready(session)
     scene_args = ["--background", s.background, "--occluder", s.occluder,

@@ -286,3 +286,100 @@ def test_an_extra_removal_variant_can_be_added_later(tmp_path):
     np.testing.assert_array_equal(cv2.imread(str(out / "removed_telea" / "000001.png")),
                                   cv2.imread(str(out / "images" / "000001.png")))
     assert json.loads((out / "meta.json").read_text())["also_removed"] == ["telea"]
+
+
+# --------------------------------------------------------------------------------------------- occlusion pairs
+
+
+OCC = dict(frames=6, markers="off", occlusion="on", width=160, height=160)
+
+
+def _png_bytes(out) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.suffix in (".png", ".json")
+            and p.name != "meta.json"}
+
+
+@pytest.fixture(scope="module")
+def occ_set(tmp_path_factory):
+    out = tmp_path_factory.mktemp("occ") / "dg"
+    summary = run_datagen(_settings(out, **OCC))
+    return out, summary
+
+
+def test_occlusion_on_writes_pairs_and_masks(occ_set):
+    out, summary = occ_set
+    assert (summary["written"], summary["skipped"]) == (6, 0)
+    assert sorted(p.name for p in out.iterdir()) == ["images", "labels", "meta.json", "occluded", "occluder_masks"]
+    for d in ("images", "occluded", "occluder_masks", "labels"):
+        assert len(list((out / d).iterdir())) == 6, d
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["complete"] and meta["occlusion"] == "on" and meta["render3d_share"] == 0.4
+    assert meta["image_size"] == [160, 160] and meta["markers"] == "off"
+    kinds = set()
+    for fid, lab in _labels(out).items():
+        stem = fid.removesuffix(".json")
+        img = cv2.imread(str(out / "images" / f"{stem}.png"))
+        occ = cv2.imread(str(out / "occluded" / f"{stem}.png"))
+        mask = cv2.imread(str(out / "occluder_masks" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert img.shape == occ.shape == (160, 160, 3) and mask.shape == (160, 160) and mask.dtype == np.uint8
+        assert set(np.unique(mask)) <= {0, 255}
+        np.testing.assert_array_equal(mask == 255, (occ != img).any(axis=2))   # 255 exactly where it changed
+        assert mask.any()                                                      # every frame is occluded
+        assert lab["occlusion"] in ("render3d", "object", "shapes", "fragment")
+        assert lab["occluded_share"] == pytest.approx((mask > 0).mean(), abs=1e-5)
+        assert lab["image_rgb"] == f"images/{stem}.png"
+        kinds.add(lab["occlusion"])
+    assert "render3d" in kinds and len(kinds) >= 2                             # seed 0: both 3D and 2D frames
+    ds = load_dataset(out)                                                     # images/ stays the clean set
+    for s in ds:
+        np.testing.assert_allclose(s.keypoints, s.truth, atol=1e-3)
+
+
+def test_occlusion_images_are_the_unoccluded_render(occ_set, tmp_path):
+    out, _ = occ_set
+    plain = tmp_path / "plain"
+    run_datagen(_settings(plain, frames=6, markers="off", width=160, height=160))
+    for i in range(6):
+        a = cv2.imread(str(out / "images" / f"{i:06d}.png"))
+        b = cv2.imread(str(plain / "images" / f"{i:06d}.png"))
+        np.testing.assert_array_equal(a, b)                                    # no pool occluder leaks into images/
+
+
+def test_occlusion_resume_skips_and_redoes_frames_byte_identically(occ_set, tmp_path):
+    import shutil
+
+    src, _ = occ_set
+    out = tmp_path / "dg"
+    shutil.copytree(src, out)
+    before = _png_bytes(out)
+    again = run_datagen(_settings(out, **OCC))
+    assert (again["written"], again["skipped"]) == (0, 6)
+    assert _png_bytes(out) == before
+    labels = _labels(out)
+    redo = [int(n[:6]) for n, lab in labels.items() if lab["occlusion"] == "render3d"][:1] + \
+        [int(n[:6]) for n, lab in labels.items() if lab["occlusion"] != "render3d"][:1]
+    assert len(redo) == 2
+    (out / "occluded" / f"{redo[0]:06d}.png").unlink()          # a 3D frame missing its occluded image
+    (out / "labels" / f"{redo[1]:06d}.json").unlink()           # a 2D frame missing its label
+    third = run_datagen(_settings(out, **OCC))
+    assert (third["written"], third["skipped"]) == (2, 4)
+    assert _png_bytes(out) == before                            # the same draws, whatever ran before
+    with pytest.raises(DatagenError, match="render3d_share"):
+        run_datagen(_settings(out, **OCC, render3d_share=0.9))   # other occlusion settings: a new --out
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--occlusion", "on", "--markers", "on"], "--markers off"),
+    (["--occlusion", "on"], "--markers off"),                  # markers are on by default
+    (["--occlusion", "on", "--markers", "off", "--occluder", "small"], "--occluder none"),
+    (["--occlusion", "maybe", "--markers", "off"], "choose on or off"),
+    (["--markers", "off", "--occlusion", "on", "--render3d-share", "1.5"], "--render3d-share"),
+    (["--markers", "off", "--background", "white"], "--background"),
+])
+def test_bad_occlusion_settings_give_one_line_errors(argv, words, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        datagen.main([*FAST, "--out", str(tmp_path / "x")] + argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()                        # rejected before anything is written

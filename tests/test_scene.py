@@ -50,16 +50,32 @@ def panda() -> Scene:
 # ---- settings
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(background="clutter"), "not implemented yet"),
     (dict(background="white"), "choose one of"),
-    (dict(occluder="small"), "not implemented yet"),
     (dict(occluder="huge"), "choose one of"),
+    (dict(occluder_pool=17), "occluder_pool"),
+    (dict(occluder_pool=-1), "occluder_pool"),
+    (dict(occluder_pool=2.0), "occluder_pool"),
     (dict(light_scale=-1.0), "light_scale"),
     (dict(width=4), "width and height"),
 ])
 def test_bad_settings_raise_scene_error(kwargs: dict[str, object], message: str) -> None:
     with pytest.raises(SceneError, match=message):
         SceneSettings(**kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(background="clutter"),
+    dict(occluder="small"),
+    dict(occluder="large"),
+    dict(occluder="moving"),
+    dict(occluder_pool=0),
+    dict(occluder_pool=16),
+    dict(background="clutter", occluder="large", occluder_pool=3, seed=5),
+])
+def test_clutter_occluders_and_pool_are_valid_settings(kwargs: dict[str, object]) -> None:
+    s = SceneSettings(**kwargs)  # type: ignore[arg-type]
+    for k, v in kwargs.items():
+        assert getattr(s, k) == v
 
 
 def test_unknown_profile_raises_profile_error() -> None:
@@ -238,3 +254,110 @@ def test_sample_goal_is_valid_and_deterministic(profile: str) -> None:
 def test_sample_goal_gives_up_with_advice(planar: Scene) -> None:
     with pytest.raises(SceneError, match="no goal"):
         sample_goal(planar, np.random.default_rng(0), min_step_px=5000, max_step_px=6000, tries=20)
+
+
+# ---- occluders and clutter (160 x 160, planar3, no plates: fast)
+
+SMALL = dict(profile="planar3", width=160, height=160, markers=False)
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels where two BGR images differ in any channel."""
+    return (a != b).any(axis=2)
+
+
+@pytest.fixture(scope="module")
+def plain_small() -> Scene:
+    with Scene(SceneSettings(**SMALL)) as scene:
+        yield scene
+
+
+@pytest.mark.parametrize("occluder", ["small", "large"])
+def test_static_occluders_show_in_the_image_but_not_in_the_truth(occluder: str, plain_small: Scene) -> None:
+    q = np.array([0.3, 0.5, -0.4])
+    plain_small.set_q(q)
+    with Scene(SceneSettings(**SMALL, occluder=occluder)) as scene:
+        scene.set_q(q)
+        on, off = scene.render(), scene.render(occluders=False)
+        assert _changed(on, off).mean() > 0.005                         # the occluders are drawn
+        np.testing.assert_array_equal(scene.truth(), plain_small.truth())   # the truth ignores them
+        np.testing.assert_array_equal(scene.jacobian(), plain_small.jacobian())
+        np.testing.assert_array_equal(off, plain_small.render())         # hidden: the occluder-free scene
+        assert not scene.in_collision()                                   # visual-only: no contacts
+        np.testing.assert_array_equal(scene.render(), on)                 # occluders=False was for one frame
+    plain_small.set_q(plain_small.profile.home)
+
+
+def test_large_occluders_hide_more_than_small_ones() -> None:
+    share = {}
+    for occluder in ("small", "large"):
+        with Scene(SceneSettings(**SMALL, occluder=occluder)) as scene:
+            share[occluder] = _changed(scene.render(), scene.render(occluders=False)).mean()
+    assert share["large"] > 2 * share["small"] > 0
+
+
+def test_moving_occluder_moves_with_time_and_static_sets_do_not() -> None:
+    with Scene(SceneSettings(**SMALL, occluder="moving")) as scene:
+        at0 = scene.render()
+        scene.set_time(2.0)                                              # a quarter period: the far end
+        at2 = scene.render()
+        assert _changed(at0, at2).mean() > 0.01
+        off = scene.render(occluders=False)
+        assert _changed(at2, off).any()                                  # still drawn at t = 2
+        scene.set_time(0.0)
+        np.testing.assert_array_equal(scene.render(), at0)               # a pure function of t
+    with Scene(SceneSettings(**SMALL, occluder="small")) as scene:
+        before, pos = scene.render(), scene.model.geom_pos.copy()
+        scene.set_time(2.0)
+        np.testing.assert_array_equal(scene.model.geom_pos, pos)
+        np.testing.assert_array_equal(scene.render(), before)
+
+
+def test_randomize_occluders_needs_a_pool(plain_small: Scene) -> None:
+    with pytest.raises(SceneError, match="occluder_pool"):
+        plain_small.randomize_occluders(np.random.default_rng(0), np.array([[80.0, 80.0]]))
+
+
+def test_randomize_occluders_is_deterministic_and_lands_on_the_anchors() -> None:
+    with Scene(SceneSettings(**SMALL, occluder_pool=4)) as scene:
+        clean = scene.render()
+        np.testing.assert_array_equal(clean, scene.render(occluders=False))    # the pool starts hidden
+        truth = scene.truth()
+        images = {}
+        for seed in (3, 4, 3):
+            n = scene.randomize_occluders(np.random.default_rng(seed), truth)
+            assert 1 <= n <= 4
+            img = scene.render()
+            if seed in images:
+                np.testing.assert_array_equal(img, images[seed][1])       # same rng state, same image
+                assert n == images[seed][0]
+            images[seed] = (n, img)
+            np.testing.assert_array_equal(scene.render(occluders=False), clean)
+            np.testing.assert_array_equal(scene.truth(), truth)
+        assert _changed(images[3][1], images[4][1]).any()
+        for anchor in ((30.0, 30.0), (130.0, 120.0)):
+            for seed in (0, 1, 2):
+                n = scene.randomize_occluders(np.random.default_rng(seed), np.array([anchor]))
+                pool = [scene.model.geom(f"pool{k}").id for k in range(4)]
+                hidden = scene.model.geom_pos[pool[n:]]
+                np.testing.assert_array_equal(hidden, np.tile([0.0, 0.0, -50.0], (4 - n, 1)))
+                ys, xs = np.nonzero(_changed(scene.render(), clean))
+                d = np.hypot(xs - anchor[0], ys - anchor[1])
+                assert len(d) and d.min() <= 16 and d.max() <= 0.6 * 160, (anchor, seed)
+
+
+def test_clutter_background_fills_the_frame_and_follows_the_seed(plain_small: Scene) -> None:
+    plain_small.set_q(plain_small.profile.home)
+    black = plain_small.render()
+    assert (black.max(axis=2) == 0).mean() > 0.5                          # the black backdrop, for contrast
+    renders = []
+    for seed in (1, 1, 2):
+        with Scene(SceneSettings(**SMALL, background="clutter", seed=seed)) as scene:
+            renders.append(scene.render())
+            np.testing.assert_array_equal(scene.truth(), plain_small.truth())
+            np.testing.assert_array_equal(scene.render(occluders=False), renders[-1])   # clutter is no occluder
+    a, b, c = renders
+    assert (a.max(axis=2) > 0).mean() > 0.5
+    assert len(np.unique(a.reshape(-1, 3), axis=0)) > 50                 # textured, not one flat colour
+    np.testing.assert_array_equal(a, b)
+    assert _changed(a, c).mean() > 0.2

@@ -8,6 +8,7 @@ import pytest
 from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
 from services.track.filters import (
     FILTERS,
+    KALMAN_FILTERS,
     InvalidCovariance,
     InvalidFilter,
     InvalidGate,
@@ -41,7 +42,7 @@ def test_transition_matches_its_finite_difference_jacobian() -> None:
 def test_the_three_filters_agree_on_a_linear_model() -> None:
     truth = np.array([100.0, 200.0]) + np.outer(np.arange(40), [2.0, -1.5])
     outs = {}
-    for kind in FILTERS:
+    for kind in KALMAN_FILTERS:
         tr = KeypointTracker(1, TrackSettings(filter=kind))
         r = np.random.default_rng(3)
         outs[kind] = np.array([tr.update(p[None] + _noise(r, (1, 2)), np.ones(1, bool)).xy[0] for p in truth])
@@ -49,7 +50,7 @@ def test_the_three_filters_agree_on_a_linear_model() -> None:
     np.testing.assert_allclose(outs["ekf"], outs["kf"], atol=1e-6)
 
 
-@pytest.mark.parametrize("kind", FILTERS)
+@pytest.mark.parametrize("kind", KALMAN_FILTERS)
 def test_constant_velocity_keypoint_is_tracked_with_small_lag(kind: str) -> None:
     rng = np.random.default_rng(0)
     v = np.array([30.0, -20.0])                     # px/s
@@ -181,6 +182,12 @@ def test_reset_forgets_everything() -> None:
 
 @pytest.mark.parametrize("kwargs, error", [
     ({"filter": "pf"}, InvalidFilter),
+    ({"filter": "HOLD"}, InvalidFilter),
+    ({"min_confidence": -0.1}, InvalidGate),
+    ({"min_confidence": 1.01}, InvalidGate),
+    ({"min_confidence": float("nan")}, InvalidGate),
+    ({"min_confidence": True}, InvalidGate),
+    ({"min_confidence": "0.5"}, InvalidGate),
     ({"dt": 0.0}, InvalidTimestep),
     ({"dt": float("nan")}, InvalidTimestep),
     ({"gate_px": -1.0}, InvalidGate),
@@ -203,3 +210,136 @@ def test_wrong_shapes_raise() -> None:
         tr.update(np.zeros((2, 2)), np.ones(2, bool))
     with pytest.raises(InvalidMeasurement):
         KeypointTracker(0, TrackSettings())
+    for bad in (np.ones(2), np.ones((3, 1)), np.ones(4)):
+        with pytest.raises(InvalidMeasurement):
+            tr.update(np.zeros((3, 2)), np.ones(3, bool), bad)
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_every_filter_and_min_confidence_edges_are_valid_settings(kind: str) -> None:
+    assert "hold" in FILTERS
+    assert TrackSettings(filter=kind).filter == kind
+    assert TrackSettings(filter=kind).min_confidence == 0.0
+    assert TrackSettings(min_confidence=1).min_confidence == 1.0
+    assert isinstance(TrackSettings(min_confidence=1).min_confidence, float)
+
+
+# --- confidence (every mode) --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_a_low_confidence_detection_is_treated_as_missing(kind: str) -> None:
+    tr = KeypointTracker(2, TrackSettings(filter=kind, min_confidence=0.5))
+    base = np.array([[100.0, 100.0], [200.0, 100.0]])
+    for _ in range(5):
+        tr.update(base, np.ones(2, bool), np.array([0.9, 0.9]))
+    # keypoint 1 confident enough only at the threshold; keypoint 0 below it, and its detection moved
+    res = tr.update(base + [[5.0, 0.0], [0.0, 0.0]], np.ones(2, bool), np.array([0.49, 0.5]))
+    assert res.status[0] == KP_PREDICTED and res.status[1] == KP_MEASURED
+    assert abs(res.xy[0, 0] - 100.0) < 0.5                  # the 5 px move was not taken
+    # below threshold the very first detection does not initialise either
+    tr2 = KeypointTracker(1, TrackSettings(filter=kind, min_confidence=0.5))
+    res = tr2.update(np.array([[1.0, 2.0]]), np.ones(1, bool), np.array([0.2]))
+    assert res.status[0] == KP_MISSING and not res.visible[0]
+    # NaN confidence: not confident when a threshold is set
+    res = tr.update(base, np.ones(2, bool), np.array([np.nan, 0.9]))
+    assert res.status[0] == KP_PREDICTED and res.status[1] == KP_MEASURED
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_without_min_confidence_any_confidence_is_accepted(kind: str) -> None:
+    tr = KeypointTracker(1, TrackSettings(filter=kind))
+    tr.update(np.array([[10.0, 10.0]]), np.ones(1, bool), np.array([0.0]))
+    res = tr.update(np.array([[11.0, 10.0]]), np.ones(1, bool), np.array([0.01]))
+    assert res.status[0] == KP_MEASURED
+    res = tr.update(np.array([[12.0, 10.0]]), np.ones(1, bool))       # None: all confident
+    assert res.status[0] == KP_MEASURED
+
+
+# --- hold (the origami refinement) --------------------------------------------------------------------
+
+
+def _hold(n: int = 1, **kw: object) -> KeypointTracker:
+    return KeypointTracker(n, TrackSettings(filter="hold", **kw))  # type: ignore[arg-type]
+
+
+def test_hold_keeps_the_last_estimate_through_a_gap_and_ignores_neighbours() -> None:
+    """Both keypoints move at 30 px/s; keypoint 1 vanishes for 5 frames. It stays exactly at its last
+    detection with zero velocity (no prediction, no neighbour velocity), then is re-accepted."""
+    rng = np.random.default_rng(8)
+    v = np.array([30.0, 0.0])
+    tr = _hold(2)
+    dets = []
+    for k in range(20):
+        det = np.array([[100.0, 100.0], [140.0, 100.0]]) + v * k * DT + _noise(rng, (2, 2))
+        dets.append(det)
+        vis = np.array([True, not 10 <= k < 15])
+        res = tr.update(det, vis)
+        assert res.status[0] == KP_MEASURED
+        np.testing.assert_array_equal(res.xy[0], det[0])
+        if k == 0:
+            np.testing.assert_array_equal(res.velocity, 0.0)
+        else:
+            np.testing.assert_allclose(res.velocity[0], (det[0] - dets[k - 1][0]) / DT)
+        if 10 <= k < 15:
+            assert res.status[1] == KP_PREDICTED and res.visible[1]
+            np.testing.assert_array_equal(res.xy[1], dets[9][1])
+            np.testing.assert_array_equal(res.velocity[1], 0.0)
+        else:
+            assert res.status[1] == KP_MEASURED
+            np.testing.assert_array_equal(res.xy[1], det[1])
+        if k == 15:  # 6 frames since the last acceptance, 18 px away: within the gate
+            np.testing.assert_allclose(res.velocity[1], (det[1] - dets[9][1]) / (6 * DT))
+
+
+def test_hold_rejects_a_50px_outlier_and_holds() -> None:
+    tr = _hold()
+    tr.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    tr.update(np.array([[102.0, 100.0]]), np.ones(1, bool))
+    res = tr.update(np.array([[152.0, 100.0]]), np.ones(1, bool))
+    assert res.status[0] == KP_GATED and res.visible[0]
+    np.testing.assert_array_equal(res.xy[0], [102.0, 100.0])
+    np.testing.assert_array_equal(res.velocity[0], 0.0)
+    res = tr.update(np.array([[106.0, 100.0]]), np.ones(1, bool))   # back on track: accepted
+    assert res.status[0] == KP_MEASURED
+    np.testing.assert_array_equal(res.xy[0], [106.0, 100.0])
+    np.testing.assert_allclose(res.velocity[0], [4.0 / (2 * DT), 0.0])
+
+
+def test_hold_accepts_a_displacement_within_the_gate_only() -> None:
+    tr = _hold(gate_px=20.0)
+    tr.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    res = tr.update(np.array([[112.0, 116.0]]), np.ones(1, bool))     # 20 px: on the gate, accepted
+    assert res.status[0] == KP_MEASURED
+    np.testing.assert_array_equal(res.xy[0], [112.0, 116.0])
+    np.testing.assert_allclose(res.velocity[0], [120.0, 160.0])
+    res = tr.update(np.array([[112.0, 136.5]]), np.ones(1, bool))     # 20.5 px: gated
+    assert res.status[0] == KP_GATED
+    np.testing.assert_array_equal(res.xy[0], [112.0, 116.0])
+
+
+def test_hold_lock_out_escape() -> None:
+    """The keypoint jumps 60 px and stays: gated ``reacquire_frames − 1`` times, then re-initialised at
+    the detection. Outliers that are not self-consistent never are."""
+    settings = TrackSettings(filter="hold", reacquire_frames=3)
+    tr = KeypointTracker(1, settings)
+    for k in range(3):
+        tr.update(np.array([[100.0 + k, 100.0]]), np.ones(1, bool))
+    statuses = []
+    for k in range(6):
+        res = tr.update(np.array([[162.0 + k, 100.0]]), np.ones(1, bool))
+        statuses.append(int(res.status[0]))
+        if k < 2:
+            np.testing.assert_array_equal(res.xy[0], [102.0, 100.0])
+        else:
+            np.testing.assert_array_equal(res.xy[0], [162.0 + k, 100.0])
+        if k == 2:
+            np.testing.assert_allclose(res.velocity[0], [1.0 / DT, 0.0])
+    assert statuses == [KP_GATED, KP_GATED] + [KP_MEASURED] * 4
+    # scattered outliers, each > gate from the one before: held for good
+    tr = KeypointTracker(1, settings)
+    tr.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    for k in range(10):
+        res = tr.update(np.array([[160.0 + 40.0 * (k % 2), 100.0]]), np.ones(1, bool))
+        assert res.status[0] == KP_GATED
+        np.testing.assert_array_equal(res.xy[0], [100.0, 100.0])

@@ -32,7 +32,8 @@ class CameraSettings:
     markers: bool = True
     background: str = "black"
     light_scale: float = 1.0
-    occluder: str = "none"
+    occluder: str = "none"    # none | small | large | moving (the moving one follows seq / rate_hz)
+    scene_seed: int = 0       # the clutter background's layout
     source: str = ""          # video backend: a file path or a device index such as "0"
     loop: bool = False        # video backend: rewind at the end of a file
 
@@ -47,7 +48,7 @@ class CameraSettings:
 
     def scene_settings(self) -> SceneSettings:
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
-                             light_scale=self.light_scale, occluder=self.occluder)
+                             light_scale=self.light_scale, occluder=self.occluder, seed=self.scene_seed)
 
 
 class SimCamera:
@@ -72,6 +73,7 @@ class SimCamera:
         t_capture = time.time_ns()
         by_name = dict(zip(self.state.names, self.state.q))
         self.scene.set_q(np.array([by_name[j] for j in self.profile.joints]))
+        self.scene.set_time(self.seq / self.settings.rate_hz)
         image = self.scene.render()
         self.seq += 1
         stamps = {"capture": t_capture}

@@ -314,7 +314,7 @@ class LearnedSettings:
             raise ModelError(f"threads must be a positive integer, got {self.threads!r}")
 
 
-def fuse_batchnorm(model: HeatmapModel) -> HeatmapModel:
+def fuse_batchnorm(model: nn.Module) -> nn.Module:
     """An eval-mode copy in which every Conv2d followed by a BatchNorm2d is one Conv2d.
 
     With BN(z) = γ (z − μ) / √(σ² + ε) + β the fused weights are W' = W γ/√(σ² + ε) and

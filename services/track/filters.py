@@ -1,4 +1,4 @@
-"""Per-keypoint tracking: one Kalman filter per keypoint, an outlier gate and neighbour-velocity substitutes.
+"""Per-keypoint tracking: one filter per keypoint, an outlier gate and neighbour-velocity substitutes.
 
 Model (the paper, Sec. "Estimating Missing and Inaccurate Keypoints Using UKF"). Each keypoint has the
 state s = [x, y, vx, vy, ax, ay] (px, px/s, px/s²) and a constant-acceleration transition over Δt::
@@ -14,9 +14,12 @@ R = diag(.1, .1, 30, 30), Δt = 1/loop rate.
 Three filters share that model: ``ukf`` (default; filterpy ``UnscentedKalmanFilter`` with
 ``MerweScaledSigmaPoints``), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman
 filter whose Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is
-linear the three agree to rounding; the UKF is the paper's choice and the default.
+linear the three agree to rounding; the UKF is the paper's choice and the default. A fourth mode,
+``hold``, has no model (below).
 
-Per frame, for every keypoint already seen: predict, then
+A detection counts when it is flagged visible, finite and confident, c ≥ ``min_confidence`` (every
+mode; an unknown, NaN confidence counts only when ``min_confidence`` is 0). Any other detection is
+treated as missing. Per frame, for every keypoint already seen: predict, then
 
 1. **Gate.** A detection is accepted when it lies within ``gate_px`` of the reference position, else
    it is *gated* (rejected). The reference is the last accepted position when the previous frame was
@@ -37,9 +40,17 @@ Per frame, for every keypoint already seen: predict, then
    ``KP_PREDICTED`` for a missing one. With the paper's R (velocity variance 30) the substitute's
    velocity follows its neighbours' with a time constant of a few frames.
 
+**Hold** (``filter="hold"``; the paper's origami-arm refinement: no motion model, no Kalman filter).
+The estimate is the last accepted detection. With x̂ₖ₋₁ the previous estimate and zₖ the detection::
+
+    x̂ₖ = zₖ     if zₖ counts and ‖zₖ − x̂ₖ₋₁‖ ≤ gate_px      (KP_MEASURED)
+    x̂ₖ = x̂ₖ₋₁   otherwise                                    (KP_GATED, or KP_PREDICTED if missing)
+
+The velocity is (zₖ − x̂ₖ₋₁)/(n·Δt) on acceptance (n frames since the last one) and 0 while held. The
+lock-out escape (2) applies unchanged; there is no substitute (3): a held keypoint does not move.
+
 A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
 first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
-A detection flagged visible but not finite is treated as missing.
 """
 
 from __future__ import annotations
@@ -52,7 +63,8 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigma
 
 from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
 
-FILTERS = ("ukf", "kf", "ekf")
+KALMAN_FILTERS = ("ukf", "kf", "ekf")
+FILTERS = (*KALMAN_FILTERS, "hold")
 DIM_X, DIM_Z = 6, 4
 
 
@@ -69,7 +81,7 @@ class InvalidTimestep(TrackError):
 
 
 class InvalidGate(TrackError):
-    """``gate_px`` or ``reacquire_frames`` is out of range."""
+    """``gate_px``, ``reacquire_frames`` or ``min_confidence`` is out of range."""
 
 
 class InvalidCovariance(TrackError):
@@ -81,7 +93,7 @@ class InvalidSigmaPoints(TrackError):
 
 
 class InvalidMeasurement(TrackError):
-    """``xy`` or ``visible`` has the wrong shape."""
+    """``xy``, ``visible`` or ``confidence`` has the wrong shape."""
 
 
 @dataclass
@@ -92,6 +104,9 @@ class TrackSettings:
     β = 2 (optimal for Gaussians), κ = 0. For a linear model any valid choice gives the KF answer;
     α = 0.1 keeps the centre weight W₀ = 1 − 1/α² ≈ −99 moderate (α = 1e-3 gives ≈ −10⁶ and loses
     precision in P).
+
+    ``min_confidence`` in [0, 1]: a detection less confident than this is treated as missing (every
+    mode). ``p0`` … ``kappa`` are unused by ``hold``.
     """
 
     filter: str = "ukf"
@@ -104,6 +119,7 @@ class TrackSettings:
     beta: float = 2.0
     kappa: float = 0.0
     reacquire_frames: int = 5
+    min_confidence: float = 0.0
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
@@ -116,6 +132,9 @@ class TrackSettings:
                 or self.reacquire_frames < 2:
             raise InvalidGate(f"reacquire_frames {self.reacquire_frames!r} must be an int >= 2 "
                               "(1 would accept every outlier)")
+        if not (_finite_number(self.min_confidence) and 0.0 <= float(self.min_confidence) <= 1.0):
+            raise InvalidGate(f"min_confidence {self.min_confidence!r} must be a number in [0, 1]")
+        self.min_confidence = float(self.min_confidence)
         for name, n in (("p0", DIM_X), ("q", DIM_X), ("r", DIM_Z)):
             val = tuple(getattr(self, name))
             if len(val) != n or not all(_positive(v) for v in val):
@@ -130,9 +149,13 @@ class TrackSettings:
             raise InvalidSigmaPoints(f"kappa {self.kappa!r} must be > -{DIM_X}; 0 or {3 - DIM_X} are usual")
 
 
-def _positive(v: object) -> bool:
+def _finite_number(v: object) -> bool:
     return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) \
-        and bool(np.isfinite(v)) and float(v) > 0  # type: ignore[arg-type]
+        and bool(np.isfinite(v))  # type: ignore[arg-type]
+
+
+def _positive(v: object) -> bool:
+    return _finite_number(v) and float(v) > 0  # type: ignore[arg-type]
 
 
 def transition_matrix(dt: float) -> np.ndarray:
@@ -164,6 +187,8 @@ def _measurement_jacobian(s: np.ndarray) -> np.ndarray:
 
 class KeypointFilter:
     """One keypoint's filter: a thin adapter giving ukf/kf/ekf the same init/predict/update."""
+
+    substitutes = True  # a gated or missing keypoint is updated with the neighbour-velocity substitute
 
     def __init__(self, settings: TrackSettings) -> None:
         self.kind = settings.filter
@@ -224,6 +249,39 @@ class KeypointFilter:
         self._f.P = 0.5 * (p + p.T)
 
 
+class HoldFilter:
+    """``hold``: no model; the state is the last accepted detection, with zero velocity while held.
+
+    Same interface as :class:`KeypointFilter`; ``update`` takes z = [x, y, vx, vy] as the new state.
+    """
+
+    substitutes = False  # held, not moved by neighbours
+
+    def __init__(self, settings: TrackSettings) -> None:
+        self._s = np.full(DIM_X, np.nan)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._s.copy()
+
+    def init(self, xy: np.ndarray, v: np.ndarray | None = None) -> None:
+        self._s = np.zeros(DIM_X)
+        self.update(np.concatenate([xy, np.zeros(2) if v is None else v]))
+
+    def predict(self) -> np.ndarray:
+        """The held state: same position, zero velocity."""
+        self._s[2:] = 0.0
+        return self.x
+
+    def update(self, z: np.ndarray) -> None:
+        self._s[:DIM_Z] = np.asarray(z, float)
+
+
+def make_filter(settings: TrackSettings) -> KeypointFilter | HoldFilter:
+    """The per-keypoint filter ``settings.filter`` names."""
+    return HoldFilter(settings) if settings.filter == "hold" else KeypointFilter(settings)
+
+
 @dataclass
 class TrackResult:
     """One frame's tracker output for K keypoints.
@@ -240,7 +298,7 @@ class TrackResult:
 
 
 class KeypointTracker:
-    """K independent keypoint filters with the outlier gate and neighbour-velocity substitutes.
+    """K independent keypoint filters with the outlier gate and (Kalman modes) neighbour-velocity substitutes.
 
     See the module docstring for the model and the per-frame rules.
     """
@@ -255,22 +313,28 @@ class KeypointTracker:
     def reset(self) -> None:
         """Forget every keypoint (all filters uninitialised)."""
         k = self.n
-        self._filters = [KeypointFilter(self.settings) for _ in range(k)]
+        self._filters = [make_filter(self.settings) for _ in range(k)]
         self._seen = np.zeros(k, bool)
         self._last_acc = np.full((k, 2), np.nan)      # last accepted position
         self._age = np.zeros(k, int)                  # frames since the last accepted position
         self._last_raw = np.full((k, 2), np.nan)      # previous frame's detection (NaN if none)
         self._gated_run = np.zeros(k, int)            # consecutive self-consistent gated detections
 
-    def update(self, xy: np.ndarray, visible: np.ndarray) -> TrackResult:
-        """Advance every filter one frame with detections ``xy`` (K, 2) px and flags ``visible`` (K,)."""
+    def update(self, xy: np.ndarray, visible: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
+        """Advance every filter one frame with detections ``xy`` (K, 2) px, flags ``visible`` (K,) and
+        ``confidence`` (K,) in [0, 1] (None: all confident)."""
         xy = np.asarray(xy, float)
         visible = np.asarray(visible)
         if xy.shape != (self.n, 2) or visible.shape != (self.n,):
             raise InvalidMeasurement(f"xy {xy.shape} / visible {visible.shape}: expected ({self.n}, 2) / "
                                      f"({self.n},); build the tracker with the stream's keypoint count")
-        visible = visible.astype(bool) & np.isfinite(xy).all(axis=1)
         s = self.settings
+        visible = visible.astype(bool) & np.isfinite(xy).all(axis=1)
+        if confidence is not None:
+            conf = np.asarray(confidence, float)
+            if conf.shape != (self.n,):
+                raise InvalidMeasurement(f"confidence {conf.shape}: expected ({self.n},)")
+            visible &= np.nan_to_num(conf, nan=0.0) >= s.min_confidence
         k = self.n
         status = np.full(k, KP_MISSING, np.uint8)
         prior = np.full((k, DIM_X), np.nan)
@@ -312,10 +376,11 @@ class KeypointTracker:
 
         substitute = self._seen & (status != KP_MEASURED)
         for i in np.flatnonzero(substitute):
-            v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas)
-            if v_nb is None:
-                v_nb = prior[i, 2:4]
-            self._filters[i].update(np.concatenate([prior[i, :2], v_nb]))
+            if self._filters[i].substitutes:
+                v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas)
+                if v_nb is None:
+                    v_nb = prior[i, 2:4]
+                self._filters[i].update(np.concatenate([prior[i, :2], v_nb]))
             if status[i] == KP_MISSING:
                 status[i] = KP_PREDICTED
 

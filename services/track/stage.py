@@ -37,7 +37,7 @@ class TrackStage:
         if kp.seq < self._last_seq - 100:  # the camera restarted: a new stream
             self.tracker.reset()
         self._last_seq = kp.seq
-        res = self.tracker.update(kp.xy, kp.visible)
+        res = self.tracker.update(kp.xy, kp.visible, kp.confidence)
         out = Keypoints(seq=kp.seq, stamps=dict(kp.stamps), kind="track", xy=res.xy, visible=res.visible,
                         confidence=kp.confidence, status=res.status)
         out.stamp("track")

@@ -1,0 +1,450 @@
+"""``keyservo train inpainter``: the mask-free occlusion inpainter, trained as a WGAN-GP with an L1 term.
+
+Data: a ``keyservo datagen --markers off --occlusion on`` folder: ``occluded/`` (input),
+``images/`` (the clean target) and ``occluder_masks/``, all resized to S x S (``cv2.INTER_AREA``)
+and scaled to [−1, 1]. Every 20th frame is held out. A training sample is the stored pair, or
+(``p_fresh``) a fresh 2D overlay on the clean image (:func:`keyservo.occlusion.occlude`), or
+(``p_identity``) the clean image itself, so that the network learns to leave an unoccluded frame
+alone. The draws of step ``t`` come from ``default_rng([seed, t])``.
+
+Losses (G the generator, D the critic, x the occluded input, y the clean target, M the occluder
+mask, x̂ = ε y + (1 − ε) G(x) with ε ~ U(0, 1) per sample)::
+
+    L_D = E[D(G(x))] − E[D(y)] + λ E[(‖∇D(x̂)‖₂ − 1)²]                    (λ = 10)
+    L_G = −w_adv E[D(G(x))] + w_l1 E|G(x) − y| + w_hole Σ M |G(x) − y| / Σ M
+
+RMSprop (lr 1e-4) for both, batch 4, ``n_critic`` = 5 critic steps per generator step. The paper
+prints only the adversarial terms; paired data needs the L1 terms. The CPU recipe starts with
+``l1_steps`` generator steps on the L1 terms alone (no critic, Adam at ``lr_l1`` = 1e-3), which
+gets the U-Net to the identity plus a fill quickly (RMSprop at the paper's 1e-4 reached 6.5 dB
+on clean frames after 80 steps, against 12.4 dB at 1e-3), then trains adversarially as the paper
+does. A checkpoint (both networks, both
+optimisers, the step, the history) is written every ``checkpoint_every`` steps; ``--resume``
+continues from it and gives the same weights as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shlex
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from common.dataset import atomic_torch_save
+from keyservo.marker_inpaint import count_parameters, psnr_from_mse
+from services.inpaint.attention_unet import AttentionUNet, Critic, CriticConfig, GeneratorConfig, save_generator
+
+DEFAULT_WEIGHTS = Path("models/occlusion_inpainter.pt")
+VAL_EVERY = 20
+
+
+class TrainInpainterError(ValueError):
+    """Bad training settings, data folder or checkpoint."""
+
+
+@dataclass(frozen=True)
+class InpainterTrainConfig:
+    name: str = "cpu"
+    input_size: int = 256
+    widths: tuple[int, ...] = GeneratorConfig().widths
+    bottleneck: int = GeneratorConfig().bottleneck
+    critic_widths: tuple[int, ...] = CriticConfig().widths
+    steps: int = 3800               # generator steps
+    l1_steps: int = 3000            # of which the first ones use the L1 terms only
+    batch: int = 4
+    n_critic: int = 5
+    lr: float = 1e-4
+    lr_l1: float = 1e-3             # Adam lr of the L1-only warm-up
+    gp_lambda: float = 10.0
+    w_adv: float = 1.0
+    w_l1: float = 100.0
+    w_hole: float = 100.0
+    p_fresh: float = 0.3
+    p_identity: float = 0.1
+    max_frames: int = 0             # 0: every frame
+    checkpoint_every: int = 100
+    val_frames: int = 100
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or not 0 <= self.l1_steps or self.batch < 1 or self.n_critic < 1:
+            raise TrainInpainterError("need steps >= 0, l1_steps >= 0, batch >= 1, n_critic >= 1")
+        if not (self.lr > 0 and self.gp_lambda >= 0 and 0 <= self.p_fresh + self.p_identity <= 1):
+            raise TrainInpainterError("need lr > 0, gp_lambda >= 0 and p_fresh + p_identity in [0, 1]")
+        if not 1 <= self.threads <= 64:
+            raise TrainInpainterError(f"threads must be positive, got {self.threads}")
+        self.generator_config()
+        CriticConfig(tuple(self.critic_widths))
+
+    def generator_config(self) -> GeneratorConfig:
+        return GeneratorConfig(input_size=self.input_size, widths=tuple(self.widths), bottleneck=self.bottleneck)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["widths"], d["critic_widths"] = list(self.widths), list(self.critic_widths)
+        return d
+
+
+CONFIGS: dict[str, InpainterTrainConfig] = {
+    # the paper's setting: widths as in Oktay et al.'s Attention U-Net, adversarial from the first step
+    "paper": InpainterTrainConfig(name="paper", widths=(32, 64, 128, 256, 512, 512, 512, 512), bottleneck=512,
+                                  critic_widths=(64, 128, 256, 512, 512), steps=100_000, l1_steps=0,
+                                  checkpoint_every=1000, threads=2),
+    # the committed weights: about 45 minutes on one core of this 2-core CPU
+    "cpu": InpainterTrainConfig(),
+    # seconds: the test suite's recipe
+    "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
+                                  critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,
+                                  checkpoint_every=3, val_frames=4),
+}
+
+
+# --------------------------------------------------------------------------------------------- data
+
+
+@dataclass
+class PairSet:
+    """Frames at S x S: occluded inputs, clean targets (uint8 BGR) and occluder masks (bool)."""
+
+    occluded: np.ndarray
+    clean: np.ndarray
+    masks: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.clean)
+
+
+def _read(path: Path, size: int, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise TrainInpainterError(f"cannot read {path}")
+    return cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def load_pairs(data: Path, size: int, max_frames: int = 0) -> tuple[PairSet, PairSet]:
+    """(train, validation) pairs of a datagen ``--occlusion on`` folder; every 20th frame is validation."""
+    occ_dir = data / "occluded"
+    if not occ_dir.is_dir() or not (data / "images").is_dir():
+        raise TrainInpainterError(f"{data} has no occluded/ and images/; make it with `keyservo datagen --markers off "
+                                  "--occlusion on --out DIR`")
+    ids = sorted(p.stem for p in occ_dir.glob("*.png"))
+    if max_frames:
+        ids = ids[:max_frames]
+    if len(ids) < 2:
+        raise TrainInpainterError(f"{occ_dir} holds {len(ids)} frames; need at least 2")
+    split: dict[bool, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {True: [], False: []}
+    for n, fid in enumerate(ids):
+        occ = _read(occ_dir / f"{fid}.png", size)
+        clean = _read(data / "images" / f"{fid}.png", size)
+        mpath = data / "occluder_masks" / f"{fid}.png"
+        mask = _read(mpath, size, cv2.IMREAD_GRAYSCALE) > 0 if mpath.is_file() else \
+            np.abs(occ.astype(np.int16) - clean).max(axis=2) > 8
+        split[n % VAL_EVERY == VAL_EVERY - 1].append((occ, clean, mask))
+    if not split[True]:                  # fewer than 20 frames: validate on the last one
+        split[True].append(split[False][-1])
+
+    def stack(rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> PairSet:
+        return PairSet(*(np.stack(col) for col in zip(*rows)))
+    return stack(split[False]), stack(split[True])
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """(B, S, S, 3) uint8 → (B, 3, S, S) float in [−1, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 127.5 - 1.0
+
+
+def sample_batch(pairs: PairSet, rng: np.random.Generator, cfg: InpainterTrainConfig
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(x, y, m): occluded inputs, clean targets in [−1, 1], masks (B, 1, S, S) float."""
+    from keyservo.occlusion import OverlaySettings, occlude
+
+    xs, ys, ms = [], [], []
+    for i in rng.integers(len(pairs), size=cfg.batch):
+        clean, r = pairs.clean[i], rng.random()
+        if r < cfg.p_identity:
+            occ, mask = clean, np.zeros(clean.shape[:2], bool)
+        elif r < cfg.p_identity + cfg.p_fresh:
+            fg = np.argwhere(clean.max(axis=2) > 10)[:, ::-1]
+            anchors = fg[rng.integers(len(fg), size=6)] if len(fg) else np.array([[cfg.input_size / 2] * 2])
+            occ, mask, _ = occlude(clean, rng, anchors.astype(float), OverlaySettings())
+        else:
+            occ, mask = pairs.occluded[i], pairs.masks[i]
+        xs.append(occ)
+        ys.append(clean)
+        ms.append(mask)
+    return to_tensor(np.stack(xs)), to_tensor(np.stack(ys)), torch.from_numpy(np.stack(ms)[:, None]).float()
+
+
+# --------------------------------------------------------------------------------------------- losses
+
+
+def reconstruction_loss(pred: torch.Tensor, y: torch.Tensor, m: torch.Tensor,
+                        cfg: InpainterTrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    err = (pred - y).abs()
+    l1 = err.mean()
+    hole = (err * m).sum() / (3 * m.sum()).clamp_min(1.0)
+    return cfg.w_l1 * l1 + cfg.w_hole * hole, {"l1": l1.item(), "hole": hole.item()}
+
+
+def gradient_penalty(critic: Critic, real: torch.Tensor, fake: torch.Tensor, rng: torch.Generator) -> torch.Tensor:
+    """E[(‖∇D(x̂)‖₂ − 1)²] at x̂ = ε real + (1 − ε) fake, ε ~ U(0, 1) per sample."""
+    eps = torch.rand(real.shape[0], 1, 1, 1, generator=rng)
+    mix = (eps * real + (1 - eps) * fake).requires_grad_(True)
+    (grad,) = torch.autograd.grad(critic(mix).sum(), mix, create_graph=True)
+    return ((grad.flatten(1).norm(dim=1) - 1) ** 2).mean()
+
+
+# --------------------------------------------------------------------------------------------- validation
+
+
+def validate(gen: AttentionUNet, val: PairSet, n: int, batch: int = 8) -> dict[str, float]:
+    """PSNR inside the occluder masks (net, and the occluded input as it is) and on whole clean frames."""
+    idx = np.linspace(0, len(val) - 1, min(n, len(val))).round().astype(int)
+    was = gen.training
+    gen.eval()
+    se_net = se_in = se_id = 0.0
+    n_mask = n_all = 0
+    with torch.inference_mode():
+        for k in range(0, len(idx), batch):
+            j = idx[k:k + batch]
+            x, y = to_tensor(val.occluded[j]), to_tensor(val.clean[j])
+            m = torch.from_numpy(val.masks[j][:, None]).float()
+            out = gen(x)
+            scale = 127.5 ** 2
+            se_net += float((((out - y) ** 2) * m).sum()) * scale
+            se_in += float((((x - y) ** 2) * m).sum()) * scale
+            n_mask += int(m.sum()) * 3
+            se_id += float(((gen(y) - y) ** 2).sum()) * scale
+            n_all += y.numel()
+    gen.train(was)
+    return {"val_psnr_mask": round(float(psnr_from_mse(se_net / max(n_mask, 1))), 3),
+            "val_psnr_mask_input": round(float(psnr_from_mse(se_in / max(n_mask, 1))), 3),
+            "val_psnr_identity": round(float(psnr_from_mse(se_id / max(n_all, 1))), 3)}
+
+
+# --------------------------------------------------------------------------------------------- training
+
+
+@dataclass
+class TrainResult:
+    weights: Path
+    history: list[dict[str, Any]]
+    wall_s: float
+    params: int
+
+
+def _checkpoint_path(out: Path, checkpoint: Path | str | None) -> Path:
+    return Path(checkpoint) if checkpoint is not None else Path("runs") / "train" / f"{out.stem}.ckpt.pt"
+
+
+def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
+          resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True, command: str = "",
+          stop_after: int | None = None) -> TrainResult:
+    """Train (or resume), checkpointing every ``cfg.checkpoint_every`` steps; write the weights and model card.
+
+    ``stop_after`` ends this call after that many generator steps (as an interruption would).
+    """
+    from tqdm import tqdm
+
+    data, out = Path(data), Path(out)
+    ckpt_path = _checkpoint_path(out, checkpoint)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(seed)
+    t_load = time.perf_counter()
+    pairs, val = load_pairs(data, cfg.input_size, cfg.max_frames)
+    load_s = time.perf_counter() - t_load
+    gen = AttentionUNet(cfg.generator_config())
+    critic = Critic(CriticConfig(tuple(cfg.critic_widths)), cfg.input_size)
+    opt_g = torch.optim.RMSprop(gen.parameters(), lr=cfg.lr)
+    opt_l1 = torch.optim.Adam(gen.parameters(), lr=cfg.lr_l1)   # the L1-only warm-up
+    opt_d = torch.optim.RMSprop(critic.parameters(), lr=cfg.lr)
+    step, wall, history = 0, 0.0, []
+    if resume and ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        loose = ("steps", "threads", "checkpoint_every")
+        if {k: v for k, v in ck["config"].items() if k not in loose} != \
+                {k: v for k, v in cfg.to_dict().items() if k not in loose} or ck["seed"] != seed:
+            raise TrainInpainterError(f"{ckpt_path} was made with another --config or --seed; drop --resume to "
+                                      "start over or pass the same options")
+        gen.load_state_dict(ck["generator"])
+        critic.load_state_dict(ck["critic"])
+        opt_g.load_state_dict(ck["opt_g"])
+        opt_l1.load_state_dict(ck["opt_l1"])
+        opt_d.load_state_dict(ck["opt_d"])
+        step, wall, history = ck["step"], ck["wall_s"], ck["history"]
+        if progress:
+            print(f"resuming from {ckpt_path} at step {step}", file=sys.stderr)
+    if not history:
+        history.append({"step": 0, **validate(gen, val, cfg.val_frames), "wall_s": 0.0})
+    end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
+    running: dict[str, float] = {}
+    bar = tqdm(total=cfg.steps, initial=step, desc="train inpainter", unit="step", disable=not progress,
+               dynamic_ncols=True)
+    gen.train()
+    critic.train()
+    t0 = time.perf_counter()
+    while step < end:
+        rng = np.random.default_rng([seed, step])
+        trng = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        parts: dict[str, float] = {}
+        adversarial = step >= cfg.l1_steps
+        opt = opt_g if adversarial else opt_l1
+        if adversarial:
+            for _ in range(cfg.n_critic):
+                x, y, _ = sample_batch(pairs, rng, cfg)
+                with torch.no_grad():
+                    fake = gen(x)
+                gp = gradient_penalty(critic, y, fake, trng)
+                w_dist = critic(y).mean() - critic(fake).mean()
+                loss_d = -w_dist + cfg.gp_lambda * gp
+                opt_d.zero_grad(set_to_none=True)
+                loss_d.backward()
+                opt_d.step()
+            parts.update(w_dist=w_dist.item(), gp=gp.item())
+        x, y, m = sample_batch(pairs, rng, cfg)
+        pred = gen(x)
+        loss_g, rec = reconstruction_loss(pred, y, m, cfg)
+        if adversarial:
+            adv = -critic(pred).mean()
+            loss_g = loss_g + cfg.w_adv * adv
+            parts["adv"] = adv.item()
+        opt.zero_grad(set_to_none=True)
+        loss_g.backward()
+        opt.step()
+        step += 1
+        for k, v in {"loss": loss_g.item(), **rec, **parts}.items():
+            running[k] = v if k not in running else 0.95 * running[k] + 0.05 * v
+        bar.update(1)
+        bar.set_postfix({k: f"{v:.3f}" for k, v in running.items() if k in ("loss", "hole", "w_dist")}, refresh=False)
+        if step % cfg.checkpoint_every == 0 or step == end:
+            wall += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            history.append({"step": step, "phase": "adversarial" if adversarial else "l1",
+                            **{k: round(v, 5) for k, v in running.items()},
+                            **validate(gen, val, cfg.val_frames), "wall_s": round(wall, 1)})
+            if progress:
+                h = history[-1]
+                bar.write(f"step {step}: val PSNR in the masks {h['val_psnr_mask']:.2f} dB (input "
+                          f"{h['val_psnr_mask_input']:.2f}), on clean frames {h['val_psnr_identity']:.2f} dB, "
+                          f"wall {wall:.0f} s")
+            atomic_torch_save(ckpt_path, {"generator": gen.state_dict(), "critic": critic.state_dict(),
+                                          "opt_g": opt_g.state_dict(), "opt_l1": opt_l1.state_dict(),
+                                          "opt_d": opt_d.state_dict(), "step": step,
+                                          "wall_s": wall, "history": history, "config": cfg.to_dict(),
+                                          "seed": seed})
+    bar.close()
+    gen.eval()
+    meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_frames": len(pairs),
+            "val_frames": len(val), "load_s": round(load_s, 1), "wall_s": round(wall, 1), "history": history,
+            "command": command, "torch": str(torch.__version__), "params": count_parameters(gen),
+            "critic_params": count_parameters(critic)}
+    save_generator(out, gen, meta)
+    write_model_card(out, meta, data)
+    return TrainResult(out, history, wall, count_parameters(gen))
+
+
+def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
+    """``<weights>.md``: the configuration, command, data recipe, wall time and validation scores."""
+    cfg = meta["train_config"]
+    data_meta = json.loads((data / "meta.json").read_text()) if (data / "meta.json").is_file() else {}
+    last = meta["history"][-1]
+    lines = [
+        f"# Model card: {weights.name}",
+        "",
+        "Mask-free occlusion inpainter (the paper's Attention U-Net generator, trained as a WGAN-GP with an L1 "
+        "term). Code: `services/inpaint/attention_unet.py` (networks), `services/inpaint/inpainter.py` (run time), "
+        "`keyservo/train_inpainter.py` (training).",
+        "",
+        f"**Configuration: `{cfg['name']}`** ({'the paper preset' if cfg['name'] == 'paper' else 'the CPU recipe'}).",
+        "",
+        "## Command",
+        "",
+        f"    {meta['command'] or '(called from Python)'}",
+        "",
+        "## Data",
+        "",
+        f"- folder `{meta['data']}`: {meta['train_frames']} training pairs, {meta['val_frames']} held out "
+        f"(every {VAL_EVERY}th); loaded at {cfg['input_size']} x {cfg['input_size']} in {meta['load_s']} s",
+        f"- made with: `keyservo datagen --profile {data_meta.get('profile')} --frames {data_meta.get('frames')} "
+        f"--seed {data_meta.get('seed')} --markers off --occlusion on --out {meta['data']}` "
+        f"(3D occluder renders: {data_meta.get('render3d_share')} of the frames, 2D overlays the rest)",
+        f"- per step: the stored pair, or (p {cfg['p_fresh']}) a fresh 2D overlay, or (p {cfg['p_identity']}) the "
+        "clean frame as its own target",
+        "",
+        "## Networks",
+        "",
+        f"- generator: Attention U-Net, 8 stages of widths {cfg['widths']}, bottleneck {cfg['bottleneck']}, "
+        f"{meta['params']:,} parameters (stored float16)",
+        f"- critic: 5 spectral-norm downsampling blocks {cfg['critic_widths']}, padded conv, instance norm, linear; "
+        f"{meta['critic_params']:,} parameters (not stored)",
+        "",
+        "## Training",
+        "",
+        f"- {cfg['steps']} generator steps, the first {cfg['l1_steps']} on the L1 terms only (Adam lr {cfg['lr_l1']}); "
+        "then WGAN-GP with "
+        f"λ = {cfg['gp_lambda']}, n_critic {cfg['n_critic']}; RMSprop lr {cfg['lr']}, batch {cfg['batch']}",
+        f"- loss weights: adversarial {cfg['w_adv']}, L1 {cfg['w_l1']}, L1 inside the occluder mask {cfg['w_hole']}",
+        f"- seed {meta['seed']}, torch {meta['torch']}, {cfg['threads']} CPU thread(s) "
+        f"({platform.processor() or platform.machine()}); wall time {meta['wall_s'] / 60:.1f} min",
+        f"- final validation: PSNR inside the occluder masks {last['val_psnr_mask']:.2f} dB (the occluded input: "
+        f"{last['val_psnr_mask_input']:.2f} dB); whole clean frames passed through: {last['val_psnr_identity']:.2f} dB",
+        "",
+        "| step | phase | val PSNR in masks (dB) | input (dB) | clean frames (dB) | wall (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for h in meta["history"]:
+        lines.append(f"| {h['step']} | {h.get('phase', '-')} | {h['val_psnr_mask']:.2f} | "
+                     f"{h['val_psnr_mask_input']:.2f} | {h['val_psnr_identity']:.2f} | {h['wall_s']:.0f} |")
+    card = weights.with_suffix(".md")
+    card.write_text("\n".join(lines) + "\n")
+    return card
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="keyservo train inpainter",
+                                description="train the mask-free occlusion inpainter (WGAN-GP + L1)")
+    p.add_argument("--data", type=Path, required=True, help="a `keyservo datagen --markers off --occlusion on` folder")
+    p.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help="weights file to write")
+    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), paper, or smoke")
+    p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an earlier run")
+    p.add_argument("--checkpoint", type=Path, default=None, help="default runs/train/<out stem>.ckpt.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = CONFIGS[args.config]
+        if args.steps is not None:
+            cfg = replace(cfg, steps=args.steps)
+        if args.threads is not None:
+            cfg = replace(cfg, threads=args.threads)
+        kept = [a for a in argv if a != "--resume"]
+        result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
+                       command="keyservo train inpainter " + shlex.join(kept))
+    except ValueError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    print(f"weights: {result.weights} ({result.params:,} parameters, {result.wall_s / 60:.1f} min); "
+          f"model card: {result.weights.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Run time of the occlusion inpainter: one frame in, the same frame with the occluders repainted out.
+
+For a W x H BGR frame I: resize to S x S (``cv2.INTER_AREA``), scale to [−1, 1] (x), run the
+generator G. The network is mask-free; the composite keeps the frame's own pixels wherever G
+reproduced them, so the unoccluded arm keeps its full resolution::
+
+    c = mean over channels |G(x) − x| · 127.5                     (grey levels, at S x S)
+    m = blur(dilate(c > τ, r px))                                 (soft, in [0, 1])
+    out = I · (1 − M) + up(G(x)) · M,     M = resize(m, W x H)
+
+with τ = ``change_level`` grey levels and r = ``dilate_px``. ``changed_share`` is the mean of m:
+how much of the frame the network repainted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from services.detect.learned import fuse_batchnorm
+from services.inpaint.attention_unet import load_generator
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_INPAINTER = REPO_ROOT / "models" / "occlusion_inpainter.pt"
+
+
+@dataclass(frozen=True)
+class InpainterSettings:
+    change_level: float = 24.0   # τ: grey levels of change that count as repainted
+    dilate_px: int = 2           # r, at the network's resolution
+    threads: int = 1             # torch intra-op threads for this process
+
+    def __post_init__(self) -> None:
+        if not (self.change_level >= 0 and self.dilate_px >= 0 and self.threads >= 1):
+            raise ValueError("need change_level >= 0, dilate_px >= 0 and threads >= 1")
+
+
+class OcclusionInpainter:
+    """``inpainter(image_bgr) -> image_bgr``; see the module docstring."""
+
+    def __init__(self, weights: Path | str | None = None, settings: InpainterSettings | None = None) -> None:
+        self.settings = settings = settings or InpainterSettings()
+        torch.set_num_threads(settings.threads)
+        model, self.meta = load_generator(weights or DEFAULT_INPAINTER)
+        self.size = model.config.input_size
+        self._net = fuse_batchnorm(model)
+        self.changed_share = 0.0
+        self(np.zeros((self.size, self.size, 3), np.uint8))   # warm-up: the first real frame is not slow
+
+    def generate(self, small_bgr: np.ndarray) -> np.ndarray:
+        """G on an S x S uint8 BGR image → S x S uint8 BGR."""
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(small_bgr)).permute(2, 0, 1)[None].float() / 127.5 - 1.0
+            y = self._net(x)[0].permute(1, 2, 0).numpy()
+        return np.clip((y + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
+
+    def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+            raise ValueError(f"inpaint needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
+        h, w = image_bgr.shape[:2]
+        s = self.settings
+        small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
+        gen = self.generate(small)
+        change = np.abs(gen.astype(np.int16) - small).mean(axis=2)
+        mask = (change > s.change_level).astype(np.uint8)
+        if s.dilate_px:
+            k = 2 * s.dilate_px + 1
+            mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
+        soft = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+        self.changed_share = float(soft.mean())
+        if self.changed_share == 0.0:
+            return image_bgr
+        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[:, :, None]
+        up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)
+        return (image_bgr * (1.0 - big) + up * big + 0.5).astype(np.uint8)

@@ -1,0 +1,189 @@
+"""services.inpaint: the stage's settings, the auto gate, the copy and net backends, and the run-time composite."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common.messages import Frame, Keypoints
+from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig, save_generator
+from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
+from services.inpaint.stage import AutoGate, InpaintSettings, InpaintStage
+
+TINY = GeneratorConfig(input_size=256, widths=(2,) * 8, bottleneck=2)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def restore_threads():
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    """A random tiny generator's weights file (the architecture of the real one, 2 channels a stage)."""
+    torch.manual_seed(0)
+    return save_generator(tmp_path_factory.mktemp("w") / "tiny.pt", AttentionUNet(TINY).eval(), {"note": "test"})
+
+
+@pytest.fixture(scope="module")
+def identity_weights(tmp_path_factory):
+    """out = tanh(1.3 x): within 18 grey levels of the input everywhere, below the 24-level change threshold."""
+    torch.manual_seed(0)
+    model = AttentionUNet(TINY).eval()
+    with torch.no_grad():
+        model.out.weight.zero_()
+        model.out.bias.zero_()
+        model.out.weight[:, 2:, 0, 0] = 1.3 * torch.eye(3)
+    return save_generator(tmp_path_factory.mktemp("w") / "identity.pt", model)
+
+
+@pytest.fixture(scope="module")
+def inpainter(weights):
+    return OcclusionInpainter(weights, InpainterSettings(threads=1))
+
+
+def _frame(h: int = 48, w: int = 64, seq: int = 7) -> Frame:
+    img = np.random.default_rng(seq).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    f = Frame(seq=seq, image=img, source="sim")
+    f.stamp("camera", 123)
+    return f
+
+
+def _texture(h: int, w: int) -> np.ndarray:
+    return np.random.default_rng(1).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+# --------------------------------------------------------------------------------------------- settings, gate
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(backend="magic"), "--backend"),
+    (dict(policy="sometimes"), "--policy"),
+    (dict(auto_confidence=1.5), "--auto-confidence"),
+    (dict(auto_confidence=-0.1), "--auto-confidence"),
+    (dict(auto_hold_s=-1.0), "--auto-hold-s"),
+])
+def test_inpaint_settings_are_validated(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        InpaintSettings(**kwargs)
+
+
+def test_always_gate_is_always_active():
+    gate = AutoGate(InpaintSettings(backend="copy", policy="always"))
+    assert gate.active(0.0) and gate.active(1e9)
+    gate.on_detection(np.ones(5), 10.0)
+    assert gate.active(10.0) and gate.active(1e6)
+
+
+def test_auto_gate_opens_on_an_unsure_detection_and_closes_after_the_hold():
+    gate = AutoGate(InpaintSettings(backend="copy", policy="auto", auto_confidence=0.5, auto_hold_s=2.0))
+    assert not gate.active(0.0)
+    gate.on_detection(np.array([0.9, 0.8, 0.5]), 1.0)          # the lowest at the threshold: sure enough
+    gate.on_detection(np.array([], np.float32), 1.0)           # nothing detected says nothing
+    assert not gate.active(1.0)
+    gate.on_detection(np.array([0.9, 0.49, 0.95]), 10.0)
+    assert gate.active(10.0) and gate.active(11.0) and gate.active(12.0)
+    assert not gate.active(12.01)
+    gate.on_detection(np.array([0.9, 0.9, 0.9]), 11.5)          # a sure detection does not close it early
+    assert gate.active(11.9)
+    gate.on_detection(np.array([0.0, 1.0, 1.0]), 13.0)          # a lost keypoint (0) reopens it
+    assert gate.active(14.5) and not gate.active(15.5)
+
+
+# --------------------------------------------------------------------------------------------- stage
+
+
+def test_copy_backend_forwards_the_frame_and_stamps_it():
+    stage = InpaintStage(InpaintSettings(backend="copy"))
+    f = _frame()
+    out = stage.process(f, now=5.0)
+    assert out.seq == f.seq and out.source == "sim"
+    assert out.image is f.image
+    assert out.stamps["camera"] == 123 and "inpaint" in out.stamps and out.stamps["inpaint"] > 0
+    assert "inpaint" not in f.stamps                            # the input message is not modified
+
+
+def test_net_backend_always_repaints(weights):
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="always"))
+    for h, w in ((48, 64), (120, 90)):
+        f = _frame(h, w)
+        out = stage.process(f, now=0.0)
+        assert out.image.shape == f.image.shape and out.image.dtype == np.uint8
+        assert out.source == "sim+inpainted" and out.seq == f.seq and "inpaint" in out.stamps
+    Frame.decode(out.encode())                                  # still a valid message
+
+
+def test_net_backend_auto_passes_sure_frames_and_repaints_unsure_ones(weights):
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    f = _frame()
+    out = stage.process(f)
+    assert out.source == "sim" and out.image is f.image
+    stage.on_detection(Keypoints(seq=6, xy=np.zeros((3, 2)), confidence=np.array([1.0, 0.9, 0.95])))
+    assert stage.process(f).source == "sim"
+    stage.on_detection(Keypoints(seq=7, xy=np.zeros((3, 2)), confidence=np.array([1.0, 0.1, 0.95])))
+    out = stage.process(f)                                      # within auto_hold_s of the unsure detection
+    assert out.source == "sim+inpainted" and out.image.shape == f.image.shape
+
+
+def test_net_backend_without_weights_names_the_fix(tmp_path):
+    with pytest.raises(ValueError, match="keyservo train inpainter"):
+        InpaintStage(InpaintSettings(backend="net", model=str(tmp_path / "none.pt")))
+
+
+# --------------------------------------------------------------------------------------------- run-time inpainter
+
+
+@pytest.mark.parametrize("h, w", [(480, 480), (240, 320)])
+def test_inpainter_keeps_shape_and_dtype(inpainter, h, w):
+    img = _texture(h, w)
+    out = inpainter(img)
+    assert out.shape == (h, w, 3) and out.dtype == np.uint8
+    assert 0.0 <= inpainter.changed_share <= 1.0
+    np.testing.assert_array_equal(img, _texture(h, w))          # the input is not modified in place
+
+
+@pytest.mark.parametrize("h, w", [(480, 480), (240, 320)])
+def test_composite_keeps_every_pixel_the_network_reproduced(inpainter, h, w, monkeypatch):
+    """A generator that repaints one square green: outside it (and its soft edge) the frame is untouched."""
+    s = inpainter.size
+
+    def paint_square(small):
+        assert small.shape == (s, s, 3)
+        out = small.copy()
+        out[100:156, 60:120] = (0, 255, 0)
+        return out
+
+    monkeypatch.setattr(inpainter, "generate", paint_square)
+    img = _texture(h, w)
+    out = inpainter(img)
+    assert out.shape == img.shape and out.dtype == np.uint8
+    ys, xs = np.mgrid[:h, :w]
+    sy, sx = h / s, w / s
+    margin = 8                                                   # dilate 2 + blur 2 + resize, at S x S
+    far = (ys < (100 - margin) * sy) | (ys >= (156 + margin) * sy) | (xs < (60 - margin) * sx) | \
+        (xs >= (120 + margin) * sx)
+    np.testing.assert_array_equal(out[far], img[far])
+    inner = (ys >= (100 + margin) * sy) & (ys < (156 - margin) * sy) & (xs >= (60 + margin) * sx) & \
+        (xs < (120 - margin) * sx)
+    assert inner.any()
+    assert np.abs(out[inner].astype(int) - (0, 255, 0)).max() <= 1
+    assert 0.0 < inpainter.changed_share < 0.2
+
+
+def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):
+    inp = OcclusionInpainter(identity_weights, InpainterSettings(threads=1))
+    for h, w in ((480, 480), (240, 320)):
+        img = _texture(h, w)
+        out = inp(img)
+        assert inp.changed_share == 0.0
+        assert out is img
+
+
+def test_inpainter_rejects_non_bgr_images(inpainter):
+    for bad in (np.zeros((64, 64), np.uint8), np.zeros((64, 64, 1), np.uint8), np.zeros((64, 64, 4), np.uint8),
+                np.zeros((64, 64, 3), np.float32)):
+        with pytest.raises(ValueError, match="uint8 BGR"):
+            inpainter(bad)

@@ -1,0 +1,146 @@
+"""keyservo.train_inpainter: the smoke recipe end to end, exact resume, and its errors."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+from dataclasses import replace
+
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from keyservo import train_inpainter  # noqa: E402
+from keyservo.datagen import DatagenSettings, run_datagen  # noqa: E402
+from keyservo.train_inpainter import (  # noqa: E402
+    CONFIGS,
+    InpainterTrainConfig,
+    TrainInpainterError,
+    load_pairs,
+    train,
+)
+from services.inpaint.attention_unet import load_generator  # noqa: E402
+
+STEPS = 5                  # smoke: 3 L1-only steps, then 2 adversarial ones; checkpoints at 3 and 5
+SMOKE = replace(CONFIGS["smoke"], steps=STEPS)
+
+
+@pytest.fixture(scope="module")
+def occ_data(tmp_path_factory):
+    """A 6-frame planar3 occlusion set at 160 x 160 (the trainer resizes to 256 x 256)."""
+    out = tmp_path_factory.mktemp("occ") / "data"
+    run_datagen(DatagenSettings(profile="planar3", frames=6, out=str(out), markers="off", occlusion="on",
+                                width=160, height=160, quiet=True))
+    return out
+
+
+@pytest.fixture(scope="module")
+def smoke_run(occ_data, tmp_path_factory):
+    """``keyservo train inpainter --config smoke --steps 5``: (return code, stdout, weights, checkpoint, argv)."""
+    root = tmp_path_factory.mktemp("run")
+    weights, ckpt = root / "w" / "smoke.pt", root / "smoke.ckpt.pt"
+    argv = ["--data", str(occ_data), "--out", str(weights), "--config", "smoke", "--steps", str(STEPS),
+            "--checkpoint", str(ckpt)]
+    stdout, stderr = io.StringIO(), io.StringIO()
+    n = torch.get_num_threads()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = train_inpainter.main(argv)
+    torch.set_num_threads(n)
+    return rc, stdout.getvalue(), weights, ckpt, argv
+
+
+def test_load_pairs_resizes_and_holds_out_a_frame(occ_data):
+    train_set, val = load_pairs(occ_data, 256)
+    assert len(train_set) == 6 and len(val) == 1                      # < 20 frames: validate on the last one
+    assert train_set.occluded.shape == train_set.clean.shape == (6, 256, 256, 3)
+    assert train_set.masks.shape == (6, 256, 256) and train_set.masks.dtype == bool
+    assert train_set.masks.any(axis=(1, 2)).all()
+    assert (train_set.occluded != train_set.clean).any(axis=(1, 2, 3)).all()
+    t2, _ = load_pairs(occ_data, 256, max_frames=3)
+    assert len(t2) == 3
+
+
+def test_smoke_config_writes_weights_and_model_card(smoke_run):
+    rc, stdout, weights, ckpt, argv = smoke_run
+    assert rc == 0 and "weights:" in stdout and "model card" in stdout
+    assert weights.is_file() and ckpt.is_file()
+    model, meta = load_generator(weights)
+    assert model.config.input_size == 256 and model.config.widths == CONFIGS["smoke"].widths
+    assert meta["train_config"]["name"] == "smoke" and meta["train_config"]["steps"] == STEPS
+    assert meta["seed"] == 0 and meta["train_frames"] == 6 and meta["params"] > 0
+    assert [h["step"] for h in meta["history"]] == [0, 3, 5]
+    assert [h.get("phase") for h in meta["history"][1:]] == ["l1", "adversarial"]
+    for h in meta["history"]:
+        assert all(math.isfinite(h[k]) for k in ("val_psnr_mask", "val_psnr_mask_input", "val_psnr_identity"))
+    command = meta["command"]
+    assert command.startswith("keyservo train inpainter ") and "--config smoke" in command
+    card = weights.with_suffix(".md").read_text()
+    assert "**Configuration: `smoke`**" in card
+    assert command in card and str(weights.name) in card
+    assert "--markers off --occlusion on" in card and "--profile planar3" in card
+    assert card.count("\n| ") >= 1 + 3                                   # header + one row per history entry
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(smoke_run, occ_data, tmp_path):
+    _, _, ref_weights, ref_ckpt, _ = smoke_run
+    out, ckpt = tmp_path / "b.pt", tmp_path / "b.ckpt.pt"
+    first = train(occ_data, SMOKE, out=out, checkpoint=ckpt, seed=0, progress=False, stop_after=4)
+    assert [h["step"] for h in first.history] == [0, 3, 4]              # interrupted inside the adversarial phase
+    assert torch.load(ckpt, weights_only=True)["step"] == 4
+    second = train(occ_data, SMOKE, out=out, checkpoint=ckpt, seed=0, progress=False, resume=True)
+    assert [h["step"] for h in second.history] == [0, 3, 4, 5]
+    a, b = torch.load(ref_ckpt, weights_only=True), torch.load(ckpt, weights_only=True)
+    assert a["step"] == b["step"] == STEPS
+    for part in ("generator", "critic"):
+        assert a[part].keys() == b[part].keys()
+        for k in a[part]:
+            assert torch.equal(a[part][k], b[part][k]), (part, k)
+    ga, gb = load_generator(ref_weights)[0].state_dict(), load_generator(out)[0].state_dict()
+    assert all(torch.equal(ga[k], gb[k]) for k in ga)
+
+
+def test_resume_with_other_seed_or_config_is_refused(smoke_run, occ_data, tmp_path):
+    _, _, _, ref_ckpt, _ = smoke_run
+    before = ref_ckpt.read_bytes()
+    with pytest.raises(TrainInpainterError, match="another --config or --seed"):
+        train(occ_data, SMOKE, out=tmp_path / "x.pt", checkpoint=ref_ckpt, seed=1, progress=False, resume=True)
+    with pytest.raises(TrainInpainterError, match="another --config or --seed"):
+        train(occ_data, replace(SMOKE, lr=2e-4), out=tmp_path / "x.pt", checkpoint=ref_ckpt, seed=0,
+              progress=False, resume=True)
+    assert ref_ckpt.read_bytes() == before and not (tmp_path / "x.pt").exists()
+
+
+def test_data_folder_errors(occ_data, tmp_path):
+    (tmp_path / "images").mkdir()
+    with pytest.raises(TrainInpainterError, match="no occluded/"):
+        train(tmp_path, SMOKE, out=tmp_path / "x.pt", checkpoint=tmp_path / "c.pt", progress=False)
+    one = tmp_path / "one"
+    for d in ("images", "occluded"):
+        (one / d).mkdir(parents=True)
+        (one / d / "000000.png").write_bytes((occ_data / d / "000000.png").read_bytes())
+    with pytest.raises(TrainInpainterError, match="at least 2"):
+        load_pairs(one, 256)
+    assert not (tmp_path / "x.pt").exists() and not (tmp_path / "c.pt").exists()
+
+
+@pytest.mark.parametrize("kwargs", [dict(steps=-1), dict(batch=0), dict(p_fresh=0.8, p_identity=0.5),
+                                    dict(widths=(2,) * 7), dict(input_size=200), dict(threads=0)])
+def test_train_config_is_validated(kwargs):
+    with pytest.raises(ValueError):
+        InpainterTrainConfig(**kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("extra, words", [([], "no occluded/ and images/"), (["--steps", "-1"], "steps >= 0")])
+def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
+    argv = ["--data", str(tmp_path), "--out", str(tmp_path / "x.pt"), "--config", "smoke",
+            "--checkpoint", str(tmp_path / "c.pt"), *extra]
+    n = torch.get_num_threads()
+    with pytest.raises(SystemExit) as e:
+        train_inpainter.main(argv)
+    torch.set_num_threads(n)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1 and err.startswith("keyservo train inpainter: error:")
