@@ -20,7 +20,8 @@ services:
 
   camera:
     <<: *service
-    command: ["keyservo", "run", "camera", "--connect", "tcp/router:7447", "--profile", "panda-3j5kp"]
+    command: ["keyservo", "run", "camera", "--connect", "tcp/router:7447", "--profile", "panda-3j5kp", "--no-markers",
+              "--occluder", "small"]
 
   inpaint:
     <<: *service
@@ -36,7 +37,7 @@ services:
   detect:
     <<: *service
     command: ["keyservo", "run", "detect", "--connect", "tcp/router:7447", "--profile", "panda-3j5kp",
-              "--backend", "aruco", "--input", "inpaint"]
+              "--backend", "learned", "--input", "inpaint"]
 
   track:
     <<: *service

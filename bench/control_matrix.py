@@ -36,6 +36,14 @@ def fmt(v) -> str:
     return f"{v:.2f}" if isinstance(v, float) else str(v)
 
 
+def mean_std(rows: list[dict], col: str) -> str:
+    """``mean ± std`` (sample std) of a column over the runs that have it, as the paper's control tables."""
+    v = [r[col] for r in rows if isinstance(r.get(col), (int, float)) and not isinstance(r.get(col), bool)]
+    if not v:
+        return "None"
+    return f"{statistics.mean(v):.2f} ± {statistics.stdev(v) if len(v) > 1 else 0.0:.2f}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profiles", nargs="+", default=["planar3", "panda-2j3kp", "panda-3j5kp", "panda-4j6kp"])
@@ -59,6 +67,7 @@ def main() -> int:
                                      and not isinstance(r.get(c), bool)] or [float("nan")]) for c in COLUMNS[1:]}
         conv = sum(bool(r["converged"]) for r in sub)
         print(f"| {p} | median | {conv}/{len(sub)} | " + " | ".join(fmt(med[c]) for c in COLUMNS[1:]) + " |")
+        print(f"| {p} | mean ± std | {conv}/{len(sub)} | " + " | ".join(mean_std(sub, c) for c in COLUMNS[1:]) + " |")
     return 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,14 +46,21 @@ def detect_goal(backend: KeypointBackend, profile: Profile, image: np.ndarray) -
     return Keypoints(kind="goal", xy=det.xy, visible=det.visible, confidence=det.confidence)
 
 
-def random_goal(scene: Scene, backend: KeypointBackend, seed: int, tries: int = 20) -> Goal:
-    """A reachable goal whose control keypoints the detector finds; deterministic in ``seed``."""
+def random_goal(scene: Scene, backend: KeypointBackend, seed: int, tries: int = 20,
+                preprocess: Callable[[np.ndarray], np.ndarray] | None = None) -> Goal:
+    """A reachable goal whose control keypoints the detector finds; deterministic in ``seed``.
+
+    ``preprocess`` runs on the rendered goal image before detection: the run's inpainter, so that an
+    occluded goal image is seen the way the run will see the arm at the goal.
+    """
     rng = np.random.default_rng(seed)
     last: GoalError | None = None
     for _ in range(tries):
         q = sample_goal(scene, rng)
         scene.set_q(q)
         image = scene.render().copy()
+        if preprocess is not None:
+            image = preprocess(image)
         try:
             kp = detect_goal(backend, scene.profile, image)
         except GoalError as exc:
@@ -62,10 +70,13 @@ def random_goal(scene: Scene, backend: KeypointBackend, seed: int, tries: int = 
     raise GoalError(f"no detectable goal in {tries} samples (seed {seed}): {last}")
 
 
-def image_goal(path: str | Path, backend: KeypointBackend, profile: Profile) -> Goal:
+def image_goal(path: str | Path, backend: KeypointBackend, profile: Profile,
+               preprocess: Callable[[np.ndarray], np.ndarray] | None = None) -> Goal:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise GoalError(f"--image {path}: cannot read it as an image")
+    if preprocess is not None:
+        image = preprocess(image)
     return Goal(keypoints=detect_goal(backend, profile, image), image=image)
 
 

@@ -15,7 +15,8 @@ mask, x̂ = ε y + (1 − ε) G(x) with ε ~ U(0, 1) per sample)::
 
 RMSprop (lr 1e-4) for both, batch 4, ``n_critic`` = 5 critic steps per generator step. The paper
 prints only the adversarial terms; paired data needs the L1 terms. The CPU recipe starts with
-``l1_steps`` generator steps on the L1 terms alone (no critic, Adam at ``lr_l1`` = 1e-3), which
+``l1_steps`` generator steps on the L1 terms alone (no critic; Adam, lr cosine from ``lr_l1`` = 1e-3
+to 1e-4), which
 gets the U-Net to the identity plus a fill quickly (RMSprop at the paper's 1e-4 reached 6.5 dB
 on clean frames after 80 steps, against 12.4 dB at 1e-3), then trains adversarially as the paper
 does. A checkpoint (both networks, both
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import shlex
 import sys
@@ -58,8 +60,8 @@ class InpainterTrainConfig:
     widths: tuple[int, ...] = GeneratorConfig().widths
     bottleneck: int = GeneratorConfig().bottleneck
     critic_widths: tuple[int, ...] = CriticConfig().widths
-    steps: int = 3800               # generator steps
-    l1_steps: int = 3000            # of which the first ones use the L1 terms only
+    steps: int = 5000               # generator steps
+    l1_steps: int = 4500            # of which the first ones use the L1 terms only
     batch: int = 4
     n_critic: int = 5
     lr: float = 1e-4
@@ -73,7 +75,7 @@ class InpainterTrainConfig:
     max_frames: int = 0             # 0: every frame
     checkpoint_every: int = 100
     val_frames: int = 100
-    threads: int = 1
+    threads: int = 2
 
     def __post_init__(self) -> None:
         if self.steps < 0 or not 0 <= self.l1_steps or self.batch < 1 or self.n_critic < 1:
@@ -99,12 +101,12 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
     "paper": InpainterTrainConfig(name="paper", widths=(32, 64, 128, 256, 512, 512, 512, 512), bottleneck=512,
                                   critic_widths=(64, 128, 256, 512, 512), steps=100_000, l1_steps=0,
                                   checkpoint_every=1000, threads=2),
-    # the committed weights: about 45 minutes on one core of this 2-core CPU
+    # the committed weights: about 40 minutes on this 2-core CPU
     "cpu": InpainterTrainConfig(),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
                                   critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,
-                                  checkpoint_every=3, val_frames=4),
+                                  checkpoint_every=3, val_frames=4, threads=1),
 }
 
 
@@ -298,6 +300,9 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
         parts: dict[str, float] = {}
         adversarial = step >= cfg.l1_steps
         opt = opt_g if adversarial else opt_l1
+        if not adversarial:     # cosine from lr_l1 to lr_l1 / 10 over the warm-up
+            for group in opt_l1.param_groups:
+                group["lr"] = cfg.lr_l1 * (0.1 + 0.45 * (1 + math.cos(math.pi * step / max(cfg.l1_steps, 1))))
         if adversarial:
             for _ in range(cfg.n_critic):
                 x, y, _ = sample_batch(pairs, rng, cfg)
@@ -389,7 +394,8 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         "",
         "## Training",
         "",
-        f"- {cfg['steps']} generator steps, the first {cfg['l1_steps']} on the L1 terms only (Adam lr {cfg['lr_l1']}); "
+        f"- {cfg['steps']} generator steps, the first {cfg['l1_steps']} on the L1 terms only "
+        f"(Adam, lr cosine {cfg['lr_l1']} → {cfg['lr_l1'] / 10:g}); "
         "then WGAN-GP with "
         f"λ = {cfg['gp_lambda']}, n_critic {cfg['n_critic']}; RMSprop lr {cfg['lr']}, batch {cfg['batch']}",
         f"- loss weights: adversarial {cfg['w_adv']}, L1 {cfg['w_l1']}, L1 inside the occluder mask {cfg['w_hole']}",

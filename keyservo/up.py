@@ -100,12 +100,24 @@ class UpSettings:
 
 
 def make_goal(s: UpSettings) -> Goal:
+    """The goal keypoints, seen the way the run sees the arm.
+
+    With the inpainter on, the goal image is rendered with the run's occluders and inpainted before
+    detection (the paper's occluded goal frame and its inpainted counterpart), so an inpainting bias
+    on a hidden keypoint is the same at the goal and in the run. Without it, the goal view has no
+    occluders (a detector alone cannot see behind them).
+    """
     profile = get_profile(s.profile)
     backend = make_backend(s.detector, len(profile.markers), profile=s.profile, model=s.model)
+    preprocess = None
+    if s.inpaint_mode != "off":
+        from services.inpaint.inpainter import OcclusionInpainter
+        preprocess = OcclusionInpainter(s.inpainter or None)
     if s.goal != "random":
-        return image_goal(s.goal, backend, profile)
-    with Scene(replace(s.scene(), occluder="none")) as scene:   # the goal view is unoccluded
-        return random_goal(scene, backend, s.seed)
+        return image_goal(s.goal, backend, profile, preprocess)
+    scene = s.scene() if preprocess is not None else replace(s.scene(), occluder="none")
+    with Scene(scene) as sc:
+        return random_goal(sc, backend, s.seed, preprocess=preprocess)
 
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:

@@ -102,3 +102,18 @@ def test_markerless_loop_converges_with_the_committed_planar3_detector(tmp_path)
     assert summary["detector"] == "learned"
     assert summary["converged"] and summary["final_error_px"] <= 3.0, summary
     assert summary["final_truth_error_px"] <= 5.0, summary
+
+
+def test_occluded_loop_converges_through_the_inpainter(tmp_path):
+    """Small occluders in front of the Panda: inpaint → learned detector → UKF still drives it to the goal."""
+    from common.zenoh_session import free_port
+    run_dir = tmp_path / "occluded"
+    cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", "panda-3j5kp", "--detector", "learned",
+           "--inpaint", "on", "--occluder", "small", "--goal", "random", "--seed", "1", "--duration", "60",
+           "--out", str(run_dir), "--listen", f"tcp/127.0.0.1:{free_port()}", "--quiet", "--no-report"]
+    proc = subprocess.run(cmd, env=child_env(), cwd=REPO_ROOT, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["inpaint"] == "on" and "inpaint" in summary["latency_ms"], summary
+    assert summary["converged"] and summary["final_error_px"] <= 3.0, summary
+    assert summary["final_truth_error_px"] <= 6.0, summary

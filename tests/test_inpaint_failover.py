@@ -56,6 +56,7 @@ def test_detect_falls_back_when_the_inpainter_dies_and_picks_it_up_again(rig_net
     raw = [kp for _, kp in after if "inpaint" not in kp.stamps]
     assert raw, "detect never fell back to camera/image"
     fallback_s = (raw[0].stamps["detect"] - t_kill) / 1e9
+    print(f"first raw detection {fallback_s:.3f} s after the kill")
     assert fallback_s <= 0.5 + 0.1, f"first raw detection {fallback_s:.3f} s after the kill"
     assert _converged(tap, t_kill), "the loop did not converge on raw frames"
 
@@ -69,6 +70,7 @@ def test_detect_falls_back_when_the_inpainter_dies_and_picks_it_up_again(rig_net
         time.sleep(0.2)
         back = [kp for _, kp in _detections(tap) if kp.stamps["detect"] > t_restart and "inpaint" in kp.stamps]
     assert len(back) >= 5, "the restarted inpainter was not picked up"
+    print(f"inpainted detections again {(back[0].stamps['detect'] - t_restart) / 1e9:.1f} s after the restart")
     later = [kp for _, kp in _detections(tap) if kp.stamps["detect"] > back[0].stamps["detect"]]
     assert later and np.mean(["inpaint" in kp.stamps for kp in later]) >= 0.9
     seqs = [kp.seq for _, kp in _detections(tap)]

@@ -131,8 +131,8 @@ def test_reacquisition_after_a_gap_near_the_prediction_is_immediate() -> None:
 
 def test_reacquisition_when_the_prediction_is_off_cannot_lock_out_forever() -> None:
     """Alone (no neighbours), the keypoint reverses direction during a gap, so it reappears far from
-    both its last accepted position and the prediction. It is gated only until the steady detections
-    have been seen ``reacquire_frames`` times, then re-initialised and tracked."""
+    the prediction. Its first detection after the gap is gated (nothing confirms it yet); the second,
+    within gate_px of the first and within n·gate_px of the last accepted position, is accepted."""
     rng = np.random.default_rng(5)
     settings = TrackSettings(reacquire_frames=4)
     tr = KeypointTracker(1, settings)
@@ -146,8 +146,7 @@ def test_reacquisition_when_the_prediction_is_off_cannot_lock_out_forever() -> N
         if k >= 30:
             assert res.status[0] == KP_MEASURED and np.linalg.norm(res.xy[0] - pos) < 1.0, k
     after = statuses[20:]
-    assert after[:settings.reacquire_frames - 1] == [KP_GATED] * (settings.reacquire_frames - 1)
-    assert after[settings.reacquire_frames - 1] == KP_MEASURED
+    assert after[:2] == [KP_GATED, KP_MEASURED]
 
 
 def test_a_keypoint_never_seen_is_missing_and_nan() -> None:
@@ -343,3 +342,30 @@ def test_hold_lock_out_escape() -> None:
         res = tr.update(np.array([[160.0 + 40.0 * (k % 2), 100.0]]), np.ones(1, bool))
         assert res.status[0] == KP_GATED
         np.testing.assert_array_equal(res.xy[0], [100.0, 100.0])
+
+
+def test_after_a_gap_the_gate_grows_with_the_frames_missed_but_a_lone_outlier_is_still_gated() -> None:
+    """n frames after the last accepted position the gate is n·gate_px, once a second detection confirms."""
+    tr = KeypointTracker(1, TrackSettings())
+    tr.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    for _ in range(5):
+        tr.update(np.full((1, 2), np.nan), np.zeros(1, bool))
+    lone = tr.update(np.array([[160.0, 100.0]]), np.ones(1, bool))       # 60 px after 6 frames, unconfirmed
+    assert lone.status[0] == KP_GATED
+    tr.update(np.full((1, 2), np.nan), np.zeros(1, bool))
+    first = tr.update(np.array([[170.0, 100.0]]), np.ones(1, bool))
+    second = tr.update(np.array([[175.0, 100.0]]), np.ones(1, bool))     # 75 px after 9 frames, confirmed
+    assert first.status[0] == KP_GATED and second.status[0] == KP_MEASURED
+    np.testing.assert_allclose(second.xy[0], [175.0, 100.0], atol=3.0)
+    far = KeypointTracker(1, TrackSettings())
+    far.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    far.update(np.full((1, 2), np.nan), np.zeros(1, bool))
+    far.update(np.array([[150.0, 100.0]]), np.ones(1, bool))
+    res = far.update(np.array([[152.0, 100.0]]), np.ones(1, bool))        # 52 px after 3 frames: within 60
+    assert res.status[0] == KP_MEASURED
+    too_far = KeypointTracker(1, TrackSettings())
+    too_far.update(np.array([[100.0, 100.0]]), np.ones(1, bool))
+    too_far.update(np.full((1, 2), np.nan), np.zeros(1, bool))
+    too_far.update(np.array([[170.0, 100.0]]), np.ones(1, bool))
+    res = too_far.update(np.array([[172.0, 100.0]]), np.ones(1, bool))    # 72 px after 3 frames > 60
+    assert res.status[0] == KP_GATED

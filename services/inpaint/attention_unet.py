@@ -47,8 +47,8 @@ class GeneratorConfig:
     """Architecture of :class:`AttentionUNet` (saved in every weights file)."""
 
     input_size: int = 256                                   # S: frames are resized to S x S
-    widths: tuple[int, ...] = (4, 12, 24, 32, 48, 64, 64, 64)  # channels c_1..c_8 of the eight stages
-    bottleneck: int = 64
+    widths: tuple[int, ...] = (4, 16, 32, 64, 96, 96, 96, 96)  # channels c_1..c_8 of the eight stages
+    bottleneck: int = 96
 
     def __post_init__(self) -> None:
         if len(self.widths) != STAGES or min(self.widths) < 1 or self.bottleneck < 1:

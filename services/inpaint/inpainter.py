@@ -33,10 +33,13 @@ class InpainterSettings:
     change_level: float = 24.0   # τ: grey levels of change that count as repainted
     dilate_px: int = 2           # r, at the network's resolution
     threads: int = 1             # torch intra-op threads for this process
+    device: str = "cpu"          # or "cuda" on a GPU host with a CUDA build of torch
 
     def __post_init__(self) -> None:
         if not (self.change_level >= 0 and self.dilate_px >= 0 and self.threads >= 1):
             raise ValueError("need change_level >= 0, dilate_px >= 0 and threads >= 1")
+        if self.device != "cpu" and not (self.device.startswith("cuda") and torch.cuda.is_available()):
+            raise ValueError(f"--device {self.device!r}: this torch has no CUDA device; use cpu")
 
 
 class OcclusionInpainter:
@@ -47,15 +50,16 @@ class OcclusionInpainter:
         torch.set_num_threads(settings.threads)
         model, self.meta = load_generator(weights or DEFAULT_INPAINTER)
         self.size = model.config.input_size
-        self._net = fuse_batchnorm(model)
+        self._net = fuse_batchnorm(model).to(settings.device)
         self.changed_share = 0.0
         self(np.zeros((self.size, self.size, 3), np.uint8))   # warm-up: the first real frame is not slow
 
     def generate(self, small_bgr: np.ndarray) -> np.ndarray:
         """G on an S x S uint8 BGR image → S x S uint8 BGR."""
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(small_bgr)).permute(2, 0, 1)[None].float() / 127.5 - 1.0
-            y = self._net(x)[0].permute(1, 2, 0).numpy()
+            x = torch.from_numpy(np.ascontiguousarray(small_bgr)).permute(2, 0, 1)[None]
+            x = x.to(self.settings.device).float() / 127.5 - 1.0
+            y = self._net(x)[0].permute(1, 2, 0).cpu().numpy()
         return np.clip((y + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
 
     def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
@@ -74,6 +78,14 @@ class OcclusionInpainter:
         self.changed_share = float(soft.mean())
         if self.changed_share == 0.0:
             return image_bgr
-        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[:, :, None]
-        up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)
-        return (image_bgr * (1.0 - big) + up * big + 0.5).astype(np.uint8)
+        # blend only inside the box around the repainted pixels (the rest of M is 0)
+        ys, xs = np.nonzero(soft)
+        sx, sy = w / self.size, h / self.size
+        x0, x1 = max(int(xs.min() * sx) - 2, 0), min(int((xs.max() + 1) * sx) + 2, w)
+        y0, y1 = max(int(ys.min() * sy) - 2, 0), min(int((ys.max() + 1) * sy) + 2, h)
+        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1, None]
+        up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
+        out = image_bgr.copy()
+        roi = out[y0:y1, x0:x1].astype(np.float32)
+        out[y0:y1, x0:x1] = (roi + (up - roi) * big + 0.5).astype(np.uint8)
+        return out

@@ -35,6 +35,7 @@ class InpaintSettings:
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
     threads: int = 1
+    device: str = "cpu"            # cuda on a GPU host (with a CUDA build of torch)
 
     def __post_init__(self) -> None:
         if self.backend not in INPAINT_BACKENDS:
@@ -68,7 +69,8 @@ class InpaintStage:
         if settings.backend == "net":
             from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
 
-            self._inpainter = OcclusionInpainter(settings.model or None, InpainterSettings(threads=settings.threads))
+            self._inpainter = OcclusionInpainter(settings.model or None,
+                                                 InpainterSettings(threads=settings.threads, device=settings.device))
 
     def inpaint(self, image: np.ndarray) -> np.ndarray:
         return image if self._inpainter is None else self._inpainter(image)

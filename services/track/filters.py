@@ -21,11 +21,17 @@ A detection counts when it is flagged visible, finite and confident, c ≥ ``min
 mode; an unknown, NaN confidence counts only when ``min_confidence`` is 0). Any other detection is
 treated as missing. Per frame, for every keypoint already seen: predict, then
 
-1. **Gate.** A detection is accepted when it lies within ``gate_px`` of the reference position, else
-   it is *gated* (rejected). The reference is the last accepted position when the previous frame was
-   accepted (the paper's rule), and the filter's predicted position when it was not. The second
-   half is the re-acquisition rule: after a gap the keypoint may be far from where it was last
-   accepted, but the prediction (carried by neighbour velocities, below) follows it.
+1. **Gate.** The paper's threshold is a displacement between consecutive frames: a detection z
+   with n frames since the last accepted position z_a is accepted when ``‖z − z_a‖ ≤ n·gate_px``
+   (n = 1: the paper's rule; for n > 1 the previous frame's detection must also lie within
+   ``gate_px`` of z, so that a one-off outlier after a gap is not taken), or, after a gap, when it
+   lies within ``gate_px`` of the filter's prediction x̂⁻; else it is *gated* (rejected). Both
+   re-acquire a keypoint after an occlusion: a fixed 20 px from where it was last seen would
+   reject every correct detection of a keypoint that moved while hidden, and the prediction alone
+   can drift away from it. A keypoint accepted after a gap re-initialises its filter at z (velocity
+   from the confirming detection, covariance P₀): the substitutes (3) of the gap are pseudo-
+   measurements with the position variance of a real one, so an update alone would leave the
+   estimate lagging far behind the keypoint.
 2. **Lock-out escape.** If the prediction has drifted off anyway, a keypoint could be gated forever.
    So when ``reacquire_frames`` consecutive detections are each gated yet each lies within
    ``gate_px`` of the previous frame's detection (a self-consistent track, unlike a one-off outlier),
@@ -43,7 +49,7 @@ treated as missing. Per frame, for every keypoint already seen: predict, then
 **Hold** (``filter="hold"``; the paper's origami-arm refinement: no motion model, no Kalman filter).
 The estimate is the last accepted detection. With x̂ₖ₋₁ the previous estimate and zₖ the detection::
 
-    x̂ₖ = zₖ     if zₖ counts and ‖zₖ − x̂ₖ₋₁‖ ≤ gate_px      (KP_MEASURED)
+    x̂ₖ = zₖ     if zₖ counts and passes the gate (1)          (KP_MEASURED)
     x̂ₖ = x̂ₖ₋₁   otherwise                                    (KP_GATED, or KP_PREDICTED if missing)
 
 The velocity is (zₖ − x̂ₖ₋₁)/(n·Δt) on acceptance (n frames since the last one) and 0 while held. The
@@ -355,17 +361,21 @@ class KeypointTracker:
                 self._accept(i, z)
                 status[i] = KP_MEASURED
                 continue
-            ref = self._last_acc[i] if self._age[i] == 1 else prior[i, :2]
-            if np.linalg.norm(z - ref) <= s.gate_px:
-                v = (z - self._last_acc[i]) / (self._age[i] * s.dt)
-                self._filters[i].update(np.concatenate([z, v]))
+            n = self._age[i]
+            prev = self._last_raw[i]
+            consistent = bool(np.isfinite(prev).all() and np.linalg.norm(z - prev) <= s.gate_px)
+            near_last = np.linalg.norm(z - self._last_acc[i]) <= s.gate_px * n and (n == 1 or consistent)
+            if near_last or (n > 1 and np.linalg.norm(z - prior[i, :2]) <= s.gate_px):
+                v = (z - prev) / s.dt if consistent else (z - self._last_acc[i]) / (n * s.dt)
+                if n > 1 and self._filters[i].substitutes:   # back after a gap: start again from it
+                    self._filters[i].init(z, v)
+                else:
+                    self._filters[i].update(np.concatenate([z, v]))
                 self._accept(i, z)
                 accepted[i] = True
                 v_meas[i] = v
                 status[i] = KP_MEASURED
                 continue
-            prev = self._last_raw[i]
-            consistent = bool(np.isfinite(prev).all() and np.linalg.norm(z - prev) <= s.gate_px)
             self._gated_run[i] = self._gated_run[i] + 1 if consistent else 1
             if self._gated_run[i] >= s.reacquire_frames:
                 self._filters[i].init(z, (z - prev) / s.dt)
