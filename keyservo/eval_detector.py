@@ -126,7 +126,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"keyservo eval detector: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        keys = ("within5_pct", "within10_pct", "mean_px", "rmse_px", "detection_pct", "failure_pct", "ms_p50")
+        keys = ("within5_pct", "within10_pct", "mean_px", "rmse_px", "detection_pct", "failure_pct", "ms_p50",
+                "frames", "background", "occluder")
         print(json.dumps({k: result[k] for k in keys}))
     else:
         print(format_result(result))

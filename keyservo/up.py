@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from common import keys
@@ -104,7 +105,8 @@ def make_goal(s: UpSettings) -> Goal:
 
     With the inpainter on, the goal image is rendered with the run's occluders and inpainted before
     detection (the paper's occluded goal frame and its inpainted counterpart), so an inpainting bias
-    on a hidden keypoint is the same at the goal and in the run. Without it, the goal view has no
+    on a hidden keypoint is the same at the goal and in the run; ``auto`` inpaints it only when the
+    detector is unsure of it, as the service does. Without an inpainter the goal view has no
     occluders (a detector alone cannot see behind them).
     """
     profile = get_profile(s.profile)
@@ -112,7 +114,15 @@ def make_goal(s: UpSettings) -> Goal:
     preprocess = None
     if s.inpaint_mode != "off":
         from services.inpaint.inpainter import OcclusionInpainter
-        preprocess = OcclusionInpainter(s.inpainter or None)
+        from services.inpaint.stage import InpaintSettings
+
+        inpainter = OcclusionInpainter(s.inpainter or None)
+        unsure = InpaintSettings().auto_confidence
+
+        def preprocess(image: np.ndarray) -> np.ndarray:   # the service's policy, on the goal image
+            if s.inpaint_mode == "on" or float(np.min(backend.detect(image).confidence)) < unsure:
+                return inpainter(image)
+            return image
     if s.goal != "random":
         return image_goal(s.goal, backend, profile, preprocess)
     scene = s.scene() if preprocess is not None else replace(s.scene(), occluder="none")

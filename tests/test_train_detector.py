@@ -240,11 +240,16 @@ def test_missing_model_or_data_is_a_one_line_error(capsys, tmp_path):
     assert "nothing" in capsys.readouterr().err
 
 
-def test_eval_clutter_background_is_reported_not_raised(capsys, smoke_run):
+def test_eval_runs_on_the_clutter_background_and_under_occluders(capsys, smoke_run):
     _, out = smoke_run
-    rc = eval_detector.main(["--profile", "planar3", "--model", str(out), "--frames", "1", "--background", "clutter"])
+    rc = eval_detector.main(["--profile", "planar3", "--model", str(out), "--frames", "2", "--background", "clutter",
+                             "--occluder", "large", "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert rc == 0 and result["background"] == "clutter" and result["occluder"] == "large"
+    assert result["frames"] == 2 and 0.0 <= result["detection_pct"] <= 100.0
+    rc = eval_detector.main(["--profile", "planar3", "--model", str(out), "--frames", "1", "--occluder", "huge"])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "clutter" in err and len(err.splitlines()) == 1
+    assert rc == 2 and "choose one of" in err and len(err.splitlines()) == 1
 
 
 def test_eval_json_has_the_contract_fields(capsys, smoke_run):
@@ -252,7 +257,7 @@ def test_eval_json_has_the_contract_fields(capsys, smoke_run):
     assert eval_detector.main(["--profile", "planar3", "--model", str(out), "--frames", "2", "--json"]) == 0
     figures = json.loads(capsys.readouterr().out)
     assert set(figures) == {"within5_pct", "within10_pct", "mean_px", "rmse_px", "detection_pct", "failure_pct",
-                            "ms_p50"}
+                            "ms_p50", "frames", "background", "occluder"}
 
 
 def test_model_card_command_drops_resume_and_stop_after():
