@@ -199,13 +199,17 @@ def reconstruction_loss(pred: torch.Tensor, y: torch.Tensor, m: torch.Tensor,
 
 def gradient_penalty(critic: Critic, real: torch.Tensor, fake: torch.Tensor, rng: torch.Generator) -> torch.Tensor:
     """E[(‖∇D(x̂)‖₂ − 1)²] at x̂ = ε real + (1 − ε) fake, ε ~ U(0, 1) per sample."""
-    eps = torch.rand(real.shape[0], 1, 1, 1, generator=rng)
+    eps = torch.rand(real.shape[0], 1, 1, 1, generator=rng).to(real.device)
     mix = (eps * real + (1 - eps) * fake).requires_grad_(True)
     (grad,) = torch.autograd.grad(critic(mix).sum(), mix, create_graph=True)
     return ((grad.flatten(1).norm(dim=1) - 1) ** 2).mean()
 
 
 # --------------------------------------------------------------------------------------------- validation
+
+
+def _device(gen: torch.nn.Module) -> torch.device:
+    return next(gen.parameters()).device
 
 
 def validate(gen: AttentionUNet, val: PairSet, n: int, batch: int = 8) -> dict[str, float]:
@@ -218,8 +222,9 @@ def validate(gen: AttentionUNet, val: PairSet, n: int, batch: int = 8) -> dict[s
     with torch.inference_mode():
         for k in range(0, len(idx), batch):
             j = idx[k:k + batch]
-            x, y = to_tensor(val.occluded[j]), to_tensor(val.clean[j])
-            m = torch.from_numpy(val.masks[j][:, None]).float()
+            dev = _device(gen)
+            x, y = to_tensor(val.occluded[j]).to(dev), to_tensor(val.clean[j]).to(dev)
+            m = torch.from_numpy(val.masks[j][:, None]).float().to(dev)
             out = gen(x)
             scale = 127.5 ** 2
             se_net += float((((out - y) ** 2) * m).sum()) * scale
@@ -250,10 +255,11 @@ def _checkpoint_path(out: Path, checkpoint: Path | str | None) -> Path:
 
 def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
           resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True, command: str = "",
-          stop_after: int | None = None) -> TrainResult:
+          stop_after: int | None = None, device: str = "cpu") -> TrainResult:
     """Train (or resume), checkpointing every ``cfg.checkpoint_every`` steps; write the weights and model card.
 
-    ``stop_after`` ends this call after that many generator steps (as an interruption would).
+    ``stop_after`` ends this call after that many generator steps (as an interruption would);
+    ``device`` is ``cpu`` or ``cuda`` (the paper preset is meant for a GPU).
     """
     from tqdm import tqdm
 
@@ -264,14 +270,14 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
     t_load = time.perf_counter()
     pairs, val = load_pairs(data, cfg.input_size, cfg.max_frames)
     load_s = time.perf_counter() - t_load
-    gen = AttentionUNet(cfg.generator_config())
-    critic = Critic(CriticConfig(tuple(cfg.critic_widths)), cfg.input_size)
+    gen = AttentionUNet(cfg.generator_config()).to(device)
+    critic = Critic(CriticConfig(tuple(cfg.critic_widths)), cfg.input_size).to(device)
     opt_g = torch.optim.RMSprop(gen.parameters(), lr=cfg.lr)
     opt_l1 = torch.optim.Adam(gen.parameters(), lr=cfg.lr_l1)   # the L1-only warm-up
     opt_d = torch.optim.RMSprop(critic.parameters(), lr=cfg.lr)
     step, wall, history = 0, 0.0, []
     if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         loose = ("steps", "threads", "checkpoint_every")
         if {k: v for k, v in ck["config"].items() if k not in loose} != \
                 {k: v for k, v in cfg.to_dict().items() if k not in loose} or ck["seed"] != seed:
@@ -305,7 +311,7 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
                 group["lr"] = cfg.lr_l1 * (0.1 + 0.45 * (1 + math.cos(math.pi * step / max(cfg.l1_steps, 1))))
         if adversarial:
             for _ in range(cfg.n_critic):
-                x, y, _ = sample_batch(pairs, rng, cfg)
+                x, y, _ = (t.to(device) for t in sample_batch(pairs, rng, cfg))
                 with torch.no_grad():
                     fake = gen(x)
                 gp = gradient_penalty(critic, y, fake, trng)
@@ -315,7 +321,7 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
                 loss_d.backward()
                 opt_d.step()
             parts.update(w_dist=w_dist.item(), gp=gp.item())
-        x, y, m = sample_batch(pairs, rng, cfg)
+        x, y, m = (t.to(device) for t in sample_batch(pairs, rng, cfg))
         pred = gen(x)
         loss_g, rec = reconstruction_loss(pred, y, m, cfg)
         if adversarial:
@@ -347,7 +353,7 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
                                           "wall_s": wall, "history": history, "config": cfg.to_dict(),
                                           "seed": seed})
     bar.close()
-    gen.eval()
+    gen = gen.cpu().eval()
     meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_frames": len(pairs),
             "val_frames": len(val), "load_s": round(load_s, 1), "wall_s": round(wall, 1), "history": history,
             "command": command, "torch": str(torch.__version__), "params": count_parameters(gen),
@@ -429,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, default=None, help="default runs/train/<out stem>.ckpt.pt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="cuda: train on the GPU")
     return p
 
 
@@ -443,8 +450,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.threads is not None:
             cfg = replace(cfg, threads=args.threads)
         kept = [a for a in argv if a != "--resume"]
+        if args.device == "cuda" and not torch.cuda.is_available():
+            raise TrainInpainterError("--device cuda: this torch has no CUDA device; use --device cpu")
         result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
-                       command="keyservo train inpainter " + shlex.join(kept))
+                       command="keyservo train inpainter " + shlex.join(kept), device=args.device)
     except ValueError as exc:
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     print(f"weights: {result.weights} ({result.params:,} parameters, {result.wall_s / 60:.1f} min); "

@@ -133,7 +133,8 @@ def test_train_config_is_validated(kwargs):
         InpainterTrainConfig(**kwargs)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("extra, words", [([], "no occluded/ and images/"), (["--steps", "-1"], "steps >= 0")])
+@pytest.mark.parametrize("extra, words", [([], "no occluded/ and images/"), (["--steps", "-1"], "steps >= 0")]
+                         + ([(["--device", "cuda"], "no CUDA device")] if not torch.cuda.is_available() else []))
 def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
     argv = ["--data", str(tmp_path), "--out", str(tmp_path / "x.pt"), "--config", "smoke",
             "--checkpoint", str(tmp_path / "c.pt"), *extra]
