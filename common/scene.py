@@ -48,6 +48,7 @@ from common.scene_objects import (
     GEOM_TYPES,
     HIDDEN_POS,
     OCCLUDER_SETS,
+    POOL_SHAPES,
     CameraFrame,
     geom_size,
     occluder_pose,
@@ -220,9 +221,9 @@ def _add_occluders(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFram
         spec.worldbody.add_geom(name=f"occluder{i}", type=GEOM_TYPES[o.shape], size=size, pos=pos.tolist(),
                                 quat=quat.tolist(), rgba=[*o.rgb, 1.0], contype=0, conaffinity=0, mass=0.0,
                                 group=OCCLUDER_GROUP)
-    shapes = ("box", "cylinder", "box", "sphere", "capsule")
     for i in range(settings.occluder_pool):
-        spec.worldbody.add_geom(name=f"pool{i}", type=GEOM_TYPES[shapes[i % len(shapes)]], size=[0.05, 0.05, 0.05],
+        spec.worldbody.add_geom(name=f"pool{i}", type=GEOM_TYPES[POOL_SHAPES[i % len(POOL_SHAPES)]],
+                                size=[0.05, 0.05, 0.05],
                                 pos=list(HIDDEN_POS), rgba=[0.5, 0.5, 0.5, 1.0], contype=0, conaffinity=0, mass=0.0,
                                 group=OCCLUDER_GROUP)
 
@@ -434,7 +435,7 @@ class Scene:
             if k >= n:
                 self.model.geom_pos[gid] = HIDDEN_POS
                 continue
-            shape = {v: n for n, v in GEOM_TYPES.items()}[mujoco.mjtGeom(self.model.geom_type[gid])]
+            shape = POOL_SHAPES[k % len(POOL_SHAPES)]
             share = float(np.exp(rng.uniform(np.log(min_size), np.log(max_size))))
             tall = share * float(rng.uniform(0.6, 2.0))
             a = anchors[rng.integers(len(anchors))] + rng.uniform(-0.5, 0.5, 2) * share * h_img

@@ -96,6 +96,7 @@ class CameraFrame:
         return q
 
 
+POOL_SHAPES = ("box", "cylinder", "box", "sphere", "capsule")   # pool geom i has shape POOL_SHAPES[i % 5]
 GEOM_TYPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
               "sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE}
 

@@ -32,13 +32,19 @@ import numpy as np
 
 from common import keys
 from common.mcap_io import McapRecorder, read_messages
-from common.messages import KP_MEASURED, KP_MISSING, Frame, Keypoints
+from common.messages import Frame, Keypoints
 from common.metrics import keypoint_metrics
 from common.profiles import get_profile
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from keyservo.score import reported
 
-PIPELINES = ("visible-only", "kf", "ekf", "ukf", "inpaint", "inpaint+ukf", "occlusion-trained",
-             "occlusion-trained+ukf")
+# pipeline → (its detections: the clean detector on the occluded frame, on the inpainted frame, or the
+# occlusion-trained detector on the occluded frame; its track filter, or None for the raw detections)
+PIPELINES: dict[str, tuple[str, str | None]] = {
+    "visible-only": ("visible", None), "kf": ("visible", "kf"), "ekf": ("visible", "ekf"), "ukf": ("visible", "ukf"),
+    "inpaint": ("inpainted", None), "inpaint+ukf": ("inpainted", "ukf"),
+    "occlusion-trained": ("occlusion", None), "occlusion-trained+ukf": ("occlusion", "ukf"),
+}
 ABLATION_OCCLUDERS = ("mixed", "small", "large", "moving")
 METRICS = ("mean_px", "rmse_px", "failure_pct", "detection_pct")
 
@@ -187,10 +193,9 @@ def build_stages(s: AblationSettings) -> Stages:
 
 
 def _as_track(kp: Keypoints) -> Keypoints:
-    """A detection relabelled as the pipeline's output (status measured where visible, else missing)."""
-    status = np.where(kp.visible, KP_MEASURED, KP_MISSING).astype(np.uint8)
+    """A detection recorded as a pipeline's output (its status: measured where visible, else missing)."""
     return Keypoints(seq=kp.seq, stamps=dict(kp.stamps), kind="track", xy=kp.xy, visible=kp.visible,
-                     confidence=kp.confidence, status=status)
+                     confidence=kp.confidence, status=kp.status)
 
 
 def run_pipelines(stages: Stages, profile: str, frames: list[Frame], clean_frames: list[Frame]
@@ -199,19 +204,16 @@ def run_pipelines(stages: Stages, profile: str, frames: list[Frame], clean_frame
     from services.track.stage import TrackServiceSettings, TrackStage
 
     trackers = {name: TrackStage(TrackServiceSettings(profile=profile, filter=f))
-                for name, f in (("kf", "kf"), ("ekf", "ekf"), ("ukf", "ukf"), ("inpaint+ukf", "ukf"),
-                                ("occlusion-trained+ukf", "ukf"))}
+                for name, (_, f) in PIPELINES.items() if f is not None}
     out: dict[str, list[Keypoints]] = {name: [] for name in ("clean", *PIPELINES)}
     for frame, twin in zip(frames, clean_frames):
-        visible = stages.clean.process(frame)
-        inpainted = stages.clean.process(stages.inpaint.process(frame))
-        occ = stages.occlusion.process(frame)
+        detections = {"visible": stages.clean.process(frame),
+                      "inpainted": stages.clean.process(stages.inpaint.process(frame)),
+                      "occlusion": stages.occlusion.process(frame)}
         out["clean"].append(_as_track(stages.clean.process(twin)))
-        for name, det in (("visible-only", visible), ("inpaint", inpainted), ("occlusion-trained", occ)):
-            out[name].append(_as_track(det))
-        for name, det in (("kf", visible), ("ekf", visible), ("ukf", visible), ("inpaint+ukf", inpainted),
-                          ("occlusion-trained+ukf", occ)):
-            out[name].append(trackers[name].process(det))
+        for name, (source, _) in PIPELINES.items():
+            det = detections[source]
+            out[name].append(trackers[name].process(det) if name in trackers else _as_track(det))
     return out
 
 
@@ -232,10 +234,6 @@ def write_outputs(folder: Path, outputs: dict[str, list[Keypoints]], truth: dict
 # --------------------------------------------------------------------------------------------- scoring
 
 
-def _reported(kp: Keypoints) -> np.ndarray:
-    return np.asarray(kp.visible, bool) & (np.asarray(kp.status) != KP_MISSING)
-
-
 def score(outputs: list[dict[str, list[Keypoints]]], truths: list[dict[int, Keypoints]]
           ) -> dict[str, dict[str, dict[str, float | None]]]:
     """{pipeline: {"clean": metrics, "truth": metrics}} pooled over every frame of every sequence."""
@@ -245,15 +243,13 @@ def score(outputs: list[dict[str, list[Keypoints]]], truths: list[dict[int, Keyp
         for out, truth in zip(outputs, truths):
             for kp, ref in zip(out[name], out["clean"]):
                 pred.append(kp.xy)
-                rep.append(_reported(kp))
+                rep.append(reported(kp))
                 ref_c.append(ref.xy)
-                exp_c.append(_reported(ref))
+                exp_c.append(reported(ref))
                 ref_t.append(truth[kp.seq].xy)
         p, r = np.stack(pred), np.stack(rep)
-        ref_t_arr = np.stack(ref_t)
-        in_image = np.isfinite(ref_t_arr).all(-1)
         result[name] = {"clean": keypoint_metrics(p, r, np.stack(ref_c), np.stack(exp_c)),
-                        "truth": keypoint_metrics(p, r, ref_t_arr, in_image)}
+                        "truth": keypoint_metrics(p, r, np.stack(ref_t))}
     return result
 
 

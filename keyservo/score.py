@@ -274,7 +274,8 @@ def _control(log: RunLog) -> dict[str, float | None]:
     return control_metrics(t, e, conv)
 
 
-def _reported(kp: msg.Keypoints) -> np.ndarray:
+def reported(kp: msg.Keypoints) -> np.ndarray:
+    """(K,) bool: the keypoints a Keypoints message reports (visible, status measured, predicted or gated)."""
     return np.asarray(kp.visible, bool) & np.isin(kp.status, REPORTED_STATUS)
 
 
@@ -283,7 +284,7 @@ def _keypoints(log: RunLog, ref: RunLog | None) -> dict[str, float | None]:
     if ref is None:
         refs = {seq: (k.xy, np.asarray(k.visible, bool)) for seq, k in log.truth.items()}
     else:
-        refs = {m.seq: (m.xy, _reported(m)) for _, m in ref.track}
+        refs = {m.seq: (m.xy, reported(m)) for _, m in ref.track}
     preds, reps, rxy, exps = [], [], [], []
     mismatched = 0
     for seq in sorted(track.keys() & refs.keys()):
@@ -292,7 +293,7 @@ def _keypoints(log: RunLog, ref: RunLog | None) -> dict[str, float | None]:
             mismatched += 1
             continue
         preds.append(kp.xy)
-        reps.append(_reported(kp))
+        reps.append(reported(kp))
         rxy.append(xy)
         exps.append(exp)
     if mismatched:

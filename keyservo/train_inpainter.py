@@ -42,7 +42,10 @@ import numpy as np
 import torch
 
 from common.dataset import atomic_torch_save
+from common.settings import ArgumentParser
 from keyservo.marker_inpaint import count_parameters, psnr_from_mse
+from keyservo.occlusion import OverlaySettings, occlude
+from keyservo.train_marker_inpainter import datagen_command
 from services.inpaint.attention_unet import AttentionUNet, Critic, CriticConfig, GeneratorConfig, save_generator
 
 DEFAULT_WEIGHTS = Path("models/occlusion_inpainter.pt")
@@ -167,8 +170,6 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
 def sample_batch(pairs: PairSet, rng: np.random.Generator, cfg: InpainterTrainConfig
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(x, y, m): occluded inputs, clean targets in [−1, 1], masks (B, 1, S, S) float."""
-    from keyservo.occlusion import OverlaySettings, occlude
-
     xs, ys, ms = [], [], []
     for i in rng.integers(len(pairs), size=cfg.batch):
         clean, r = pairs.clean[i], rng.random()
@@ -385,9 +386,8 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         "",
         f"- folder `{meta['data']}`: {meta['train_frames']} training pairs, {meta['val_frames']} held out "
         f"(every {VAL_EVERY}th); loaded at {cfg['input_size']} x {cfg['input_size']} in {meta['load_s']} s",
-        f"- made with: `keyservo datagen --profile {data_meta.get('profile')} --frames {data_meta.get('frames')} "
-        f"--seed {data_meta.get('seed')} --markers off --occlusion on --out {meta['data']}` "
-        f"(3D occluder renders: {data_meta.get('render3d_share')} of the frames, 2D overlays the rest)",
+        f"- made with: `{datagen_command(data_meta, data)}` (3D occluder renders: "
+        f"{data_meta.get('render3d_share')} of the frames, 2D overlays the rest)",
         f"- per step: the stored pair, or (p {cfg['p_fresh']}) a fresh 2D overlay, or (p {cfg['p_identity']}) the "
         "clean frame as its own target",
         "",
@@ -425,7 +425,7 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="keyservo train inpainter",
+    p = ArgumentParser(prog="keyservo train inpainter",
                                 description="train the mask-free occlusion inpainter (WGAN-GP + L1)")
     p.add_argument("--data", type=Path, required=True, help="a `keyservo datagen --markers off --occlusion on` folder")
     p.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help="weights file to write")

@@ -38,6 +38,7 @@ import torch
 from torch.nn import functional as F
 
 from common.dataset import atomic_torch_save
+from common.settings import ArgumentParser
 from keyservo.marker_inpaint import (
     DEFAULT_WEIGHTS,
     InpainterConfig,
@@ -370,8 +371,9 @@ def datagen_command(meta: dict[str, Any], folder: Path) -> str:
     if not {"profile", "frames", "seed", "markers", "traversal"} <= meta.keys():
         note = f": {meta['note']}" if meta.get("note") else ""
         return f"{folder} (not made by keyservo datagen{note})"
+    occlusion = " --occlusion on" if meta.get("occlusion") == "on" else ""
     return (f"keyservo datagen --profile {meta['profile']} --frames {meta['frames']} --seed {meta['seed']} "
-            f"--markers {meta['markers']} --out {folder}")
+            f"--markers {meta['markers']}{occlusion} --out {folder}")
 
 
 def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
@@ -443,7 +445,7 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="keyservo train marker-inpainter",
+    p = ArgumentParser(prog="keyservo train marker-inpainter",
                                 description="train the marker inpainter on marker-free images")
     p.add_argument("--data", type=Path, required=True, help="a `keyservo datagen --markers off` folder")
     p.add_argument("--out", type=Path, default=Path("models/marker_inpainter.pt"), help="weights file to write")

@@ -114,15 +114,16 @@ def make_goal(s: UpSettings) -> Goal:
     preprocess = None
     if s.inpaint_mode != "off":
         from services.inpaint.inpainter import OcclusionInpainter
-        from services.inpaint.stage import InpaintSettings
+        from services.inpaint.stage import AutoGate, InpaintSettings
 
         inpainter = OcclusionInpainter(s.inpainter or None)
-        unsure = InpaintSettings().auto_confidence
+        policy = InpaintSettings(backend="copy", policy="always" if s.inpaint_mode == "on" else "auto")
 
-        def preprocess(image: np.ndarray) -> np.ndarray:   # the service's policy, on the goal image
-            if s.inpaint_mode == "on" or float(np.min(backend.detect(image).confidence)) < unsure:
-                return inpainter(image)
-            return image
+        def preprocess(image: np.ndarray) -> np.ndarray:   # the service's policy, on this one goal image
+            gate = AutoGate(policy)
+            if policy.policy == "auto":
+                gate.on_detection(backend.detect(image).confidence, now=0.0)
+            return inpainter(image) if gate.active(now=0.0) else image
     if s.goal != "random":
         return image_goal(s.goal, backend, profile, preprocess)
     scene = s.scene() if preprocess is not None else replace(s.scene(), occluder="none")

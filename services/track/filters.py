@@ -7,8 +7,8 @@ state s = [x, y, vx, vy, ax, ay] (px, px/s, px/s²) and a constant-acceleration 
     y' = y + vy·Δt + ½·ay·Δt²      vy' = vy + ay·Δt      ay' = ay
 
 i.e. s' = F(Δt)·s. The measurement is z = [x, y, vx, vy] = H·s, H = [I₄ 0], where the measured velocity
-is the finite difference of accepted positions, v = (z_k − z_last)/(n·Δt) with n the frames since the
-last accepted position. P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
+is the finite difference of consecutive accepted positions, v = (z_k − z_last)/Δt (after a gap the
+filter restarts, rule 1). P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
 R = diag(.1, .1, 30, 30), Δt = 1/loop rate.
 
 Three filters share that model: ``ukf`` (default; filterpy ``UnscentedKalmanFilter`` with
@@ -52,8 +52,9 @@ The estimate is the last accepted detection. With x̂ₖ₋₁ the previous esti
     x̂ₖ = zₖ     if zₖ counts and passes the gate (1)          (KP_MEASURED)
     x̂ₖ = x̂ₖ₋₁   otherwise                                    (KP_GATED, or KP_PREDICTED if missing)
 
-The velocity is (zₖ − x̂ₖ₋₁)/(n·Δt) on acceptance (n frames since the last one) and 0 while held. The
-lock-out escape (2) applies unchanged; there is no substitute (3): a held keypoint does not move.
+On acceptance the velocity is the measured one of (1): (zₖ − z_prev)/Δt against the previous frame's
+detection when that confirms zₖ, else (zₖ − x̂ₖ₋₁)/(n·Δt); it is 0 while held. The lock-out escape (2)
+applies unchanged; there is no substitute (3): a held keypoint does not move.
 
 A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
 first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
