@@ -42,7 +42,7 @@ def main() -> int:
     import torch
 
     from common.dataset import load_dataset
-    from keyservo.marker_inpaint import remove_markers
+    from keyservo.data.marker_removal import remove_markers
     from services.detect.learned import LearnedBackend, LearnedSettings
 
     torch.set_num_threads(1)

@@ -1,7 +1,7 @@
 """Procedural clutter: the ``clutter`` scene backdrop and the scene fragments of the 2D occluders.
 
 Shared by the scene (:mod:`common.scene`, the backdrop texture) and the occlusion data
-(:mod:`keyservo.occlusion`). Every draw comes from the caller's Generator.
+(:mod:`keyservo.data.occlusion`). Every draw comes from the caller's Generator.
 """
 
 from __future__ import annotations

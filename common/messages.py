@@ -35,6 +35,17 @@ def now_ns() -> int:
     return time.time_ns()
 
 
+SEQ_RESTART_GAP = 100
+
+
+def camera_restarted(seq: int, last_seq: int) -> bool:
+    """Whether ``seq`` starts a new stream: it lies ``SEQ_RESTART_GAP`` or more frames below ``last_seq``.
+
+    A restarted camera counts from 0 again; a smaller step back is a late or repeated frame of the same stream.
+    """
+    return seq <= last_seq - SEQ_RESTART_GAP
+
+
 def encode_array(a: np.ndarray) -> dict[str, Any]:
     a = np.ascontiguousarray(a)
     if a.dtype.name not in _ALLOWED_DTYPES:

@@ -27,9 +27,9 @@ COMMANDS = {
     "ablation": "the occlusion ablation: occluded sequences and their twins through every pipeline, scored",
 }
 
-TRAINERS = {"detector": "keyservo.train_detector", "marker-inpainter": "keyservo.train_marker_inpainter",
-            "inpainter": "keyservo.train_inpainter"}
-EVALUATORS = {"detector": "keyservo.eval_detector"}
+TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
+            "inpainter": "keyservo.training.inpainter"}
+EVALUATORS = {"detector": "keyservo.evaluate.detector"}
 
 
 def _sub(verb: str, table: dict[str, str]):
@@ -46,8 +46,8 @@ def _sub(verb: str, table: dict[str, str]):
 
 
 def _up(argv: list[str], *, demo: bool = False) -> int:
-    from keyservo.pipeline import PipelineError
-    from keyservo.up import UpSettings, run_up
+    from keyservo.rig.pipeline import PipelineError
+    from keyservo.rig.up import UpSettings, run_up
 
     prog = "keyservo demo" if demo else "keyservo up"
     parser = ArgumentParser(prog=prog, description=COMMANDS["demo" if demo else "up"])
@@ -133,15 +133,15 @@ HANDLERS = {
     "run": _run,
     "router": _router,
     "record": _record,
-    "replay": _module_main("keyservo.replay"),
-    "score": _module_main("keyservo.score"),
-    "report": _module_main("keyservo.report"),
-    "goal": _module_main("keyservo.goal"),
-    "bench": _module_main("keyservo.bench"),
-    "datagen": _module_main("keyservo.datagen"),
+    "replay": _module_main("keyservo.rig.replay"),
+    "score": _module_main("keyservo.evaluate.score"),
+    "report": _module_main("keyservo.evaluate.report"),
+    "goal": _module_main("keyservo.rig.goal"),
+    "bench": _module_main("keyservo.rig.bench"),
+    "datagen": _module_main("keyservo.data.datagen"),
     "train": _sub("train", TRAINERS),
     "eval": _sub("eval", EVALUATORS),
-    "ablation": _module_main("keyservo.ablation"),
+    "ablation": _module_main("keyservo.evaluate.ablation"),
 }
 
 

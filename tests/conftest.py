@@ -13,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from common import keys  # noqa: E402
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session  # noqa: E402
-from keyservo.pipeline import Pipeline  # noqa: E402
+from keyservo.rig.pipeline import Pipeline  # noqa: E402
 
 
 class Tap:

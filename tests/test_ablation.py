@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from keyservo import ablation
-from keyservo.score import summarize
+from keyservo.evaluate import ablation
+from keyservo.evaluate.score import summarize
 
 
 @pytest.fixture(scope="module")

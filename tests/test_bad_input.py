@@ -7,7 +7,7 @@ import numpy as np
 
 from common import keys
 from common.messages import Frame, JointCommand, JointState, Keypoints, encode_array
-from keyservo.pipeline import query_stats
+from keyservo.rig.pipeline import query_stats
 from tests.conftest import Tap
 
 RIG = keys.DEFAULT_RIG

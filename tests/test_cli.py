@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from keyservo.pipeline import REPO_ROOT, child_env
+from keyservo.rig.pipeline import REPO_ROOT, child_env
 
 
 def run(*args):

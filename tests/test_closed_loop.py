@@ -12,9 +12,9 @@ import pytest
 from common import keys
 from common.mcap_io import read_messages
 from common.messages import Keypoints
-from keyservo.pipeline import REPO_ROOT, child_env
-from keyservo.replay import replay
-from keyservo.score import summarize
+from keyservo.evaluate.score import summarize
+from keyservo.rig.pipeline import REPO_ROOT, child_env
+from keyservo.rig.replay import replay
 from tests.conftest import Tap
 
 

@@ -1,4 +1,5 @@
-"""keyservo.datagen: the traversal law and path, the frame pipeline, resumability, markers off, undetected counts."""
+"""keyservo.data.datagen: the traversal law and path, the frame pipeline, resumability, markers off, undetected
+counts."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from common.dataset import load_dataset  # noqa: E402
 from common.profiles import get_profile  # noqa: E402
-from keyservo import datagen  # noqa: E402
-from keyservo.datagen import (  # noqa: E402
+from keyservo.data import datagen  # noqa: E402
+from keyservo.data.datagen import (  # noqa: E402
     DatagenError,
     DatagenSettings,
     Sweep,

@@ -11,8 +11,8 @@ from common import keys
 from common.messages import Keypoints
 from common.profiles import get_profile
 from common.scene import Scene, SceneSettings
-from keyservo.goal import GoalError, image_goal, random_goal
-from keyservo.pipeline import REPO_ROOT, child_env
+from keyservo.rig.goal import GoalError, image_goal, random_goal
+from keyservo.rig.pipeline import REPO_ROOT, child_env
 from services.detect.aruco import ArucoBackend
 from tests.conftest import Tap
 

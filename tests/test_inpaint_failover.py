@@ -12,7 +12,7 @@ import numpy as np
 
 from common import keys
 from common.messages import Keypoints, ServoStatus
-from keyservo.up import UpSettings, make_goal
+from keyservo.rig.up import UpSettings, make_goal
 from tests.conftest import Tap
 
 PROFILE = "panda-3j5kp"

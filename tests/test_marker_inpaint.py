@@ -1,4 +1,4 @@
-"""keyservo.marker_inpaint and keyservo.train_marker_inpainter: network, run-time removal, metrics, training."""
+"""keyservo.marker_inpaint and keyservo.training.marker_inpainter: network, run-time removal, metrics, training."""
 
 from __future__ import annotations
 
@@ -12,24 +12,18 @@ import numpy as np
 import pytest
 import torch
 
-from keyservo import train_marker_inpainter as tmi
-from keyservo.marker_inpaint import (
+from keyservo.data.marker_net import (
     DEFAULT_WEIGHTS,
     InpainterConfig,
     MarkerInpainter,
     MarkerInpaintError,
-    MarkerRemover,
-    evaluate,
-    format_table,
     load_model,
-    plan_windows,
-    psnr,
-    remove_markers,
     save_weights,
-    ssim,
-    ssim_map,
-    telea,
 )
+from keyservo.data.marker_removal import MarkerRemover, plan_windows, remove_markers, telea
+from keyservo.evaluate.image_metrics import psnr, ssim, ssim_map
+from keyservo.evaluate.marker_removal import evaluate, format_table
+from keyservo.training import marker_inpainter as tmi
 
 SMALL = InpainterConfig(widths=(4, 8, 8), ffc_blocks=1, crop=32, margin=4)
 

@@ -1,11 +1,11 @@
-"""keyservo.masks: the LaMa-style hole generator for marker-inpainter training."""
+"""keyservo.data.masks: the LaMa-style hole generator for marker-inpainter training."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from keyservo.masks import MaskError, MaskSettings, draw_boxes, draw_quads, draw_strokes, quad_corners, random_mask
+from keyservo.data.masks import MaskError, MaskSettings, draw_boxes, draw_quads, draw_strokes, quad_corners, random_mask
 
 
 def test_shape_dtype_values_and_coverage() -> None:

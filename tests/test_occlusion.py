@@ -1,11 +1,11 @@
-"""keyservo.occlusion: procedural occluders for the mask-free inpainter's training pairs."""
+"""keyservo.data.occlusion: procedural occluders for the mask-free inpainter's training pairs."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from keyservo.occlusion import (
+from keyservo.data.occlusion import (
     OVERLAY_KINDS,
     OverlaySettings,
     clutter_texture,

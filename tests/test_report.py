@@ -10,7 +10,7 @@ import pytest
 
 from common import messages as msg
 from common.mcap_io import McapRecorder
-from keyservo.report import main, make_report
+from keyservo.evaluate.report import main, make_report
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FIGURES = ("error_norm.png", "keypoint_trajectories.png", "feature_errors.png")

@@ -13,7 +13,7 @@ import pytest
 from common import messages as msg
 from common.mcap_io import McapRecorder
 from common.metrics import control_metrics
-from keyservo.score import StatusSample, _converged, main, summarize
+from keyservo.evaluate.score import StatusSample, _converged, main, summarize
 
 T0 = 1_700_000_000 * 10**9
 DT = 0.1

@@ -10,7 +10,7 @@ from common import keys
 from common.messages import JointCommand
 from common.service import RateLimitedLog, Service, ServiceOptions
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session
-from keyservo.pipeline import query_stats
+from keyservo.rig.pipeline import query_stats
 
 
 def test_rate_limited_log_suppresses_and_counts(caplog):

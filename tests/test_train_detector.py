@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from keyservo import eval_detector, train_detector
-from keyservo.train_detector import (
+from keyservo.evaluate import detector as eval_detector
+from keyservo.training import detector as train_detector
+from keyservo.training.detector import (
     RECIPES,
     TrainError,
     TrainSettings,
@@ -211,7 +212,7 @@ def test_decoy_removal_follows_the_variant():
     assert decoy_remover_spec(on, "clean", "auto") == "none"
     assert decoy_remover_spec({"markers": "off"}, "images", "auto") == "none"
     assert decoy_remover_spec(on, "removed_telea", "auto") == "telea"
-    assert decoy_remover_spec(on, "removed_net", "auto") == "keyservo.marker_inpaint:remove_markers"
+    assert decoy_remover_spec(on, "removed_net", "auto") == "keyservo.data.marker_removal:remove_markers"
     with pytest.raises(TrainError, match="--decoy-removal"):
         decoy_remover_spec(on, "removed_lama", "auto")
     assert decoy_remover_spec(on, "removed_lama", "pkg.mod:fn") == "pkg.mod:fn"

@@ -1,4 +1,4 @@
-"""keyservo.train_inpainter: the smoke recipe end to end, exact resume, and its errors."""
+"""keyservo.training.inpainter: the smoke recipe end to end, exact resume, and its errors."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from keyservo import train_inpainter  # noqa: E402
-from keyservo.datagen import DatagenSettings, run_datagen  # noqa: E402
-from keyservo.train_inpainter import (  # noqa: E402
+from keyservo.data.datagen import DatagenSettings, run_datagen  # noqa: E402
+from keyservo.training import inpainter as train_inpainter  # noqa: E402
+from keyservo.training.inpainter import (  # noqa: E402
     CONFIGS,
     InpainterTrainConfig,
     TrainInpainterError,

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 
 from common import keys
-from common.messages import Frame, Keypoints
+from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
 from services.detect.backends import BACKENDS, make_backend
@@ -75,7 +75,7 @@ class InputSelector:
         return frame
 
     def _newer(self, frame: Frame) -> bool:
-        if frame.seq <= self._last_seq and self._last_seq - frame.seq < 100:   # a restarted camera goes back far
+        if frame.seq <= self._last_seq and not camera_restarted(frame.seq, self._last_seq):  # late or repeated
             return False
         self._last_seq = frame.seq
         return True

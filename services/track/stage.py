@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common import keys
-from common.messages import Keypoints, MessageError
+from common.messages import Keypoints, MessageError, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
 from services.track.filters import KeypointTracker, TrackSettings
@@ -34,7 +34,7 @@ class TrackStage:
             raise MessageError(f"track takes detect keypoints, got kind {kp.kind!r}")
         if len(kp.xy) != self.n_keypoints:
             raise MessageError(f"{len(kp.xy)} keypoints, profile {self.settings.profile} has {self.n_keypoints}")
-        if kp.seq < self._last_seq - 100:  # the camera restarted: a new stream
+        if camera_restarted(kp.seq, self._last_seq):  # a new stream: the filters start over
             self.tracker.reset()
         self._last_seq = kp.seq
         res = self.tracker.update(kp.xy, kp.visible, kp.confidence)

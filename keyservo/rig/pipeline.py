@@ -21,7 +21,7 @@ import zenoh
 from common import keys
 from common.zenoh_session import LocalNetwork
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class PipelineError(RuntimeError):

@@ -26,7 +26,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from keyservo.score import REPORTED_STATUS, RunLog, ScoreError, load_run, summarize_log
+from keyservo.evaluate.score import REPORTED_STATUS, RunLog, ScoreError, load_run, summarize_log
 
 PHASE_COLORS = {"idle": "#dddddd", "excite": "#ffd59e", "servo": "#c6dbef", "converged": "#c7e9c0",
                 "hold": "#fcbba1"}

@@ -21,8 +21,8 @@ from common.messages import JointCommand, Keypoints
 from common.metrics import latency_ms
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
-from keyservo.pipeline import Pipeline
-from keyservo.up import UpSettings, make_goal, start_services
+from keyservo.rig.pipeline import Pipeline
+from keyservo.rig.up import UpSettings, make_goal, start_services
 
 
 @dataclass

@@ -56,7 +56,8 @@ import torch.nn.functional as F
 
 from common.dataset import atomic_torch_save
 from common.settings import ArgumentParser
-from keyservo.marker_inpaint import count_parameters, telea
+from keyservo.data.marker_net import count_parameters
+from keyservo.data.marker_removal import telea
 from keyservo.torch_threads import torch_threads
 from services.detect.learned import (
     HeatmapModel,
@@ -199,7 +200,7 @@ def load_samples(data: str | Path, variant: str, labels: str
     return paths, np.array(xys), np.array(knowns), dict(ds.meta or {})
 
 
-KNOWN_REMOVALS = {"telea": "telea", "net": "keyservo.marker_inpaint:remove_markers"}  # removed_<name> variants
+KNOWN_REMOVALS = {"telea": "telea", "net": "keyservo.data.marker_removal:remove_markers"}  # removed_<name> variants
 
 
 def is_marker_removed(meta: dict[str, Any], variant: str) -> bool:
@@ -225,7 +226,7 @@ def decoy_remover_spec(meta: dict[str, Any], variant: str, spec: str) -> str:
     if name in KNOWN_REMOVALS:
         return KNOWN_REMOVALS[name]
     raise TrainError(f"--variant {variant}: say which removal made it, --decoy-removal MODULE:FUNC "
-                     "(e.g. keyservo.marker_inpaint:remove_markers), or turn decoys off with --decoy-removal none")
+                     "(e.g. keyservo.data.marker_removal:remove_markers), or turn decoys off with --decoy-removal none")
 
 
 def decoy_mask(markers: np.ndarray, image: np.ndarray, xy: np.ndarray, count: int, rng: np.random.Generator,
@@ -284,7 +285,7 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
     remover = None
     target = decoy_remover_spec(meta, variant, decoy_removal) if decoys > 0 else "none"
     if target != "none":
-        from keyservo.datagen import load_remover
+        from keyservo.data.datagen import load_remover
         remover = load_remover(target)
     rng = np.random.default_rng([seed, 7])
     n_max = int(round(decoys * xy.shape[1]))
@@ -585,7 +586,7 @@ def _train(settings: TrainSettings, argv: Sequence[str] | None) -> dict[str, Any
         "decoy_removal": ds.decoy_removal, "refill": ds.masks is not None,
     }
     if settings.eval_frames > 0:
-        from keyservo.eval_detector import EvalSettings, evaluate
+        from keyservo.evaluate.detector import EvalSettings, evaluate
         if not profile:
             raise TrainError("--eval-frames needs the dataset's meta.json to name its profile")
         summary["eval"] = evaluate(EvalSettings(profile=profile, model=str(out), frames=settings.eval_frames,

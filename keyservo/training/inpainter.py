@@ -3,7 +3,7 @@
 Data: a ``keyservo datagen --markers off --occlusion on`` folder: ``occluded/`` (input),
 ``images/`` (the clean target) and ``occluder_masks/``, all resized to S x S (``cv2.INTER_AREA``)
 and scaled to [−1, 1]. Every 20th frame is held out. A training sample is the stored pair, or
-(``p_fresh``) a fresh 2D overlay on the clean image (:func:`keyservo.occlusion.occlude`), or
+(``p_fresh``) a fresh 2D overlay on the clean image (:func:`keyservo.data.occlusion.occlude`), or
 (``p_identity``) the clean image itself, so that the network learns to leave an unoccluded frame
 alone. The draws of step ``t`` come from ``default_rng([seed, t])``.
 
@@ -43,9 +43,10 @@ import torch
 
 from common.dataset import atomic_torch_save
 from common.settings import ArgumentParser
-from keyservo.marker_inpaint import count_parameters, psnr_from_mse
-from keyservo.occlusion import OverlaySettings, occlude
-from keyservo.train_marker_inpainter import datagen_command
+from keyservo.data.marker_net import count_parameters
+from keyservo.data.occlusion import OverlaySettings, occlude
+from keyservo.evaluate.image_metrics import psnr_from_mse
+from keyservo.training.marker_inpainter import datagen_command
 from services.inpaint.attention_unet import AttentionUNet, Critic, CriticConfig, GeneratorConfig, save_generator
 
 DEFAULT_WEIGHTS = Path("models/occlusion_inpainter.pt")

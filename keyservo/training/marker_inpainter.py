@@ -2,7 +2,7 @@
 
 Data: ``DIR/images/*.png`` from ``keyservo datagen --markers off`` (BGR, black background). Every
 20th image is held out for validation. Each training sample is a ``crop x crop`` window centred
-(± crop/4) on a random arm pixel, with a random hole mask from :func:`keyservo.masks.random_mask`
+(± crop/4) on a random arm pixel, with a random hole mask from :func:`keyservo.data.masks.random_mask`
 (marker quads centred on arm pixels, LaMa strokes, LaMa boxes).
 
 Loss, with ``Î`` the network output, ``I`` the target, ``M`` the hole, ``C = M Î + (1 − M) I`` the
@@ -39,18 +39,11 @@ from torch.nn import functional as F
 
 from common.dataset import atomic_torch_save
 from common.settings import ArgumentParser
-from keyservo.marker_inpaint import (
-    DEFAULT_WEIGHTS,
-    InpainterConfig,
-    MarkerInpainter,
-    MarkerRemover,
-    count_parameters,
-    evaluate,
-    format_table,
-    psnr_from_mse,
-    save_weights,
-)
-from keyservo.masks import MaskSettings, random_mask
+from keyservo.data.marker_net import DEFAULT_WEIGHTS, InpainterConfig, MarkerInpainter, count_parameters, save_weights
+from keyservo.data.marker_removal import MarkerRemover
+from keyservo.data.masks import MaskSettings, random_mask
+from keyservo.evaluate.image_metrics import psnr_from_mse
+from keyservo.evaluate.marker_removal import evaluate, format_table
 
 FOREGROUND_LEVEL = 10        # a pixel whose largest channel exceeds this is arm, not background
 VAL_EVERY = 20               # every 20th image is a validation image
@@ -389,7 +382,8 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         "",
         "Marker inpainter: removes the ArUco plates from data-collection renders (the paper's LaMa step).",
         "Mask-based: input = image with the hole zeroed + the hole mask; output = the image, pasted back inside the "
-        "mask only. Code: `keyservo/marker_inpaint.py`, training: `keyservo/train_marker_inpainter.py`.",
+        "mask only. Code: `keyservo/data/marker_net.py` and "
+        "`keyservo/data/marker_removal.py`, training: `keyservo/training/marker_inpainter.py`.",
         "",
         "## Command",
         "",
@@ -401,7 +395,7 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         f"(every {VAL_EVERY}th)",
         f"- made with: `{datagen_command(data_meta, data)}`",
         f"- its meta.json: `{json.dumps({k: v for k, v in data_meta.items() if k != 'last_run'}, sort_keys=True)}`",
-        f"- crops {cfg['crop']} px centred (± crop/4) on random arm pixels; masks: keyservo.masks.random_mask "
+        f"- crops {cfg['crop']} px centred (± crop/4) on random arm pixels; masks: keyservo.data.masks.random_mask "
         "(marker quads on the arm, LaMa strokes and boxes)",
         "",
         "## Network",

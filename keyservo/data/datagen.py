@@ -79,7 +79,7 @@ def _parse_removal(spec: str, *, default_name: str) -> tuple[str, str]:
         return name or target, target
     if not _CALLABLE_RE.match(target):
         raise DatagenError(f"marker removal {spec!r}: use telea, none, MODULE:FUNC or NAME=MODULE:FUNC "
-                           "(e.g. net=keyservo.marker_inpaint:remove_markers)")
+                           "(e.g. net=keyservo.data.marker_removal:remove_markers)")
     return name or default_name, target
 
 
@@ -93,8 +93,9 @@ class DatagenSettings:
     seed: int = field(default=0, metadata={"help": "jitter seed (>= 0)"})
     markers: str = field(default="on", metadata={"help": "on: ArUco plates, masks, clean twins; off: markerless"})
     removal: str = field(default="telea", metadata={"help": "marker removal for images/: telea, none, MODULE:FUNC"})
-    also_removed: str = field(default="", metadata={"help": "comma list of extra removals into removed_<name>/, "
-                                                            "e.g. telea,net=keyservo.marker_inpaint:remove_markers"})
+    also_removed: str = field(default="", metadata={"help": "comma list of extra removals into "
+                                                            "removed_<name>/, e.g. "
+                                                            "telea,net=keyservo.data.marker_removal:remove_markers"})
     mask_scale: float = field(default=1.5, metadata={"help": "marker mask = detected quad scaled about its centre"})
     mask_undetected: str = field(default="projected", metadata={
         "help": "projected: mask an undetected plate where the sim projects it (scaled alike); none: leave it"})
@@ -370,6 +371,9 @@ def no_removal(image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return image_bgr
 
 
+MOVED_MODULES = {"keyservo.marker_inpaint": "keyservo.data.marker_removal"}  # old MODULE:FUNC names in model cards
+
+
 def load_remover(target: str) -> Remover:
     """``telea``, ``none`` or ``MODULE:FUNC``: a callable ``(image_bgr, mask_uint8) -> image_bgr``."""
     if target == "telea":
@@ -377,6 +381,7 @@ def load_remover(target: str) -> Remover:
     if target == "none":
         return no_removal
     module, _, func = target.partition(":")
+    module = MOVED_MODULES.get(module, module)
     try:
         fn = getattr(importlib.import_module(module), func)
     except (ImportError, AttributeError) as exc:
@@ -515,11 +520,11 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
     """Add ``occluded/`` and ``occluder_masks/`` (255 where the occluder changed the image) to frame ``i``.
 
     With probability ``render3d_share`` the scene's pool of 3D occluders is placed over the keypoints
-    and rendered; otherwise 1..3 2D overlays of one kind (:mod:`keyservo.occlusion`) are pasted on
+    and rendered; otherwise 1..3 2D overlays of one kind (:mod:`keyservo.data.occlusion`) are pasted on
     the clean image, centred on keypoints or arm pixels. The choice and every draw come from
     ``default_rng([seed, i, 99])``, so a resumed run writes the same frame.
     """
-    from keyservo.occlusion import occlude
+    from keyservo.data.occlusion import occlude
 
     rng = np.random.default_rng([s.seed, i, 99])
     clean = f.images["images"]

@@ -24,8 +24,8 @@ from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import BACKGROUNDS, OCCLUDERS, Scene, SceneSettings
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
-from keyservo.goal import Goal, image_goal, random_goal
-from keyservo.pipeline import Pipeline
+from keyservo.rig.goal import Goal, image_goal, random_goal
+from keyservo.rig.pipeline import Pipeline
 from services.detect.backends import BACKENDS, make_backend
 from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
@@ -222,8 +222,8 @@ class Progress:
 
 
 def run_up(s: UpSettings) -> Path:
-    from keyservo.report import make_report
-    from keyservo.score import summarize
+    from keyservo.evaluate.report import make_report
+    from keyservo.evaluate.score import summarize
 
     run_dir = s.run_dir()
     run_dir.mkdir(parents=True, exist_ok=True)

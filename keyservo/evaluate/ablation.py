@@ -36,7 +36,7 @@ from common.messages import Frame, Keypoints
 from common.metrics import keypoint_metrics
 from common.profiles import get_profile
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
-from keyservo.score import reported
+from keyservo.evaluate.score import reported
 
 # pipeline → (its detections: the clean detector on the occluded frame, on the inpainted frame, or the
 # occlusion-trained detector on the occluded frame; its track filter, or None for the raw detections)
