@@ -42,14 +42,15 @@ def main() -> int:
     import torch
 
     from common.dataset import load_dataset
-    from keyservo.data.marker_removal import remove_markers
+    from keyservo.data.marker_removal import MarkerRemover
     from services.detect.learned import LearnedBackend, LearnedSettings
 
     torch.set_num_threads(1)
     samples = [s for i, s in enumerate(load_dataset(args.data, variant="clean"))
                if i >= args.first and (i - args.first) % args.every == 0]
     k = len(samples[0].keypoints)
-    backend = LearnedBackend(k, Path(args.model), LearnedSettings(threads=1))
+    backend = LearnedBackend(k, Path(args.model), LearnedSettings())
+    remover = MarkerRemover()
     groups = [parse_group(g) for g in args.group]
     names = ["clean"] + args.variant + [f"clean, removed over {g}" for g in args.group]
     err = {n: [] for n in names}
@@ -58,7 +59,7 @@ def main() -> int:
         clean = cv2.imread(str(s.image_path))
         masks = cv2.imread(str(args.data / "masks" / s.image_path.name), cv2.IMREAD_GRAYSCALE)
         images = [clean] + [cv2.imread(str(args.data / v / s.image_path.name)) for v in args.variant]
-        images += [remove_markers(clean, np.isin(masks, [i + 1 for i in g]).astype(np.uint8) * 255) for g in groups]
+        images += [remover(clean, np.isin(masks, [i + 1 for i in g]).astype(np.uint8) * 255) for g in groups]
         for n, img in zip(names, images):
             xy = backend.detect(img).xy
             err[n].append(np.linalg.norm(xy - s.truth, axis=-1))

@@ -28,7 +28,6 @@ trainer wraps :class:`KeypointDataset`.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -78,18 +77,6 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-def atomic_torch_save(path: str | Path, obj: Any) -> Path:
-    """``torch.save(obj)`` to ``path`` (parents made) through :func:`atomic_write_bytes`; returns the path."""
-    import torch
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
 
 
 def remove_stale_temps(folder: str | Path) -> int:

@@ -14,11 +14,18 @@ INPAINT_IMAGE = "inpaint/image"
 DETECT_KEYPOINTS = "detect/keypoints"
 TRACK_KEYPOINTS = "track/keypoints"
 SERVO_GOAL = "servo/goal"
+GOAL_IMAGE = "goal/image"
 SERVO_COMMAND = "servo/command"
 SERVO_STATUS = "servo/status"
 
+# Internal legs of a goal/image on its way to servo/goal (see services.detect.stage): the inpainter's
+# version of the goal frame, and, for the inpainter's auto policy, detect's reading of the goal frame itself.
+INPAINT_GOAL = "inpaint/goal"
+DETECT_GOAL = "detect/goal"
+
 STREAMS = (ROBOT_STATE, CAMERA_IMAGE, CAMERA_TRUTH, INPAINT_IMAGE, DETECT_KEYPOINTS, TRACK_KEYPOINTS,
-           SERVO_GOAL, SERVO_COMMAND, SERVO_STATUS)
+           SERVO_GOAL, GOAL_IMAGE, SERVO_COMMAND, SERVO_STATUS)
+INTERNAL_STREAMS = (INPAINT_GOAL, DETECT_GOAL)
 
 _RIG_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 

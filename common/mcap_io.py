@@ -100,6 +100,8 @@ _BODY_PROPS: dict[str, dict[str, Any]] = {
         "confidence": _array("(K,) float32 in [0, 1]"),
         "status": _array("(K,) uint8: 0 measured, 1 predicted, 2 gated, 3 missing"),
         "jacobian": _array("(2K, N) float64, optional: true composite image Jacobian dp/dq (sim truth)"),
+        "image_size": {"type": "array", "items": {"type": "integer", "minimum": 1}, "minItems": 2, "maxItems": 2,
+                       "description": "[W, H] px, optional: the image the points were found in"},
     },
     msg.JointState.SCHEMA: {
         "names": {"type": "array", "items": {"type": "string"}},
@@ -117,6 +119,7 @@ _BODY_PROPS: dict[str, dict[str, Any]] = {
         "jhat": _array("(2C, N) float64, optional: current Jacobian estimate"),
         "dq": _array("(N,) float64 rad/s, optional: commanded joint velocity"),
         "feature_error": _array("(2C,) float64 px, optional: e = p - p*"),
+        "reason": {"type": "string", "description": "optional: why the servo holds"},
     },
 }
 _REQUIRED_BODY = {

@@ -29,6 +29,8 @@ class MessageError(ValueError):
 _ALLOWED_DTYPES = {"uint8", "bool", "int32", "int64", "float32", "float64"}
 _MAX_KEYPOINTS = 64
 _MAX_JOINTS = 32
+_MAX_IMAGE_SIDE = 4096
+_MAX_REASON = 500
 
 
 def now_ns() -> int:
@@ -160,8 +162,8 @@ class Frame(Message):
         if obj.get("encoding") != "bgr8":
             raise MessageError(f"encoding {obj.get('encoding')!r}; only bgr8 is supported")
         img = decode_array(obj.get("image"), "image", dtype="uint8", shape=(None, None, 3))
-        if img.shape[0] == 0 or img.shape[1] == 0 or img.shape[0] > 4096 or img.shape[1] > 4096:
-            raise MessageError(f"image: size {img.shape[:2]} outside 1..4096")
+        if not (0 < img.shape[0] <= _MAX_IMAGE_SIDE and 0 < img.shape[1] <= _MAX_IMAGE_SIDE):
+            raise MessageError(f"image: size {img.shape[:2]} outside 1..{_MAX_IMAGE_SIDE}")
         src = obj.get("source", "")
         if not isinstance(src, str):
             raise MessageError("source: expected a string")
@@ -180,7 +182,9 @@ class Keypoints(Message):
     ``status`` (K,) uint8, one of measured/predicted/gated/missing (track sets it; detect uses
     measured or missing). ``kind`` says what the points are: detect, track, truth or goal.
     ``jacobian`` (2K, N), optional: in sim the camera's truth carries the true composite image
-    Jacobian ∂p/∂q of the active joints, so Ĵ can be scored offline.
+    Jacobian ∂p/∂q of the active joints, so Ĵ can be scored offline. ``image_size`` (W, H) px,
+    optional: the size of the image the points were found in (detect sets it; track bounds its
+    estimates to it).
     """
 
     SCHEMA: ClassVar[str] = "keyservo.Keypoints/1"
@@ -191,9 +195,12 @@ class Keypoints(Message):
     status: np.ndarray | None = None
     kind: str = "detect"
     jacobian: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         self.xy = np.asarray(self.xy, dtype=np.float64).reshape(-1, 2)
+        if self.image_size is not None:
+            self.image_size = (int(self.image_size[0]), int(self.image_size[1]))
         k = len(self.xy)
         self.visible = np.ones(k, bool) if self.visible is None else np.asarray(self.visible, bool)
         self.confidence = (self.visible.astype(np.float32) if self.confidence is None
@@ -206,6 +213,8 @@ class Keypoints(Message):
                 "confidence": encode_array(self.confidence), "status": encode_array(self.status)}
         if self.jacobian is not None:
             body["jacobian"] = encode_array(np.asarray(self.jacobian, np.float64))
+        if self.image_size is not None:
+            body["image_size"] = list(self.image_size)
         return body
 
     @classmethod
@@ -227,8 +236,12 @@ class Keypoints(Message):
         jac = None
         if "jacobian" in obj:
             jac = decode_array(obj["jacobian"], "jacobian", dtype="float64", shape=(2 * k, None), finite=True)
+        size = obj.get("image_size")
+        if size is not None and not (isinstance(size, list) and len(size) == 2 and all(
+                isinstance(v, int) and not isinstance(v, bool) and 0 < v <= _MAX_IMAGE_SIDE for v in size)):
+            raise MessageError(f"image_size: expected [W, H], positive ints up to {_MAX_IMAGE_SIDE}, got {size!r}")
         return cls(seq=seq, stamps=stamps, xy=xy, visible=vis, confidence=conf, status=status, kind=kind,
-                   jacobian=jac)
+                   jacobian=jac, image_size=None if size is None else (size[0], size[1]))
 
 
 @dataclass
@@ -282,7 +295,8 @@ class ServoStatus(Message):
     """The servo's state after one step.
 
     ``error_px`` = ‖e‖ over all features; ``cond`` = κ(Ĵ); ``jhat`` (2K, N) the current
-    estimate; ``dq`` the commanded velocity; ``feature_error`` (2K,) e = p − p*.
+    estimate; ``dq`` the commanded velocity; ``feature_error`` (2K,) e = p − p*; ``reason`` why
+    the servo holds (empty unless phase is ``hold``).
     """
 
     SCHEMA: ClassVar[str] = "keyservo.ServoStatus/1"
@@ -292,9 +306,12 @@ class ServoStatus(Message):
     jhat: np.ndarray | None = None
     dq: np.ndarray | None = None
     feature_error: np.ndarray | None = None
+    reason: str = ""
 
     def _body(self) -> dict[str, Any]:
         body: dict[str, Any] = {"phase": self.phase, "error_px": float(self.error_px), "cond": float(self.cond)}
+        if self.reason:
+            body["reason"] = self.reason
         for name in ("jhat", "dq", "feature_error"):
             val = getattr(self, name)
             if val is not None:
@@ -314,7 +331,11 @@ class ServoStatus(Message):
         for name, shape in (("jhat", (None, None)), ("dq", (None,)), ("feature_error", (None,))):
             if name in obj:
                 arrays[name] = decode_array(obj[name], name, dtype="float64", shape=shape, finite=True)
-        return cls(seq=seq, stamps=stamps, phase=phase, error_px=err, cond=float(cond_raw), **arrays)
+        reason = obj.get("reason", "")
+        if not isinstance(reason, str) or len(reason) > _MAX_REASON:
+            raise MessageError(f"reason: expected a string of at most {_MAX_REASON} characters")
+        return cls(seq=seq, stamps=stamps, phase=phase, error_px=err, cond=float(cond_raw), reason=reason,
+                   **arrays)
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -79,33 +79,10 @@ def _run(argv: list[str]) -> int:
     return importlib.import_module(f"services.{argv[0]}.__main__").main(argv[1:])
 
 
-def _router(argv: list[str]) -> int:
-    import signal
-    import threading
-
-    from common.zenoh_session import ZenohSettings, open_session
-
-    parser = ArgumentParser(prog="keyservo router", description=COMMANDS["router"])
-    parser.add_argument("--listen", "-l", action="append", default=[], metavar="EP",
-                        help="default tcp/0.0.0.0:7447 (repeatable)")
-    parser.add_argument("--connect", "-e", action="append", default=[], metavar="EP")
-    args = parser.parse_args(argv)
-    try:
-        zs = ZenohSettings(mode="router", listen=tuple(args.listen or ["tcp/0.0.0.0:7447"]),
-                           connect=tuple(args.connect))
-    except ValueError as exc:
-        parser.exit(2, f"keyservo router: error: {exc}\n")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with open_session(zs):
-        print(f"zenoh router listening on {', '.join(zs.listen)}", flush=True)
-        while not stop.wait(0.5):
-            pass
-    return 0
-
-
 def _record(argv: list[str]) -> int:
+    """``keyservo record OUT.mcap``: a relative OUT is the caller's folder's, wherever the checkout is."""
+    import os
+
     from common.service import Service, options_from_args
     from services.recorder.stage import RecorderSettings, RecorderStage
 
@@ -115,7 +92,7 @@ def _record(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     try:
         options = options_from_args(args)
-        stage = RecorderStage(RecorderSettings(out=args.out))
+        stage = RecorderStage(RecorderSettings(out=os.path.abspath(args.out)))
     except ValueError as exc:
         parser.exit(2, f"keyservo record: error: {exc}\n")
     with Service("recorder", options) as service:
@@ -131,7 +108,7 @@ HANDLERS = {
     "up": _up,
     "demo": lambda argv: _up(argv, demo=True),
     "run": _run,
-    "router": _router,
+    "router": _module_main("keyservo.rig.router"),
     "record": _record,
     "replay": _module_main("keyservo.rig.replay"),
     "score": _module_main("keyservo.evaluate.score"),

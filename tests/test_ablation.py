@@ -30,6 +30,18 @@ def test_every_pipeline_is_scored_both_ways(short_ablation):
     assert all(f"| {name} | clean |" in table for name in ablation.PIPELINES)
 
 
+def test_inpainting_beats_visible_only_on_the_occluded_sequence(short_ablation):
+    """The large occluders hide ~40 % of the keypoints from the clean detector; the inpainter must give most
+    of them back (an inpainter that returned the frame unchanged would score exactly as visible-only)."""
+    _, r = short_ablation
+    for ref in ("clean", "truth"):
+        visible, inpaint = r["pipelines"]["visible-only"][ref], r["pipelines"]["inpaint"][ref]
+        assert visible["failure_pct"] >= 30.0, (ref, visible)  # the occluders do hurt the clean detector
+        assert inpaint["failure_pct"] <= 0.5 * visible["failure_pct"], (ref, visible, inpaint)
+        assert inpaint["detection_pct"] >= visible["detection_pct"] + 25.0, (ref, visible, inpaint)
+        assert inpaint["within5_pct"] >= visible["within5_pct"] + 15.0, (ref, visible, inpaint)
+
+
 def test_the_recorded_pipelines_rescore_with_keyservo_score(short_ablation):
     out, r = short_ablation
     seq = out / "seq0"

@@ -1,21 +1,19 @@
-"""services.inpaint.attention_unet: the generator's shape and stages, the gates, the critic, the weights file."""
+"""services.inpaint.attention_unet: the generator's shape and stages, the gates, the weights file."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
+from keyservo.torch_io import save_generator
 from services.inpaint.attention_unet import (
     CHECKPOINT_FORMAT,
     STAGES,
     AttentionGate,
     AttentionUNet,
-    Critic,
-    CriticConfig,
     GeneratorConfig,
     InpainterModelError,
     load_generator,
-    save_generator,
 )
 
 TINY = GeneratorConfig(input_size=256, widths=(2,) * 8, bottleneck=2)
@@ -91,15 +89,6 @@ def test_attention_gate_coefficients_are_soft_masks() -> None:
         gate.score.weight.zero_()
         gate.score.bias.fill_(-1e4)
     assert gate(e, g).abs().max() == 0                                    # a closed gate drops the skip
-
-
-def test_critic_scores_each_image() -> None:
-    critic = Critic(CriticConfig((2, 4, 4, 4, 4)), input_size=256)
-    score = critic(_image(3))
-    assert score.shape == (3,) and torch.isfinite(score).all()
-    assert score[0] != score[1]
-    with pytest.raises(InpainterModelError, match="five"):
-        CriticConfig((2, 4, 4, 4))
 
 
 @pytest.mark.parametrize("kwargs, words", [

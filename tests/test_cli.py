@@ -23,6 +23,8 @@ def run(*args):
     (["run", "servo", "--gain", "0"], "gain"),
     (["run", "track", "--gate-px", "-1"], "gate"),
     (["run", "detect", "--connect", "localhost"], "tcp/"),
+    (["run", "detect", "--backend", "aruco", "--input", "inpaint"], "removes the markers"),
+    (["up", "--converge-px", "0"], "--converge-px"),
     (["score", "/no/such/file.mcap"], "file"),
     (["replay", "/no/such/file.mcap"], "no such file"),
     (["frobnicate"], "choose one of"),

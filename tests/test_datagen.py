@@ -17,20 +17,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from common.dataset import load_dataset  # noqa: E402
 from common.profiles import get_profile  # noqa: E402
 from keyservo.data import datagen  # noqa: E402
-from keyservo.data.datagen import (  # noqa: E402
-    DatagenError,
-    DatagenSettings,
-    Sweep,
-    Traversal,
-    joint_speeds,
+from keyservo.data.datagen import DatagenError, DatagenSettings, run_datagen  # noqa: E402
+from keyservo.data.labels import (  # noqa: E402
     label_error_stats,
     marker_masks,
-    run_datagen,
     scale_quad,
     square_boxes,
     tight_box,
     undetected_counts,
 )
+from keyservo.data.traversal import Sweep, Traversal, joint_speeds  # noqa: E402
 
 FAST = ["--profile", "planar3", "--quiet"]
 

@@ -1,12 +1,13 @@
-"""services.detect.stage.InputSelector: inpainted frames first, raw frames while the inpainter is silent."""
+"""services.detect.stage: InputSelector (inpainted frames first, raw frames while the inpainter is silent),
+GoalSelector (a goal frame is answered from the inpainter's version, else from itself), and the input settings."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from common.messages import Frame
-from services.detect.stage import DetectSettings, InputSelector
+from common.messages import Frame, Keypoints
+from services.detect.stage import DetectSettings, GoalSelector, InputSelector
 
 
 def _f(seq: int, source: str = "sim") -> Frame:
@@ -95,7 +96,72 @@ def test_detect_settings_reject_a_non_positive_fallback(fallback_s):
 
 
 def test_detect_settings_accept_the_inpaint_input():
-    s = DetectSettings(input="inpaint", fallback_s=0.25)
+    s = DetectSettings(backend="learned", input="inpaint", fallback_s=0.25)
     assert s.input == "inpaint" and s.fallback_s == 0.25
     with pytest.raises(ValueError, match="--input"):
         DetectSettings(input="both")
+
+
+def test_aruco_on_inpainted_frames_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match="removes the markers"):
+        DetectSettings(backend="aruco", input="inpaint")
+    assert DetectSettings(backend="aruco", input="camera").input == "camera"
+
+
+@pytest.mark.parametrize("wait_s", [0.0, -1.0, float("nan")])
+def test_detect_settings_reject_a_non_positive_goal_wait(wait_s):
+    with pytest.raises(ValueError, match="--goal-wait-s"):
+        DetectSettings(goal_wait_s=wait_s)
+
+
+# --------------------------------------------------------------------------------------------- goal frames
+
+
+def _reading(seq: int) -> Keypoints:
+    return Keypoints(seq=seq, kind="goal", xy=np.full((3, 2), float(seq)))
+
+
+def test_a_goal_frame_waits_for_its_inpainted_version():
+    sel = GoalSelector(2.0)
+    sel.offer_raw(_reading(100), now=0.0)
+    assert sel.due_raw(1.0) is None                                       # waiting for inpaint/goal
+    assert sel.take_inpainted(_f(100, "goal+inpainted"))
+    assert sel.pending is None and sel.due_raw(5.0) is None               # answered: nothing left to fall back on
+    assert sel.fallbacks == 0
+
+
+def test_a_goal_frame_is_answered_from_itself_after_the_wait_and_a_repeat_does_not_restart_it():
+    sel = GoalSelector(2.0)
+    sel.offer_raw(_reading(100), now=0.0)
+    sel.offer_raw(_reading(100), now=1.0)                                 # republished: same goal frame
+    assert sel.due_raw(1.9) is None
+    got = sel.due_raw(2.01)
+    assert got is not None and got.seq == 100 and sel.fallbacks == 1
+    assert sel.due_raw(3.0) is None                                       # answered once per arrival
+    sel.offer_raw(_reading(100), now=3.0)                                 # a later repeat waits afresh
+    assert sel.due_raw(4.0) is None and sel.due_raw(5.01).seq == 100
+    assert sel.take_inpainted(_f(100, "goal+inpainted"))                  # a late version still answers
+
+
+def test_a_silent_inpainter_answers_goal_frames_at_once():
+    sel = GoalSelector(2.0)
+    sel.offer_raw(_reading(7), now=0.0)
+    assert sel.due_raw(0.0, inpainter_silent=True).seq == 7
+
+
+def test_an_older_goal_frames_late_version_is_not_answered():
+    sel = GoalSelector(2.0)
+    sel.offer_raw(_reading(100), now=0.0)
+    sel.offer_raw(_reading(200), now=0.1)                                 # a new goal came meanwhile
+    assert not sel.take_inpainted(_f(100, "goal+inpainted"))
+    assert sel.pending is not None and sel.pending.seq == 200
+    assert sel.take_inpainted(_f(200, "goal+inpainted"))
+
+
+def test_goal_frames_do_not_touch_the_live_frame_order():
+    """A goal frame's seq is its own: live frames keep their order around it."""
+    live, goals = InputSelector(0.5), GoalSelector(2.0)
+    assert live.take_inpainted(_f(50), now=0.0)
+    goals.offer_raw(_reading(1_800_000_000_000), now=0.0)
+    assert goals.take_inpainted(_f(1_800_000_000_000, "goal+inpainted"))
+    assert live.take_inpainted(_f(51), now=0.1)

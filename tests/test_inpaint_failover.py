@@ -12,7 +12,9 @@ import numpy as np
 
 from common import keys
 from common.messages import Keypoints, ServoStatus
-from keyservo.rig.up import UpSettings, make_goal
+from common.profiles import get_profile
+from common.scene import Scene, SceneSettings
+from keyservo.rig.goal import GoalClient, random_goals, resolve_goal
 from tests.conftest import Tap
 
 PROFILE = "panda-3j5kp"
@@ -29,13 +31,14 @@ def _converged(tap: Tap, after_ns: int) -> bool:
 def test_detect_falls_back_when_the_inpainter_dies_and_picks_it_up_again(rig_net):
     session, pipe, network = rig_net
     prof = ["--profile", PROFILE]
-    goal = make_goal(UpSettings(profile=PROFILE, detector="learned", seed=3, quiet=True))
     inpaint = pipe.start("inpaint", ["--policy", "always"])
     pipe.start("robot_sim", prof)
     pipe.start("detect", [*prof, "--backend", "learned", "--input", "inpaint"])
     pipe.start("track", prof)
     pipe.start("servo", prof)
     pipe.wait_ready(session)
+    with Scene(SceneSettings(profile=PROFILE, markers=False)) as scene:  # the goal, as the running chain sees it
+        goal = resolve_goal(GoalClient(session, keys.DEFAULT_RIG), get_profile(PROFILE), random_goals(scene, 3))
     pipe.start("camera", [*prof, "--no-markers"])
     pipe.wait_ready(session)
     tap = Tap(session, keys.DEFAULT_RIG, [keys.DETECT_KEYPOINTS, keys.SERVO_STATUS])

@@ -6,19 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.messages import Frame, Keypoints
-from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig, save_generator
+from common.messages import Frame, Keypoints, MessageError
+from keyservo.torch_io import save_generator
+from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig
 from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
 from services.inpaint.stage import AutoGate, InpaintSettings, InpaintStage
 
 TINY = GeneratorConfig(input_size=256, widths=(2,) * 8, bottleneck=2)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def restore_threads():
-    n = torch.get_num_threads()
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +36,7 @@ def identity_weights(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def inpainter(weights):
-    return OcclusionInpainter(weights, InpainterSettings(threads=1))
+    return OcclusionInpainter(weights, InpainterSettings())
 
 
 def _frame(h: int = 48, w: int = 64, seq: int = 7) -> Frame:
@@ -128,6 +122,46 @@ def test_net_backend_auto_passes_sure_frames_and_repaints_unsure_ones(weights):
     assert out.source == "sim+inpainted" and out.image.shape == f.image.shape
 
 
+def _goal_reading(seq: int, confidence) -> Keypoints:
+    return Keypoints(seq=seq, kind="goal", xy=np.zeros((3, 2)), confidence=np.asarray(confidence, np.float32))
+
+
+def test_always_repaints_a_goal_frame_at_once(weights):
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="always"))
+    goal = _frame(seq=1_800_000_000_000)
+    out = stage.on_goal_image(goal)
+    assert out is not None and out.seq == goal.seq and out.source == "sim+inpainted" and "inpaint" in out.stamps
+
+
+def test_auto_repaints_a_goal_frame_only_when_detect_is_unsure_of_it(weights):
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    goal = _frame(seq=100)
+    assert stage.on_goal_image(goal) is None                        # waits for detect's reading of it
+    assert stage.on_goal_reading(_goal_reading(99, [1.0, 1.0, 1.0])) is None   # another goal frame's reading
+    out = stage.on_goal_reading(_goal_reading(100, [1.0, 0.9, 0.95]))
+    assert out is not None and out.seq == 100 and out.source == "sim" and out.image is goal.image
+    assert stage.on_goal_reading(_goal_reading(100, [1.0, 0.9, 0.95])) is None  # answered once per arrival
+    assert stage.on_goal_reading(_goal_reading(101, [1.0, 0.1, 0.95])) is None  # reading first, frame later
+    out = stage.on_goal_image(_frame(seq=101))
+    assert out is not None and out.seq == 101 and out.source == "sim+inpainted"
+
+
+def test_goal_frames_leave_the_live_gate_alone(weights):
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    stage.on_goal_image(_frame(seq=5))
+    assert stage.on_goal_reading(_goal_reading(5, [0.0, 0.0, 0.0])).source == "sim+inpainted"
+    assert stage.process(_frame()).source == "sim"                   # an unsure goal does not open the live gate
+    stage.on_detection(Keypoints(seq=6, xy=np.zeros((3, 2)), confidence=np.array([1.0, 0.1, 0.95])))
+    stage.on_goal_image(_frame(seq=6))
+    assert stage.on_goal_reading(_goal_reading(6, [1.0, 1.0, 1.0])).source == "sim"  # nor the live gate a sure goal
+
+
+def test_a_goal_reading_must_be_of_kind_goal(weights):
+    stage = InpaintStage(InpaintSettings(backend="copy", policy="auto"))
+    with pytest.raises(MessageError, match="kind 'goal'"):
+        stage.on_goal_reading(Keypoints(seq=1, xy=np.zeros((3, 2))))
+
+
 def test_net_backend_without_weights_names_the_fix(tmp_path):
     with pytest.raises(ValueError, match="keyservo train inpainter"):
         InpaintStage(InpaintSettings(backend="net", model=str(tmp_path / "none.pt")))
@@ -174,7 +208,7 @@ def test_composite_keeps_every_pixel_the_network_reproduced(inpainter, h, w, mon
 
 
 def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):
-    inp = OcclusionInpainter(identity_weights, InpainterSettings(threads=1))
+    inp = OcclusionInpainter(identity_weights, InpainterSettings())
     for h, w in ((480, 480), (240, 320)):
         img = _texture(h, w)
         out = inp(img)

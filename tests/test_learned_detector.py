@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from keyservo.torch_io import save_detector
 from services.detect.learned import (
     HeatmapModel,
     LearnedBackend,
@@ -15,7 +16,6 @@ from services.detect.learned import (
     decode,
     frame_to_cells,
     load_model,
-    save_model,
 )
 
 TINY = dict(input_size=64, widths=(4, 8, 8, 8, 8), blocks=(1, 0, 0, 0), fpn_width=8, head_width=8)
@@ -63,7 +63,7 @@ def test_heatmap_model_output_shapes_and_macs():
 
 def test_weights_file_round_trip_and_detect_contract(tmp_path):
     model = _detector()
-    path = save_model(model, tmp_path / "m.pt")
+    path = save_detector(tmp_path / "m.pt", model)
     loaded = load_model(path, 3)
     assert loaded.config == model.config
     for a, b in zip(model.state_dict().values(), loaded.state_dict().values()):
@@ -79,7 +79,7 @@ def test_weights_file_round_trip_and_detect_contract(tmp_path):
 
 
 def test_bad_weights_files_raise_model_errors_that_say_what_to_do(tmp_path):
-    path = save_model(_detector(k=3), tmp_path / "m.pt")
+    path = save_detector(tmp_path / "m.pt", _detector(k=3))
     with pytest.raises(ModelError, match="detects 3 keypoints.*this rig has 5"):
         LearnedBackend(5, path)
     with pytest.raises(ModelError, match="no detector model"):
@@ -99,6 +99,6 @@ def test_bad_weights_files_raise_model_errors_that_say_what_to_do(tmp_path):
 
 
 def test_rejects_images_that_are_not_bgr_uint8(tmp_path):
-    backend = LearnedBackend(3, save_model(_detector(), tmp_path / "m.pt"), LearnedSettings(warmup=0))
+    backend = LearnedBackend(3, save_detector(tmp_path / "m.pt", _detector()), LearnedSettings(warmup=0))
     with pytest.raises(ValueError, match="uint8 BGR"):
         backend.detect(np.zeros((80, 96), np.uint8))

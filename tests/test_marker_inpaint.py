@@ -1,4 +1,5 @@
-"""keyservo.marker_inpaint and keyservo.training.marker_inpainter: network, run-time removal, metrics, training."""
+"""The marker inpainter (keyservo.data.marker_net, .marker_removal; keyservo.training.marker_inpainter): network,
+run-time removal, metrics, training."""
 
 from __future__ import annotations
 
@@ -18,11 +19,12 @@ from keyservo.data.marker_net import (
     MarkerInpainter,
     MarkerInpaintError,
     load_model,
-    save_weights,
 )
-from keyservo.data.marker_removal import MarkerRemover, plan_windows, remove_markers, telea
+from keyservo.data.marker_removal import MarkerRemover, plan_windows, telea
+from keyservo.data.removal import load_remover
 from keyservo.evaluate.image_metrics import psnr, ssim, ssim_map
 from keyservo.evaluate.marker_removal import evaluate, format_table
+from keyservo.torch_io import save_marker_inpainter
 from keyservo.training import marker_inpainter as tmi
 
 SMALL = InpainterConfig(widths=(4, 8, 8), ffc_blocks=1, crop=32, margin=4)
@@ -77,7 +79,7 @@ def test_pixels_under_the_hole_never_reach_the_output() -> None:
 def test_weights_round_trip_without_pickled_classes(tmp_path: Path) -> None:
     torch.manual_seed(2)
     net = MarkerInpainter(SMALL).eval()
-    path = save_weights(tmp_path / "w.pt", net, {"note": "test"})
+    path = save_marker_inpainter(tmp_path / "w.pt", net, {"note": "test"})
     payload = torch.load(path, weights_only=True)        # tensors and plain containers only
     assert payload["config"]["widths"] == [4, 8, 8]
     loaded, meta = load_model(path)
@@ -124,15 +126,26 @@ def test_remover_only_writes_inside_the_mask(small_remover: MarkerRemover) -> No
         small_remover(img, labels[:10])
 
 
-def test_remove_markers_with_the_committed_weights_keeps_the_outside() -> None:
+def test_the_committed_weights_keep_the_outside() -> None:
     assert DEFAULT_WEIGHTS.is_file(), "commit models/marker_inpainter.pt (keyservo train marker-inpainter)"
     assert DEFAULT_WEIGHTS.stat().st_size < 3 * 1024 * 1024
     img = _arm_image(np.random.default_rng(4), 480)
     mask = np.zeros((480, 480), np.uint8)
     for i, (x, y) in enumerate(((100, 120), (300, 200), (240, 400))):
         cv2.circle(mask, (x, y), 20, i + 1, -1)
-    out = remove_markers(img, mask)
+    out = MarkerRemover()(img, mask)
     np.testing.assert_array_equal(out[mask == 0], img[mask == 0])
+
+
+def test_each_load_of_the_network_target_is_its_callers_own() -> None:
+    # the spec names the class: every load is a new instance with its own network (no module-level cache),
+    # and the old names in committed model cards and meta.json files load the same thing
+    a = load_remover("keyservo.data.marker_removal:MarkerRemover")
+    b = load_remover("keyservo.marker_inpaint:remove_markers")
+    c = load_remover("keyservo.data.marker_removal:remove_markers")
+    assert all(isinstance(r, MarkerRemover) for r in (a, b, c))
+    assert a is not b and a.model is not b.model and b.model is not c.model
+    assert load_remover("keyservo.marker_inpaint:telea") is telea
 
 
 def test_telea_fills_a_constant_image_exactly() -> None:

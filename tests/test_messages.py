@@ -39,6 +39,35 @@ def test_keypoints_round_trip(k, seed, seq):
     np.testing.assert_array_equal(back.visible, vis)
     np.testing.assert_array_equal(back.status, msg.status)
     np.testing.assert_array_equal(back.jacobian, msg.jacobian)
+    assert back.confidence.dtype == np.float32
+    np.testing.assert_array_equal(back.confidence, msg.confidence)
+
+
+def test_keypoint_confidence_round_trip_and_nan_handling():
+    """confidence is float32 (K,), carried bit for bit; a float64 input is stored as float32; left out it
+    defaults to 1 where visible and 0 where not; NaN or inf never decodes (on the wire or from the sender)."""
+    conf = np.array([0.0, 0.25, 1.0, 0.123456789], np.float64)
+    vis = np.array([True, True, True, False])
+    xy = np.c_[np.arange(4.0), np.arange(4.0)]
+    back = Keypoints.decode(Keypoints(kind="detect", xy=xy, visible=vis, confidence=conf).encode())
+    assert back.confidence.dtype == np.float32 and back.confidence.shape == (4,)
+    np.testing.assert_array_equal(back.confidence, conf.astype(np.float32))
+    assert back.confidence[3] != conf[3] and back.confidence[3] == pytest.approx(conf[3], rel=1e-7)
+    default = Keypoints.decode(Keypoints(kind="detect", xy=xy, visible=vis).encode())
+    np.testing.assert_array_equal(default.confidence, np.array([1, 1, 1, 0], np.float32))
+    assert default.confidence.dtype == np.float32
+    good = Keypoints(kind="detect", xy=xy, visible=vis, confidence=conf)
+    for bad in (np.nan, np.inf, -np.inf):
+        wrong = conf.astype(np.float32)
+        wrong[3] = bad                                   # even on a hidden keypoint
+        with pytest.raises(MessageError, match="confidence"):
+            Keypoints.decode(_tamper(good, confidence=encode_array(wrong)))
+        with pytest.raises(MessageError, match="confidence"):
+            Keypoints.decode(Keypoints(kind="detect", xy=xy, visible=vis, confidence=wrong).encode())
+    with pytest.raises(MessageError, match="confidence"):
+        Keypoints.decode(_tamper(good, confidence=encode_array(conf)))              # float64 on the wire
+    with pytest.raises(MessageError, match="confidence"):
+        Keypoints.decode(_tamper(good, confidence=encode_array(np.ones(3, np.float32))))  # length mismatch
 
 
 @settings(max_examples=30, deadline=None)
@@ -117,3 +146,25 @@ def test_frame_rejects_wrong_channels_and_encoding():
 def test_decode_any_unknown_schema():
     with pytest.raises(MessageError):
         decode_any(msgpack.packb({"schema": "other/1", "seq": 0, "stamps": {}}))
+
+
+def test_keypoints_image_size_round_trips_and_is_checked():
+    kp = Keypoints(seq=3, xy=np.ones((2, 2)), image_size=(640, 480))
+    assert Keypoints.decode(kp.encode()).image_size == (640, 480)
+    assert Keypoints.decode(Keypoints(xy=np.ones((2, 2))).encode()).image_size is None   # optional
+    obj = msgpack.unpackb(kp.encode())
+    for bad in ([640], [0, 480], [640.0, 480], [True, 480], "640x480", [640, 10**6]):
+        obj["image_size"] = bad
+        with pytest.raises(MessageError, match="image_size"):
+            Keypoints.decode(msgpack.packb(obj))
+
+
+def test_servo_status_reason_round_trips_and_is_checked():
+    st_hold = ServoStatus(seq=4, phase="hold", reason="0 of 5 control keypoints measured")
+    assert ServoStatus.decode(st_hold.encode()).reason == "0 of 5 control keypoints measured"
+    assert ServoStatus.decode(ServoStatus(phase="servo").encode()).reason == ""
+    obj = msgpack.unpackb(st_hold.encode())
+    for bad in (3, ["x"], "x" * 501):
+        obj["reason"] = bad
+        with pytest.raises(MessageError, match="reason"):
+            ServoStatus.decode(msgpack.packb(obj))

@@ -38,6 +38,25 @@ def test_profile_fields_agree(name: str) -> None:
     assert p.qdot_max > 0
 
 
+@pytest.mark.parametrize("name", sorted(DESIGN_TABLE))
+def test_markers_are_named_by_their_link(name: str) -> None:
+    p = get_profile(name)
+    assert len(set(p.marker_names)) == len(p.markers)
+    for m in p.markers:
+        assert m.body.endswith("_" + m.name.split("_")[0]), (m.name, m.body)   # link4_elbow sits on *_link4
+        assert p.marker_index(m.name) == m.id
+    assert p.control_names == tuple(p.marker_names[c] for c in p.control)
+
+
+def test_control_keypoints_by_name() -> None:
+    assert get_profile("panda-2j3kp").control_names == ("link4_elbow", "link5_forearm62", "link7_hand")
+    assert get_profile("panda-2j3kp").control == (1, 2, 3)
+    assert get_profile("panda-4j6kp").control == (2, 3, 4, 5, 6, 7)
+    assert get_profile("panda-4j6kp").control_names[0] == "link2_upper_arm"
+    with pytest.raises(ProfileError, match="no marker called 'link9'"):
+        get_profile("planar3").marker_index("link9")
+
+
 def test_panda_profiles_report_all_seven_arm_joints() -> None:
     for name in ("panda-2j3kp", "panda-3j5kp", "panda-4j6kp"):
         p = get_profile(name)
@@ -68,6 +87,8 @@ def test_profiles_mapping_is_read_only() -> None:
     (dict(control=(0, 7)), "control"),
     (dict(markers=(MarkerSpec(1, "planar_link1", (0.0, 0.0, 0.0)),), control=(0,)), "marker ids"),
     (dict(qdot_max=0.0), "qdot_max"),
+    (dict(markers=(MarkerSpec(0, "planar_link1", (0.0, 0.0, 0.0), name="a"),
+                   MarkerSpec(1, "planar_link2", (0.0, 0.0, 0.0), name="a")), control=(0,)), "names"),
     (dict(arm="ur5"), "arm"),
 ])
 def test_inconsistent_profile_raises(change: dict[str, object], message: str) -> None:

@@ -129,8 +129,9 @@ def summary(run_file) -> dict:
     return summarize(run_file)
 
 
-SUMMARY_FIELDS = {"profile", "detector", "inpaint", "converged", "final_error_px", "frames", "dropped_frames",
-                  "final_truth_error_px", "final_joint_error_rad", "control", "keypoints", "latency_ms", "jacobian"}
+SUMMARY_FIELDS = {"profile", "detector", "inpaint", "converged", "converged_hold_s", "final_error_px", "frames",
+                  "dropped_frames", "final_truth_error_px", "final_joint_error_rad", "control", "keypoints",
+                  "latency_ms", "jacobian"}
 
 
 def test_summary_has_every_contract_field(summary):
@@ -249,6 +250,39 @@ def test_converged_needs_one_second_or_the_end():
     assert not _converged(series("sss" + "c" * 10 + "ss"))     # 0.9 s
     assert _converged(series("sssc"))                           # converged at the end
     assert not _converged([])
+
+
+def _status_log(path: Path, phases: str, metadata: dict[str, str]) -> Path:
+    """A recording of servo/status only, one message each 100 ms: ``s`` servo, ``c`` converged."""
+    names = {"s": "servo", "c": "converged"}
+    with McapRecorder(path, metadata={"rig": "sim0", **metadata}) as rec:
+        for i, p in enumerate(phases):
+            st = msg.ServoStatus(seq=i, phase=names[p], error_px=1.0, cond=1.0)
+            rec.write("keyservo/sim0/servo/status", st.encode(), T0 + i * 100 * MS)
+    return path
+
+
+@pytest.mark.parametrize("meta, hold, converged", [
+    ({}, 1.0, True),                               # an old recording: the 1 s default
+    ({"converged_hold_s": "1.0"}, 1.0, True),
+    ({"converged_hold_s": "1.5"}, 1.5, True),      # held exactly 1.5 s
+    ({"converged_hold_s": "2"}, 2.0, False),       # `keyservo up --converged-hold-s 2`: 1.5 s is not enough
+    ({"converged_hold_s": "0.5"}, 0.5, True),
+])
+def test_converged_is_judged_with_the_runs_hold(tmp_path, meta, hold, converged):
+    path = _status_log(tmp_path / "hold.mcap", "sss" + "c" * 16 + "ss", meta)   # converged for 1.5 s, then left
+    s = summarize(path)
+    assert s["converged"] is converged and s["converged_hold_s"] == hold
+    assert not s["warnings"]
+
+
+def test_a_bad_hold_falls_back_to_the_default_with_a_warning(tmp_path):
+    for raw in ("soon", "-1"):
+        s = summarize(_status_log(tmp_path / f"bad{raw}.mcap", "sss" + "c" * 11 + "ss", {"converged_hold_s": raw}))
+        assert s["converged"] is True and s["converged_hold_s"] == 1.0
+        assert any("converged_hold_s" in w for w in s["warnings"])
+    assert _converged([StatusSample(i * 100 * MS, i, "converged", 1.0, 1.0, None, None, None) for i in range(11)]
+                      + [StatusSample(1100 * MS, 11, "servo", 1.0, 1.0, None, None, None)], hold_s=1.5) is False
 
 
 def test_cli_json_and_table(run_file, capsys):

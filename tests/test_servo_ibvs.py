@@ -110,13 +110,43 @@ def closed_loop(q0: np.ndarray, q1: np.ndarray, seed: int, settings: ServoSettin
 # --- unit tests
 
 
-def test_projection_jacobian_matches_finite_differences_of_a_second_step() -> None:
-    rng = np.random.default_rng(11)
-    q = np.array([0.3, 0.8, -0.9, -0.4])
-    j = plant_jacobian(q)
-    for _ in range(3):
-        dq = rng.normal(0, 1e-4, 4)
-        np.testing.assert_allclose(project(q + dq) - project(q), j @ dq, atol=1e-4)
+@pytest.mark.parametrize("seed", range(3))
+def test_the_windowed_update_pulls_a_wrong_estimate_to_the_plant_jacobian(seed: int) -> None:
+    """After excitation Ĵ is replaced by a wrong one (40-70 % off); servoing to ten goals in turn, the
+    window updates alone (no re-excitation) must bring Ĵ to the plant's Jacobian. The plant here is
+    the test arm linearised at a pose, p = p(q0) + J (q − q0) with J its true Jacobian, ±0.3 px noise."""
+    rng = np.random.default_rng(seed)
+    q0 = np.array([0.8, -0.9, -0.4])
+    j_true, p0 = plant_jacobian(q0), project(q0)
+    s = ServoSettings(stall_steps=0)
+    ctrl = AdaptiveIBVS(3, 10, s)
+
+    def features(dq: np.ndarray) -> np.ndarray:
+        return p0 + j_true @ dq + rng.uniform(-0.3, 0.3, 10)
+
+    def rel_err() -> float:
+        return float(np.linalg.norm(ctrl.jhat - j_true) / np.linalg.norm(j_true))
+
+    dq = np.zeros(3)
+    ctrl.set_goal(p0)
+    while ctrl.phase == "excite":
+        dq = dq + s.dt * ctrl.step(features(dq)).qdot
+    assert rel_err() < 0.1                                    # the excitation's fit
+    ctrl.jhat = j_true @ (np.eye(3) + rng.choice([-1.0, 1.0], (3, 3)) * rng.uniform(0.2, 0.4, (3, 3)))
+    start = rel_err()
+    assert start > 0.35
+    errors = []
+    for _ in range(10):
+        goal = dq + rng.uniform(-0.25, 0.25, 3)
+        ctrl.set_goal(p0 + j_true @ goal)
+        for _ in range(100):
+            out = ctrl.step(features(dq))
+            dq = dq + s.dt * out.qdot
+            if out.phase == "converged":
+                break
+        assert out.phase == "converged", f"goal {len(errors)} not reached; Ĵ error {rel_err():.3f}"
+        errors.append(rel_err())
+    assert errors[-1] <= 0.1 and errors[-1] <= start / 4, (start, np.round(errors, 3))
 
 
 def test_jacobian_update_reduces_the_window_residual() -> None:

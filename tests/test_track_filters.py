@@ -82,11 +82,12 @@ def test_a_single_50px_outlier_is_gated_and_the_output_stays_on_track() -> None:
 
 def _rigid_turn(hide: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """Three keypoints on one rigid body moving at 30 px/s, turning 90° at frame 25; keypoints in
-    ``hide`` vanish from frame 20. Returns keypoint 1's position error and velocity per frame."""
+    ``hide`` vanish from frame 20. Returns keypoint 1's position error and velocity per frame. The coast
+    bound is lifted (4 s hidden) to show the substitute's long-run behaviour."""
     rng = np.random.default_rng(2)
     offsets = np.array([[0.0, 0.0], [40.0, 5.0], [80.0, -5.0]])
     pos = np.array([100.0, 200.0])
-    tr = KeypointTracker(3, TrackSettings())
+    tr = KeypointTracker(3, TrackSettings(max_coast_s=10.0))
     errs, vels = [], []
     for k in range(60):
         pos = pos + (np.array([30.0, 0.0]) if k < 25 else np.array([0.0, 30.0])) * DT
@@ -369,3 +370,45 @@ def test_after_a_gap_the_gate_grows_with_the_frames_missed_but_a_lone_outlier_is
     too_far.update(np.array([[170.0, 100.0]]), np.ones(1, bool))
     res = too_far.update(np.array([[172.0, 100.0]]), np.ones(1, bool))    # 72 px after 3 frames > 60
     assert res.status[0] == KP_GATED
+
+
+def test_a_keypoint_coasts_at_most_max_coast_s_then_is_reported_missing() -> None:
+    """Every detection gone: predicted for max_coast_s (10 frames at 10 Hz), then missing, NaN, not visible."""
+    tr = KeypointTracker(2, TrackSettings(max_coast_s=1.0))
+    for k in range(10):
+        tr.update(np.array([[100.0 + 5 * k, 50.0], [200.0 + 5 * k, 60.0]]), np.ones(2, bool))
+    statuses = []
+    for _ in range(15):
+        res = tr.update(np.full((2, 2), np.nan), np.zeros(2, bool))
+        statuses.append(int(res.status[0]))
+    assert statuses[:10] == [KP_PREDICTED] * 10
+    assert statuses[10:] == [KP_MISSING] * 5
+    assert not res.visible.any() and np.isnan(res.xy).all()
+    back = np.array([[300.0, 120.0], [np.nan, np.nan]])
+    first = tr.update(back, np.array([True, False]))              # after a gap: unconfirmed, not shown
+    assert first.status[0] == KP_GATED and not first.visible[0] and np.isnan(first.xy[0]).all()
+    res = tr.update(back + [3.0, 0.0], np.array([True, False]))   # confirmed: a fresh start there
+    assert res.status[0] == KP_MEASURED and res.visible[0]
+    np.testing.assert_allclose(res.xy[0], [303.0, 120.0])
+    assert res.status[1] == KP_MISSING and not res.visible[1]
+
+
+def test_no_coasting_estimate_leaves_the_image() -> None:
+    """A keypoint moving out at 300 px/s and then hidden is reported missing once its prediction leaves
+    the 480 x 480 image, long before the coast bound."""
+    tr = KeypointTracker(1, TrackSettings(max_coast_s=10.0))
+    wh = (480, 480)
+    for k in range(10):
+        tr.update(np.array([[400.0 + 6 * k, 240.0]]), np.ones(1, bool), image_wh=wh)
+    seen_inside = []
+    for _ in range(20):
+        res = tr.update(np.full((1, 2), np.nan), np.zeros(1, bool), image_wh=wh)
+        if res.visible[0]:
+            assert 0.0 <= res.xy[0, 0] < 480.0
+            seen_inside.append(res.xy[0, 0])
+    assert res.status[0] == KP_MISSING and len(seen_inside) < 20
+
+
+def test_max_coast_s_must_be_positive() -> None:
+    with pytest.raises(InvalidGate, match="max_coast_s"):
+        TrackSettings(max_coast_s=0.0)

@@ -12,18 +12,15 @@ import torch
 
 from keyservo.evaluate import detector as eval_detector
 from keyservo.training import detector as train_detector
-from keyservo.training.detector import (
-    RECIPES,
-    TrainError,
-    TrainSettings,
+from keyservo.training.card import reproducing_argv
+from keyservo.training.detector import RECIPES, TrainError, TrainSettings, make_targets, train
+from keyservo.training.detector_data import (
     augment,
     decoy_mask,
     decoy_remover_spec,
     load_samples,
     load_training_set,
-    make_targets,
     refill_masks,
-    train,
 )
 from services.detect.learned import ModelConfig, decode, load_model
 
@@ -212,7 +209,7 @@ def test_decoy_removal_follows_the_variant():
     assert decoy_remover_spec(on, "clean", "auto") == "none"
     assert decoy_remover_spec({"markers": "off"}, "images", "auto") == "none"
     assert decoy_remover_spec(on, "removed_telea", "auto") == "telea"
-    assert decoy_remover_spec(on, "removed_net", "auto") == "keyservo.data.marker_removal:remove_markers"
+    assert decoy_remover_spec(on, "removed_net", "auto") == "keyservo.data.marker_removal:MarkerRemover"
     with pytest.raises(TrainError, match="--decoy-removal"):
         decoy_remover_spec(on, "removed_lama", "auto")
     assert decoy_remover_spec(on, "removed_lama", "pkg.mod:fn") == "pkg.mod:fn"
@@ -263,4 +260,4 @@ def test_eval_json_has_the_contract_fields(capsys, smoke_run):
 
 def test_model_card_command_drops_resume_and_stop_after():
     argv = ["--data", "d", "--epochs", "10", "--stop-after", "4", "--resume", "--stop-after=2", "--seed", "0"]
-    assert train_detector.reproducing_argv(argv) == ["--data", "d", "--epochs", "10", "--seed", "0"]
+    assert reproducing_argv(argv) == ["--data", "d", "--epochs", "10", "--seed", "0"]

@@ -1,4 +1,4 @@
-"""keyservo.training.inpainter: the smoke recipe end to end, exact resume, and its errors."""
+"""keyservo.training.inpainter and .critic: the critic, the smoke recipe end to end, exact resume, and its errors."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from keyservo.data.datagen import DatagenSettings, run_datagen  # noqa: E402
 from keyservo.training import inpainter as train_inpainter  # noqa: E402
+from keyservo.training.critic import Critic, CriticConfig  # noqa: E402
 from keyservo.training.inpainter import (  # noqa: E402
     CONFIGS,
     InpainterTrainConfig,
@@ -22,7 +23,7 @@ from keyservo.training.inpainter import (  # noqa: E402
     load_pairs,
     train,
 )
-from services.inpaint.attention_unet import load_generator  # noqa: E402
+from services.inpaint.attention_unet import InpainterModelError, load_generator  # noqa: E402
 
 STEPS = 5                  # smoke: 3 L1-only steps, then 2 adversarial ones; checkpoints at 3 and 5
 SMOKE = replace(CONFIGS["smoke"], steps=STEPS)
@@ -45,11 +46,19 @@ def smoke_run(occ_data, tmp_path_factory):
     argv = ["--data", str(occ_data), "--out", str(weights), "--config", "smoke", "--steps", str(STEPS),
             "--checkpoint", str(ckpt)]
     stdout, stderr = io.StringIO(), io.StringIO()
-    n = torch.get_num_threads()
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         rc = train_inpainter.main(argv)
-    torch.set_num_threads(n)
     return rc, stdout.getvalue(), weights, ckpt, argv
+
+
+def test_critic_scores_each_image() -> None:
+    critic = Critic(CriticConfig((2, 4, 4, 4, 4)), input_size=256)
+    image = torch.rand(3, 3, 256, 256, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    score = critic(image)
+    assert score.shape == (3,) and torch.isfinite(score).all()
+    assert score[0] != score[1]
+    with pytest.raises(InpainterModelError, match="five"):
+        CriticConfig((2, 4, 4, 4))
 
 
 def test_load_pairs_resizes_and_holds_out_a_frame(occ_data):
@@ -139,10 +148,8 @@ def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
     argv = ["--data", str(tmp_path), "--out", str(tmp_path / "x.pt"), "--config", "smoke",
             "--checkpoint", str(tmp_path / "c.pt"), *extra]
     n = torch.get_num_threads()
-    with pytest.raises(SystemExit) as e:
-        train_inpainter.main(argv)
-    torch.set_num_threads(n)
-    assert e.value.code == 2
+    assert train_inpainter.main(argv) == 2
+    assert torch.get_num_threads() == n                                  # the caller's thread count is kept
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1 and err.startswith("keyservo train inpainter: error:")
 

@@ -1,91 +1,83 @@
 """``keyservo datagen``: the paper's data-collection traversal in simulation, written as a keypoint dataset.
 
-Traversal (the paper's velocity law). Each swept joint ``j`` with range ``M_j = high_j − low_j``
-(the profile's goal box) moves at ``v_j = min(M_j / (res·dt), v_max)``, i.e. by
-``δ_j = v_j·dt`` per step, so it needs ``n_j = ⌈M_j / δ_j⌉`` steps (``= res`` unless ``v_max``
-binds). The steps of all swept joints form a grid that a boustrophedon (lawnmower) path walks one
-joint step at a time: the last joint in the chain sweeps fastest, and each digit reverses
-direction whenever the prefix of slower digits has an odd index, so consecutive nodes always
-differ by one step of one joint. Phase I sweeps the planar active joints (the others held at
-home); Phase II (profiles whose active joints include ``panda_joint1``) sweeps joint 1 too. The
-N frames are spread evenly along each phase's path (capture at a fixed rate) and interpolated
-between nodes, then jittered by ``U(−jitter, jitter)·δ_j`` from ``default_rng([seed, i, attempt])``.
-A state that collides (self or floor) or puts any plate corner within ``margin_px`` of the
-image border is rejected and re-drawn at a path position moved by up to ``attempt`` strides.
-Frame ``i``'s state is therefore a function of (profile, settings, seed, i, N) only, which is what
-makes the run resumable.
+The arm follows the paper's traversal (velocity law, boustrophedon sweeps, Phase I and II, jitter
+and re-draws: :mod:`keyservo.data.traversal`); frame ``i``'s state is a function of (profile,
+settings, seed, i, N) only, which is what makes the run resumable.
 
 Per frame, with markers on: render with markers (``raw/``), detect ArUco corners, label each
 keypoint with the diagonal intersection of its quad, mask each detected quad scaled
 ``×mask_scale`` about that centre (``masks/``: 0 none, i+1 marker i), render the clean twin
 (``clean/``), remove the markers from the raw render for ``images/`` (Telea, none, or a
-``MODULE:FUNC`` inpainter) and record the truth and ``q`` in the label (written last). A marker
-that is not detected gets ``v = 0`` and is counted. With markers off the scene has no plates;
-``images/`` is the plain render and labels come from the truth (``v = 1`` inside the image).
+``MODULE:FUNC`` inpainter: :mod:`keyservo.data.removal`) and record the truth and ``q`` in the
+label (written last). Labelling: :mod:`keyservo.data.labels`. A marker that is not detected gets
+``v = 0`` and is counted. With markers off the scene has no plates; ``images/`` is the plain render
+and labels come from the truth (``v = 1`` inside the image).
 Folder layout and label format: :mod:`common.dataset` and the README.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
 import re
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import mujoco
 import numpy as np
 
 from common.dataset import (
+    FRAME_ID_DIGITS,
     LABELS_DIR,
     META_FILE,
     DatasetError,
     atomic_write_bytes,
     frame_id,
-    parse_label,
     remove_stale_temps,
     write_image,
     write_label,
 )
-from common.profiles import Profile, get_profile
+from common.profiles import get_profile
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from keyservo.data.errors import DatagenError
+from keyservo.data.labels import (
+    ARUCO_QUAD_SHARE,
+    aruco_labels,
+    label_error_stats,
+    marker_masks,
+    plate_quads,
+    read_labels,
+    scale_quad,
+    square_boxes,
+    tight_box,
+    undetected_counts,
+)
+from keyservo.data.removal import NET_TARGET, Remover, apply_remover, load_remover, parse_removal
+from keyservo.data.traversal import OUT_OF_PLANE_JOINTS, Traversal, find_state
 
-OUT_OF_PLANE_JOINTS = ("panda_joint1",)   # swept in Phase II only
 BBOX_MODES = ("auto", "square", "tight")
 MASK_UNDETECTED = ("projected", "none")
-BUILTIN_REMOVALS = ("telea", "none")
-ARUCO_QUAD_SHARE = 6 / 8                  # detected quad (black border) / whole plate (white ring included)
-MAX_ATTEMPTS = 200
+MAX_FRAMES = 10**FRAME_ID_DIGITS - 1      # frame ids have FRAME_ID_DIGITS digits
+MASK_SCALE_RANGE = (1.0, 4.0)             # marker mask / detected quad (the paper uses 1.45..1.6)
+JITTER_RANGE = (0.0, 2.0)                 # jitter amplitude, in joint steps
+IMAGE_SIDE_RANGE = (16, 4096)             # width and height, px
+DEFAULT_REMOVAL_NAME = "net"              # the folder name of an unnamed MODULE:FUNC removal: removed_net/
+OCCLUDER_POOL = 4                         # hidden 3D occluders the scene builds for --occlusion on
+OCCLUSION_SEED_SALT = 99                  # third seed word of a frame's occlusion draws: default_rng([seed, i, 99])
+ARM_PIXEL_LEVEL = 10                      # a pixel of the clean render brighter than this (any channel) is arm
+ARM_ANCHORS = 8                           # arm pixels drawn as occluder anchors besides the visible keypoints
 _NAME_RE = re.compile(r"^[a-z0-9_]+$")
-_CALLABLE_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
-
-Remover = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-class DatagenError(ValueError):
-    """Bad datagen settings, an output folder made with other settings, or no valid state for a frame."""
-
-
-def _parse_removal(spec: str, *, default_name: str) -> tuple[str, str]:
-    """``telea`` | ``none`` | ``MODULE:FUNC`` | ``NAME=MODULE:FUNC`` → (name, target)."""
-    name, _, target = spec.rpartition("=")
-    if target in BUILTIN_REMOVALS:
-        return name or target, target
-    if not _CALLABLE_RE.match(target):
-        raise DatagenError(f"marker removal {spec!r}: use telea, none, MODULE:FUNC or NAME=MODULE:FUNC "
-                           "(e.g. net=keyservo.data.marker_removal:remove_markers)")
-    return name or default_name, target
+def _parse_removal(spec: str) -> tuple[str, str]:
+    return parse_removal(spec, default_name=DEFAULT_REMOVAL_NAME)
 
 
 @dataclass
 class DatagenSettings:
-    """Settings of one ``keyservo datagen`` run (see the module docstring for the math)."""
+    """Settings of one ``keyservo datagen`` run (the traversal math: :mod:`keyservo.data.traversal`)."""
 
     profile: str = field(default="panda-3j5kp", metadata={"help": "rig profile"})
     frames: int = field(default=1000, metadata={"help": "number of frames N"})
@@ -95,7 +87,7 @@ class DatagenSettings:
     removal: str = field(default="telea", metadata={"help": "marker removal for images/: telea, none, MODULE:FUNC"})
     also_removed: str = field(default="", metadata={"help": "comma list of extra removals into "
                                                             "removed_<name>/, e.g. "
-                                                            "telea,net=keyservo.data.marker_removal:remove_markers"})
+                                                            f"telea,net={NET_TARGET}"})
     mask_scale: float = field(default=1.5, metadata={"help": "marker mask = detected quad scaled about its centre"})
     mask_undetected: str = field(default="projected", metadata={
         "help": "projected: mask an undetected plate where the sim projects it (scaled alike); none: leave it"})
@@ -120,13 +112,18 @@ class DatagenSettings:
         get_profile(self.profile)   # ProfileError names the valid ones
         if not self.out:
             raise DatagenError("--out DIR is required (the dataset folder to write or resume)")
-        if not 1 <= self.frames < 10**6:
-            raise DatagenError(f"--frames must be in 1..999999, got {self.frames}")
+        if not 1 <= self.frames <= MAX_FRAMES:
+            raise DatagenError(f"--frames must be in 1..{MAX_FRAMES}, got {self.frames}")
         if self.seed < 0:
             raise DatagenError(f"--seed must be >= 0, got {self.seed}")
+        self._check_markers()
+        self._check_traversal()
+        self._check_scene()
+
+    def _check_markers(self) -> None:
         if self.markers not in ("on", "off"):
             raise DatagenError(f"--markers {self.markers!r}: choose on or off")
-        _parse_removal(self.removal, default_name="net")
+        _parse_removal(self.removal)
         names = [n for n, _ in self.extra_removals()]
         if len(set(names)) != len(names):
             raise DatagenError(f"--also-removed names {names} repeat; name them NAME=MODULE:FUNC")
@@ -135,26 +132,34 @@ class DatagenSettings:
                 raise DatagenError(f"--also-removed name {n!r}: use lower-case letters, digits and _")
         if self.markers == "off" and self.also_removed:
             raise DatagenError("--also-removed needs --markers on (there is nothing to remove)")
-        if not (math.isfinite(self.mask_scale) and 1.0 <= self.mask_scale <= 4.0):
-            raise DatagenError(f"--mask-scale must be in [1, 4], got {self.mask_scale} (the paper uses 1.45..1.6)")
+        lo, hi = MASK_SCALE_RANGE
+        if not (math.isfinite(self.mask_scale) and lo <= self.mask_scale <= hi):
+            raise DatagenError(f"--mask-scale must be in [{lo:g}, {hi:g}], got {self.mask_scale} "
+                               "(the paper uses 1.45..1.6)")
         if self.mask_undetected not in MASK_UNDETECTED:
             raise DatagenError(f"--mask-undetected: choose one of {', '.join(MASK_UNDETECTED)}")
+
+    def _check_traversal(self) -> None:
         if self.res < 1:
             raise DatagenError(f"--res must be >= 1, got {self.res}")
         for name in ("dt", "v_max", "bb_size"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise DatagenError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
-        if not (math.isfinite(self.jitter) and 0 <= self.jitter <= 2):
-            raise DatagenError(f"--jitter must be in [0, 2] joint steps, got {self.jitter}")
+        lo, hi = JITTER_RANGE
+        if not (math.isfinite(self.jitter) and lo <= self.jitter <= hi):
+            raise DatagenError(f"--jitter must be in [{lo:g}, {hi:g}] joint steps, got {self.jitter}")
         if not 0 < self.phase1_share < 1:
             raise DatagenError(f"--phase1-share must be in (0, 1), got {self.phase1_share}")
         if not (math.isfinite(self.margin_px) and self.margin_px >= 0):
             raise DatagenError(f"--margin-px must be >= 0, got {self.margin_px}")
         if self.bbox not in BBOX_MODES:
             raise DatagenError(f"--bbox: choose one of {', '.join(BBOX_MODES)}")
-        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
-            raise DatagenError(f"--width/--height must be in 16..4096, got {self.width}x{self.height}")
+
+    def _check_scene(self) -> None:
+        lo, hi = IMAGE_SIDE_RANGE
+        if not (lo <= self.width <= hi and lo <= self.height <= hi):
+            raise DatagenError(f"--width/--height must be in {lo}..{hi}, got {self.width}x{self.height}")
         if self.occlusion not in ("on", "off"):
             raise DatagenError(f"--occlusion {self.occlusion!r}: choose on or off")
         if self.occlusion == "on" and (self.markers != "off" or self.occluder != "none"):
@@ -169,287 +174,13 @@ class DatagenSettings:
             raise DatagenError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
 
     def extra_removals(self) -> list[tuple[str, str]]:
-        return [_parse_removal(s.strip(), default_name="net") for s in self.also_removed.split(",") if s.strip()]
+        return [_parse_removal(s.strip()) for s in self.also_removed.split(",") if s.strip()]
 
     @property
     def tight_boxes(self) -> bool:
         if self.bbox == "auto":
             return any(j in get_profile(self.profile).active for j in OUT_OF_PLANE_JOINTS)
         return self.bbox == "tight"
-
-
-# --------------------------------------------------------------------------------------------- traversal
-
-
-def joint_speeds(ranges: np.ndarray, res: int, dt: float, v_max: float) -> np.ndarray:
-    """The paper's velocity law ``v_j = min(M_j / (res·dt), v_max)`` (rad/s)."""
-    return np.minimum(np.asarray(ranges, float) / (res * dt), v_max)
-
-
-@dataclass(frozen=True)
-class Sweep:
-    """A boustrophedon over the box ``low..high`` of the joints at ``index`` (outer → inner)."""
-
-    index: tuple[int, ...]       # positions in profile.joints, chain order (the last sweeps fastest)
-    low: tuple[float, ...]
-    high: tuple[float, ...]
-    steps: tuple[int, ...]       # n_j intervals per joint
-
-    @classmethod
-    def build(cls, profile: Profile, joints: tuple[str, ...], res: int, dt: float, v_max: float) -> Sweep:
-        pos = [profile.active.index(j) for j in joints]
-        low = np.array([profile.goal_low[p] for p in pos])
-        high = np.array([profile.goal_high[p] for p in pos])
-        delta = joint_speeds(high - low, res, dt, v_max) * dt
-        steps = np.ceil((high - low) / delta - 1e-9).astype(int)
-        return cls(tuple(profile.joints.index(j) for j in joints), tuple(map(float, low)), tuple(map(float, high)),
-                   tuple(int(n) for n in steps))
-
-    @property
-    def step(self) -> np.ndarray:
-        """Joint increment of one grid step (rad), ``M_j / n_j <= v_j·dt``."""
-        return (np.asarray(self.high) - np.asarray(self.low)) / np.asarray(self.steps)
-
-    @property
-    def nodes(self) -> int:
-        return int(np.prod(np.asarray(self.steps) + 1))
-
-    def node(self, k: int) -> np.ndarray:
-        """Grid digits of path node ``k``: digit j counts up when the prefix index before it is even."""
-        radix = np.asarray(self.steps) + 1
-        digits = np.zeros(len(radix), int)
-        for j in range(len(radix)):
-            block = int(np.prod(radix[j + 1:]))
-            prefix = k // (block * radix[j])         # index along the path of the slower digits
-            a = (k // block) % radix[j]
-            digits[j] = radix[j] - 1 - a if prefix % 2 else a
-        return digits
-
-    def point(self, s: float) -> np.ndarray:
-        """Joint values at path parameter ``s`` in ``[0, nodes − 1]`` (linear between nodes)."""
-        s = min(max(float(s), 0.0), self.nodes - 1.0)
-        k = int(math.floor(s))
-        a = self.node(k).astype(float)
-        if k + 1 < self.nodes and s > k:
-            a += (s - k) * (self.node(k + 1) - a)
-        return np.asarray(self.low) + a * self.step
-
-
-@dataclass(frozen=True)
-class Traversal:
-    """Phase I (and Phase II) sweeps, and where frame ``i`` of ``n_frames`` sits on them."""
-
-    profile: Profile
-    phases: tuple[Sweep, ...]
-    n_frames: int
-    seed: int
-    jitter: float
-    phase1_share: float
-
-    @classmethod
-    def build(cls, profile: Profile, s: DatagenSettings) -> Traversal:
-        planar = tuple(j for j in profile.active if j not in OUT_OF_PLANE_JOINTS)
-        if not planar:
-            raise DatagenError(f"profile {profile.name} has no planar active joint to sweep in Phase I")
-        phases = [Sweep.build(profile, planar, s.res, s.dt, s.v_max)]
-        if len(planar) < len(profile.active):
-            phases.append(Sweep.build(profile, profile.active, s.res, s.dt, s.v_max))
-        return cls(profile, tuple(phases), s.frames, s.seed, s.jitter, s.phase1_share)
-
-    @property
-    def phase_frames(self) -> tuple[int, ...]:
-        n = self.n_frames
-        if len(self.phases) == 1 or n < 2:
-            return (n,) + (0,) * (len(self.phases) - 1)
-        n1 = min(max(round(n * self.phase1_share), 1), n - 1)
-        return (n1, n - n1)
-
-    def locate(self, i: int) -> tuple[int, float, float]:
-        """(phase 0|1, path parameter s, stride between consecutive frames) of frame ``i``."""
-        if not 0 <= i < self.n_frames:
-            raise DatagenError(f"frame {i} is outside 0..{self.n_frames - 1}")
-        start = 0
-        for p, (sweep, n) in enumerate(zip(self.phases, self.phase_frames)):
-            if i < start + n:
-                stride = (sweep.nodes - 1) / max(n - 1, 1)
-                return p, (i - start) * stride, stride
-            start += n
-        raise AssertionError("unreachable")  # pragma: no cover
-
-    def candidate(self, i: int, attempt: int = 0) -> tuple[np.ndarray, int]:
-        """(q over profile.joints, phase) of try ``attempt`` for frame ``i``; deterministic."""
-        phase, s, stride = self.locate(i)
-        sweep = self.phases[phase]
-        rng = np.random.default_rng([self.seed, i, attempt])
-        if attempt > 0:
-            s += rng.uniform(-1.0, 1.0) * attempt * max(stride, 1.0)
-        qs = sweep.point(s) + rng.uniform(-1.0, 1.0, len(sweep.index)) * self.jitter * sweep.step
-        q = np.asarray(self.profile.home, float).copy()
-        q[list(sweep.index)] = np.clip(qs, sweep.low, sweep.high)
-        return q, phase + 1
-
-    def describe(self) -> list[dict[str, Any]]:
-        out = []
-        for p, (sweep, n) in enumerate(zip(self.phases, self.phase_frames)):
-            names = [self.profile.joints[k] for k in sweep.index]
-            out.append({"phase": p + 1, "frames": n, "joints": names, "steps": list(sweep.steps),
-                        "step_rad": np.round(sweep.step, 6).tolist(), "nodes": sweep.nodes})
-        return out
-
-
-# --------------------------------------------------------------------------------------------- geometry
-
-
-def plate_quads(scene: Any, share: float = 1.0) -> np.ndarray:
-    """(K, 4, 2) px: each plate's corners (the whole plate scaled by ``share`` about its centre)."""
-    quads = []
-    for m in scene.profile.markers:
-        sid = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, f"kp{m.id}")
-        rot = scene.data.site_xmat[sid].reshape(3, 3)
-        h = share * m.size / 2
-        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-        quads.append(scene.project(scene.data.site_xpos[sid] + local @ rot.T))
-    return np.asarray(quads)
-
-
-def state_ok(scene: Any, margin_px: float) -> bool:
-    """No contact, and every plate corner at least ``margin_px`` inside the image."""
-    if scene.in_collision():
-        return False
-    uv = plate_quads(scene).reshape(-1, 2)
-    w, h = scene.settings.width, scene.settings.height
-    return bool(((uv[:, 0] >= margin_px) & (uv[:, 0] <= w - 1 - margin_px) &
-                 (uv[:, 1] >= margin_px) & (uv[:, 1] <= h - 1 - margin_px)).all())
-
-
-def find_state(scene: Any, traversal: Traversal, i: int, margin_px: float) -> tuple[np.ndarray, int, int]:
-    """(q, phase, attempt) of the first valid candidate of frame ``i``; the scene is left in that state."""
-    for attempt in range(MAX_ATTEMPTS):
-        q, phase = traversal.candidate(i, attempt)
-        scene.set_q(q)
-        if state_ok(scene, margin_px):
-            return q, phase, attempt
-    raise DatagenError(f"frame {i}: no state without contact and with every plate inside the image in "
-                       f"{MAX_ATTEMPTS} tries; lower --margin-px or check the profile's goal box")
-
-
-def scale_quad(quad: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
-    """``centre + scale·(corner − centre)`` for each corner of a (4, 2) quad."""
-    return centre + scale * (np.asarray(quad, float) - centre)
-
-
-def marker_masks(shape: tuple[int, int], quads: dict[int, np.ndarray]) -> np.ndarray:
-    """(H, W) uint8 label image: 0 = no marker, i + 1 inside the (already scaled) quad of marker i."""
-    mask = np.zeros(shape, np.uint8)
-    for i in sorted(quads):
-        pts = np.round(np.asarray(quads[i], float) * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.fillConvexPoly(mask, pts, i + 1, lineType=cv2.LINE_8, shift=4)
-    return mask
-
-
-def square_boxes(xy: np.ndarray, size: float) -> np.ndarray:
-    """(K, 4): ``[x − size/2, y − size/2, x + size/2, y + size/2]`` (the paper's planar boxes)."""
-    xy = np.asarray(xy, float)
-    return np.hstack([xy - size / 2, xy + size / 2])
-
-
-def tight_box(quad: np.ndarray) -> np.ndarray:
-    """(4,): the axis-aligned box ``[x_min, y_min, x_max, y_max]`` around a quad (the paper's 3D boxes)."""
-    q = np.asarray(quad, float)
-    return np.concatenate([q.min(axis=0), q.max(axis=0)])
-
-
-# --------------------------------------------------------------------------------------------- removal
-
-
-def telea(image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """OpenCV's Telea inpainting, radius 3, inside ``mask > 0``."""
-    return cv2.inpaint(image_bgr, (mask > 0).astype(np.uint8) * 255, 3, cv2.INPAINT_TELEA)
-
-
-def no_removal(image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    return image_bgr
-
-
-MOVED_MODULES = {"keyservo.marker_inpaint": "keyservo.data.marker_removal"}  # old MODULE:FUNC names in model cards
-
-
-def load_remover(target: str) -> Remover:
-    """``telea``, ``none`` or ``MODULE:FUNC``: a callable ``(image_bgr, mask_uint8) -> image_bgr``."""
-    if target == "telea":
-        return telea
-    if target == "none":
-        return no_removal
-    module, _, func = target.partition(":")
-    module = MOVED_MODULES.get(module, module)
-    try:
-        fn = getattr(importlib.import_module(module), func)
-    except (ImportError, AttributeError) as exc:
-        raise DatagenError(f"marker removal {target!r}: cannot load it ({exc}); "
-                           "check the module path or use --removal telea") from None
-    if not callable(fn):
-        raise DatagenError(f"marker removal {target!r} is not callable")
-    return fn
-
-
-def apply_remover(fn: Remover, name: str, raw: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Run ``fn`` on ``raw`` with the binary union mask (0/255) and check what comes back."""
-    try:
-        out = np.asarray(fn(raw.copy(), (mask > 0).astype(np.uint8) * 255))
-    except (ValueError, OSError) as exc:       # e.g. the inpainter's weights are missing
-        raise DatagenError(f"marker removal {name!r} failed: {exc}") from exc
-    if out.shape != raw.shape or out.dtype != np.uint8:
-        raise DatagenError(f"marker removal {name!r} returned {out.dtype} {out.shape}; "
-                           f"it must return uint8 BGR {raw.shape}")
-    return out
-
-
-# --------------------------------------------------------------------------------------------- statistics
-
-
-def undetected_counts(visible: np.ndarray) -> dict[str, int]:
-    """Per keypoint id, the number of frames where it is not visible. ``visible`` is (F, K) bool."""
-    v = np.asarray(visible, bool)
-    if v.ndim != 2:
-        raise DatagenError(f"visible must be (frames, keypoints), got shape {v.shape}")
-    return {str(k): int((~v[:, k]).sum()) for k in range(v.shape[1])}
-
-
-def label_error_stats(xy: np.ndarray, visible: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
-    """‖label − truth‖ (px) over visible keypoints: n, mean, median, p95, max, and the mean per keypoint.
-
-    ``xy`` and ``truth`` are (F, K, 2), ``visible`` (F, K).
-    """
-    xy, truth, v = np.asarray(xy, float), np.asarray(truth, float), np.asarray(visible, bool)
-    err = np.linalg.norm(xy - truth, axis=-1)
-    e = err[v]
-    if e.size == 0:
-        return {"n": 0, "mean": None, "median": None, "p95": None, "max": None, "per_keypoint_mean": {}}
-    per = {str(k): (round(float(err[v[:, k], k].mean()), 4) if v[:, k].any() else None) for k in range(v.shape[1])}
-    return {"n": int(e.size), "mean": round(float(e.mean()), 4), "median": round(float(np.median(e)), 4),
-            "p95": round(float(np.percentile(e, 95)), 4), "max": round(float(e.max()), 4),
-            "per_keypoint_mean": per}
-
-
-def read_labels(out: Path, n_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(xy (F, K, 2), visible (F, K), truth (F, K, 2) | None) of the label files of frames 0..n−1 present."""
-    xs, vs, ts = [], [], []
-    for i in range(n_frames):
-        path = out / LABELS_DIR / f"{frame_id(i)}.json"
-        if not path.is_file():
-            continue
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise DatasetError(f"{path}: malformed JSON ({exc})") from None
-        xy, vis, _, truth = parse_label(path, data)
-        xs.append(xy)
-        vs.append(vis)
-        ts.append(truth)
-    if not xs:
-        return np.zeros((0, 0, 2)), np.zeros((0, 0), bool), None
-    truth_arr = None if any(t is None for t in ts) else np.asarray(ts)
-    return np.asarray(xs), np.asarray(vs), truth_arr
 
 
 # --------------------------------------------------------------------------------------------- frames
@@ -476,43 +207,35 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
 
     ``removers`` maps an output folder (``images`` or ``removed_<name>``) to its marker remover.
     """
-    from services.detect.aruco import diagonal_intersection
-
     truth = scene.truth()
-    k = len(truth)
-    images: dict[str, np.ndarray] = {}
     if s.markers == "off":
-        images["images"] = scene.render(occluders=s.occlusion == "off")
-        w, h = s.width, s.height
-        visible = (truth[:, 0] >= 0) & (truth[:, 0] <= w - 1) & (truth[:, 1] >= 0) & (truth[:, 1] <= h - 1)
-        xy = truth.copy()
-        quads = plate_quads(scene, ARUCO_QUAD_SHARE)
-        boxes = np.array([tight_box(qd) for qd in quads]) if s.tight_boxes else square_boxes(xy, s.bb_size)
-        return FrameOutput(images, xy, visible, boxes, truth, q, phase, attempt)
-
+        return _markerless_frame(scene, s, truth, q, phase, attempt)
     raw = scene.render(markers=True)
-    corners = detector.detect_corners(raw)
-    xy = np.zeros((k, 2))
-    visible = np.zeros(k, bool)
-    boxes = np.zeros((k, 4))
-    scaled: dict[int, np.ndarray] = {}
-    for mid, quad in corners.items():
-        c = diagonal_intersection(quad)
-        xy[mid], visible[mid] = c, True
-        boxes[mid] = tight_box(quad) if s.tight_boxes else square_boxes(c[None], s.bb_size)[0]
-        scaled[mid] = scale_quad(quad, c, s.mask_scale)
-    if s.mask_undetected == "projected" and not visible.all():
+    lab = aruco_labels(detector.detect_corners(raw), len(truth), tight=s.tight_boxes, bb_size=s.bb_size,
+                       mask_scale=s.mask_scale)
+    scaled = lab.mask_quads
+    if s.mask_undetected == "projected" and not lab.visible.all():
         plates = plate_quads(scene, ARUCO_QUAD_SHARE)
         facing = scene.marker_facing()
-        for mid in np.flatnonzero(~visible):
+        for mid in np.flatnonzero(~lab.visible):
             if facing[mid] > 0:
                 scaled[int(mid)] = scale_quad(plates[mid], truth[mid], s.mask_scale)
     mask = marker_masks((s.height, s.width), scaled)
-    images["raw"] = raw
-    images["masks"] = mask
-    images["clean"] = scene.render(markers=False)
+    images = {"raw": raw, "masks": mask, "clean": scene.render(markers=False)}
     for folder, fn in removers.items():
         images[folder] = apply_remover(fn, folder, raw, mask)
+    return FrameOutput(images, lab.xy, lab.visible, lab.boxes, truth, q, phase, attempt)
+
+
+def _markerless_frame(scene: Any, s: DatagenSettings, truth: np.ndarray, q: np.ndarray, phase: int,
+                      attempt: int) -> FrameOutput:
+    """The plain render, labelled with the truth (visible inside the image)."""
+    images = {"images": scene.render(occluders=s.occlusion == "off")}
+    w, h = s.width, s.height
+    visible = (truth[:, 0] >= 0) & (truth[:, 0] <= w - 1) & (truth[:, 1] >= 0) & (truth[:, 1] <= h - 1)
+    xy = truth.copy()
+    quads = plate_quads(scene, ARUCO_QUAD_SHARE)
+    boxes = np.array([tight_box(qd) for qd in quads]) if s.tight_boxes else square_boxes(xy, s.bb_size)
     return FrameOutput(images, xy, visible, boxes, truth, q, phase, attempt)
 
 
@@ -522,14 +245,14 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
     With probability ``render3d_share`` the scene's pool of 3D occluders is placed over the keypoints
     and rendered; otherwise 1..3 2D overlays of one kind (:mod:`keyservo.data.occlusion`) are pasted on
     the clean image, centred on keypoints or arm pixels. The choice and every draw come from
-    ``default_rng([seed, i, 99])``, so a resumed run writes the same frame.
+    ``default_rng([seed, i, OCCLUSION_SEED_SALT])``, so a resumed run writes the same frame.
     """
     from keyservo.data.occlusion import occlude
 
-    rng = np.random.default_rng([s.seed, i, 99])
+    rng = np.random.default_rng([s.seed, i, OCCLUSION_SEED_SALT])
     clean = f.images["images"]
-    ys, xs = np.nonzero(clean.max(axis=2) > 10)
-    arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=8)] if len(xs) else np.empty((0, 2))
+    ys, xs = np.nonzero(clean.max(axis=2) > ARM_PIXEL_LEVEL)
+    arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=ARM_ANCHORS)] if len(xs) else np.empty((0, 2))
     anchors = np.vstack([f.truth[f.visible], arm])
     if rng.random() < s.render3d_share:
         scene.randomize_occluders(rng, anchors)
@@ -596,42 +319,41 @@ def _frame_done(out: Path, fid: str, folders: list[str]) -> bool:
     return (out / LABELS_DIR / f"{fid}.json").is_file() and all((out / d / f"{fid}.png").is_file() for d in folders)
 
 
-def run_datagen(s: DatagenSettings) -> dict[str, Any]:
-    """Generate (or resume) the dataset ``s.out``; returns the summary (also in meta.json)."""
+def load_removers(s: DatagenSettings) -> dict[str, Remover]:
+    """Output folder → remover, for this run only: each distinct target is loaded once and owned by the run."""
+    if s.markers != "on":
+        return {}
+    targets = {"images": _parse_removal(s.removal)[1]}
+    targets.update({f"removed_{name}": target for name, target in s.extra_removals()})
+    loaded: dict[str, Remover] = {}
+    for target in targets.values():
+        if target not in loaded:
+            loaded[target] = load_remover(target)
+    return {folder: loaded[target] for folder, target in targets.items()}
+
+
+def _write_meta(out: Path, meta: dict[str, Any]) -> None:
+    atomic_write_bytes(out / META_FILE, (json.dumps(meta, indent=1) + "\n").encode())
+
+
+def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remover], out: Path,
+              folders: list[str]) -> tuple[int, int, float]:
+    """Write every frame not yet on disk; returns (written, skipped, seconds spent on the written ones)."""
     from tqdm import tqdm
 
     from common.scene import Scene, SceneSettings
     from services.detect.aruco import ArucoBackend
 
-    profile = get_profile(s.profile)
-    traversal = Traversal.build(profile, s)
-    out = Path(s.out)
-    rec = recipe(s, traversal)
-    old = _check_resume(out, rec)
-    removers: dict[str, Remover] = {}
-    if s.markers == "on":
-        removers["images"] = load_remover(_parse_removal(s.removal, default_name="net")[1])
-        for name, target in s.extra_removals():
-            removers[f"removed_{name}"] = load_remover(target)
-    folders = output_folders(s)
-    variants = sorted(set(old.get("also_removed", [])) | {n for n, _ in s.extra_removals()})
-    for d in [LABELS_DIR, *folders]:
-        (out / d).mkdir(parents=True, exist_ok=True)
-        remove_stale_temps(out / d)
-    meta = {**rec, "also_removed": variants, "complete": False}
-    atomic_write_bytes(out / META_FILE, (json.dumps({**old, **meta}, indent=1) + "\n").encode())
-
     written = skipped = 0
     t_work = 0.0
     scene = Scene(SceneSettings(profile=s.profile, width=s.width, height=s.height, markers=s.markers == "on",
                                 background=s.background, occluder=s.occluder,
-                                occluder_pool=4 if s.occlusion == "on" else 0, seed=s.seed))
-    detector = ArucoBackend(len(profile.markers))
+                                occluder_pool=OCCLUDER_POOL if s.occlusion == "on" else 0, seed=s.seed))
+    detector = ArucoBackend(len(traversal.profile.markers))
     bar = tqdm(total=s.frames, desc=f"datagen {s.profile}", unit="frame", disable=s.quiet, file=sys.stderr)
     try:
         for i in range(s.frames):
-            fid = frame_id(i)
-            if _frame_done(out, fid, folders):
+            if _frame_done(out, frame_id(i), folders):
                 skipped += 1
             else:
                 t0 = time.perf_counter()
@@ -648,6 +370,25 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
     finally:
         bar.close()
         scene.close()
+    return written, skipped, t_work
+
+
+def run_datagen(s: DatagenSettings) -> dict[str, Any]:
+    """Generate (or resume) the dataset ``s.out``; returns the summary (also in meta.json)."""
+    traversal = Traversal.build(get_profile(s.profile), s)
+    out = Path(s.out)
+    rec = recipe(s, traversal)
+    old = _check_resume(out, rec)
+    removers = load_removers(s)
+    folders = output_folders(s)
+    variants = sorted(set(old.get("also_removed", [])) | {n for n, _ in s.extra_removals()})
+    for d in [LABELS_DIR, *folders]:
+        (out / d).mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out / d)
+    meta = {**rec, "also_removed": variants, "complete": False}
+    _write_meta(out, {**old, **meta})
+
+    written, skipped, t_work = _generate(s, traversal, removers, out, folders)
 
     xy, visible, truth = read_labels(out, s.frames)
     summary: dict[str, Any] = {
@@ -660,7 +401,7 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
     meta.update({"complete": int(len(visible)) == s.frames, "undetected": summary["undetected"],
                  "label_error_px": summary["label_error_px"],
                  "last_run": {k: summary[k] for k in ("written", "skipped", "s_per_frame")}})
-    atomic_write_bytes(out / META_FILE, (json.dumps(meta, indent=1) + "\n").encode())
+    _write_meta(out, meta)
     return summary
 
 
@@ -700,4 +441,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -10,11 +10,14 @@ is a full image, and only the hole is kept::
 A Fourier unit turns a feature map ``x`` (C channels) into
 ``irfft2(φ(W · [Re F, Im F]))`` with ``F = rfft2(x)``, ``W`` a 1x1 convolution over the 2C
 stacked real and imaginary parts and ``φ`` a ReLU: one layer whose receptive field is the whole
+crop, so a hole larger than the convolutions' reach still sees the arm's far silhouette.
+
+Weights files (``{"format", "config", "state_dict", "meta"}``) are read by :func:`load_model` and
+written by :func:`keyservo.torch_io.save_marker_inpainter`.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -22,8 +25,6 @@ from typing import Any
 import torch
 from torch import nn
 from torch.nn import functional as F
-
-from common.dataset import atomic_torch_save
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "marker_inpainter.pt"
 FORMAT = "keyservo.marker_inpainter/1"
@@ -145,18 +146,6 @@ class MarkerInpainter(nn.Module):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = up(torch.cat([x, skip], dim=1))
         return self.head(x)
-
-
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
-def save_weights(path: Path | str, model: MarkerInpainter, meta: dict[str, Any] | None = None) -> Path:
-    """Write ``{"format", "config", "state_dict", "meta"}`` (tensors only, no pickled classes)."""
-    payload = {"format": FORMAT, "config": model.config.to_dict(),
-               "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
-               "meta": json.loads(json.dumps(meta or {}))}
-    return atomic_torch_save(path, payload)
 
 
 def load_model(path: Path | str | None = None) -> tuple[MarkerInpainter, dict[str, Any]]:

@@ -1,32 +1,29 @@
-"""Marker removal at run time: the network on windows around each mask component, and OpenCV Telea.
+"""Marker removal by the network: :class:`MarkerRemover` runs it on windows around each mask component.
 
+The network only sees crops: each connected component of the union mask gets a ``crop x crop``
+window (larger, in steps of 16, when the component needs it) centred on its bounding box, all
+windows go through the network as one batch, and each result is pasted back inside its component.
 
-At run time the network only sees crops: each connected component of the union mask gets a
-``crop x crop`` window (larger, in steps of 16, when the component needs it) centred on its
-bounding box, all windows go through the network as one batch, and each result is pasted back
+As a removal target (:mod:`keyservo.data.removal`) this is ``keyservo.data.marker_removal:MarkerRemover``:
+the loader makes one instance, which loads the weights once and belongs to its caller (no module-level
+cache). ``telea`` is :func:`keyservo.data.removal.telea`, importable from here too.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from keyservo.data.marker_net import DEFAULT_WEIGHTS, InpainterConfig, MarkerInpainter, MarkerInpaintError, load_model
+from keyservo.data.marker_net import InpainterConfig, MarkerInpainter, MarkerInpaintError, load_model
+from keyservo.data.removal import check_pair, telea
 from keyservo.torch_threads import torch_threads
 
-
-def _check_pair(image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
-        raise MarkerInpaintError(f"image must be (H, W, 3) uint8 BGR, got {image_bgr.dtype} {image_bgr.shape}")
-    if mask.shape != image_bgr.shape[:2]:
-        raise MarkerInpaintError(f"mask must be (H, W) = {image_bgr.shape[:2]}, got {mask.shape}")
-    return np.ascontiguousarray(mask > 0, np.uint8)
+__all__ = ["MarkerRemover", "Window", "plan_windows", "telea"]
 
 
 @dataclass(frozen=True)
@@ -54,7 +51,11 @@ def plan_windows(union: np.ndarray, config: InpainterConfig) -> tuple[list[Windo
 
 
 class MarkerRemover:
-    """Runs the network on padded windows around each masked region and pastes the result inside the mask."""
+    """Runs the network on padded windows around each masked region and pastes the result inside the mask.
+
+    ``MarkerRemover()`` loads the committed weights (``models/marker_inpainter.pt``), ``weights=`` another
+    file, ``model=`` takes a network as it is. The instance keeps its network for every later call.
+    """
 
     def __init__(self, model: MarkerInpainter | None = None, *, weights: Path | str | None = None,
                  threads: int | None = 1) -> None:
@@ -71,7 +72,7 @@ class MarkerRemover:
 
     @torch.inference_mode()
     def __call__(self, image_bgr: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        union = _check_pair(image_bgr, mask)
+        union = check_pair(image_bgr, mask, MarkerInpaintError)
         out = image_bgr.copy()
         if not union.any():
             return out
@@ -100,23 +101,3 @@ class MarkerRemover:
                 sel = labels[y0:y1, x0:x1] == win.label
                 region = out[y0:y1, x0:x1]
                 region[sel] = p[y0 - win.y:y1 - win.y, x0 - win.x:x1 - win.x][sel]
-
-
-@lru_cache(maxsize=4)
-def _cached_remover(path: str) -> MarkerRemover:
-    return MarkerRemover(weights=path)
-
-
-def remove_markers(image_bgr: np.ndarray, mask_uint8: np.ndarray, *, weights: Path | str | None = None) -> np.ndarray:
-    """The image with every pixel where ``mask_uint8 > 0`` repainted by the network; others untouched.
-
-    Uses the committed weights (``models/marker_inpainter.pt``) unless ``weights`` names a file;
-    the loaded network is kept for later calls.
-    """
-    return _cached_remover(str(Path(weights) if weights is not None else DEFAULT_WEIGHTS))(image_bgr, mask_uint8)
-
-
-def telea(image_bgr: np.ndarray, mask: np.ndarray, radius: float = 3.0) -> np.ndarray:
-    """OpenCV's fast-marching inpainting (Telea 2004) of the pixels where ``mask > 0``."""
-    union = _check_pair(image_bgr, mask)
-    return cv2.inpaint(image_bgr, union, radius, cv2.INPAINT_TELEA)

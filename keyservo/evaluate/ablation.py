@@ -254,6 +254,14 @@ def score(outputs: list[dict[str, list[Keypoints]]], truths: list[dict[int, Keyp
 
 
 def run_ablation(s: AblationSettings) -> dict[str, Any]:
+    """Every sequence through every pipeline, scored; torch runs on one thread meanwhile (as the services do)."""
+    from keyservo.torch_threads import torch_threads
+
+    with torch_threads(1):
+        return _run_ablation(s)
+
+
+def _run_ablation(s: AblationSettings) -> dict[str, Any]:
     from tqdm import tqdm
 
     out_dir = s.out_dir()

@@ -83,11 +83,12 @@ def evaluate(settings: EvalSettings, *, return_arrays: bool = False) -> dict[str
 
 
 def _evaluate(settings: EvalSettings, return_arrays: bool) -> dict[str, Any]:
-    from services.detect.learned import LearnedBackend, LearnedSettings, default_model_path
+    from services.detect.backends import default_model_path
+    from services.detect.learned import LearnedBackend, LearnedSettings
 
     k = len(get_profile(settings.profile).markers)
     path = Path(settings.model) if settings.model else default_model_path(settings.profile)
-    backend = LearnedBackend(k, path, LearnedSettings(threshold=settings.threshold, threads=settings.threads))
+    backend = LearnedBackend(k, path, LearnedSettings(threshold=settings.threshold))
     preds, reps, truths, ms = [], [], [], []
     for image, truth in render_frames(settings.profile, settings.frames, settings.seed,
                                       background=settings.background, occluder=settings.occluder,

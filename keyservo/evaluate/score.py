@@ -2,8 +2,10 @@
 
 Everything is computed from the log alone (DESIGN.md, "summary.json" and "Metric definitions"):
 
-* ``converged``: servo/status reported ``converged`` continuously for ≥ 1 s (status log times), or the
-  last status is ``converged``; ``final_error_px``: the last status's error_px;
+* ``converged``: servo/status reported ``converged`` continuously for ≥ ``converged_hold_s`` (status log
+  times), or the last status is ``converged``; ``converged_hold_s`` is the run's own (metadata
+  "converged_hold_s", which ``keyservo up --converged-hold-s`` writes; 1 s for a recording without it) and
+  is reported beside ``converged``; ``final_error_px``: the last status's error_px;
 * ``frames``: camera/image messages; ``dropped_frames``: camera seqs with no track/keypoints message;
 * ``final_truth_error_px`` = ‖truth_c − goal_truth_c‖ over the control keypoints c of the last camera/truth
   (sim only); ``final_joint_error_rad`` = ‖q_a − goal_q‖ over the active joints a of the last robot/state;
@@ -39,7 +41,7 @@ from common import messages as msg
 from common.mcap_io import McapReadError, read_messages, read_metadata
 from common.metrics import control_metrics, jacobian_metrics, keypoint_metrics, latency_ms
 
-CONVERGED_HOLD_S = 1.0
+DEFAULT_CONVERGED_HOLD_S = 1.0    # hold of a recording whose metadata has no converged_hold_s (older runs)
 REPORTED_STATUS = (msg.KP_MEASURED, msg.KP_PREDICTED, msg.KP_GATED)
 _DECODERS: dict[str, type[msg.Message]] = {
     keys.ROBOT_STATE: msg.JointState,
@@ -193,7 +195,8 @@ def load_run(path: str | Path, *, rig: str | None = None) -> RunLog:
 
 # --------------------------------------------------------------------------------------------- pieces
 
-def _converged(statuses: list[StatusSample]) -> bool:
+def _converged(statuses: list[StatusSample], hold_s: float = DEFAULT_CONVERGED_HOLD_S) -> bool:
+    """Converged for ``hold_s`` without a break (status log times), or converged at the last status."""
     if not statuses:
         return False
     if statuses[-1].phase == "converged":
@@ -202,11 +205,20 @@ def _converged(statuses: list[StatusSample]) -> bool:
     for st in statuses:
         if st.phase == "converged":
             start = st.t_ns if start is None else start
-            if (st.t_ns - start) / 1e9 >= CONVERGED_HOLD_S:
+            if (st.t_ns - start) / 1e9 >= hold_s:
                 return True
         else:
             start = None
     return False
+
+
+def _converged_hold_s(log: RunLog) -> float:
+    """The run's converged hold (metadata converged_hold_s), or the default for a recording without one."""
+    hold = log.meta_float("converged_hold_s")
+    if hold is not None and hold < 0:
+        log.warnings.append(f"metadata converged_hold_s={hold} is negative; used {DEFAULT_CONVERGED_HOLD_S} s")
+        hold = None
+    return DEFAULT_CONVERGED_HOLD_S if hold is None else hold
 
 
 def _final_truth_error(log: RunLog) -> float | None:
@@ -356,12 +368,14 @@ def summarize_log(log: RunLog, ref: RunLog | None = None) -> dict[str, Any]:
     """Every summary.json field from decoded streams (see the module docstring)."""
     md = log.metadata
     track_seqs = {m.seq for _, m in log.track}
+    hold_s = _converged_hold_s(log)
     summary: dict[str, Any] = {
         "profile": md.get("profile"),
         "detector": md.get("detector"),
         "inpaint": md.get("inpaint"),
         "rig": log.rig,
-        "converged": _converged(log.statuses),
+        "converged": _converged(log.statuses, hold_s),
+        "converged_hold_s": hold_s,
         "final_error_px": log.statuses[-1].error_px if log.statuses else None,
         "frames": len(log.frame_seqs),
         "dropped_frames": len(set(log.frame_seqs) - track_seqs),

@@ -21,8 +21,9 @@ from common.messages import JointCommand, Keypoints
 from common.metrics import latency_ms
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
+from keyservo.rig.goal import GoalClient
 from keyservo.rig.pipeline import Pipeline
-from keyservo.rig.up import UpSettings, make_goal, start_services
+from keyservo.rig.up import UpSettings, find_goal, start_chain, start_loop
 
 
 @dataclass
@@ -85,17 +86,21 @@ def _wait_frames(col: Collector, n: int, timeout_s: float) -> None:
 def run_bench(b: BenchSettings) -> dict:
     up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
                     camera_hz=b.rate_hz, seed=0, quiet=True)
-    goal = make_goal(up)
     network = LocalNetwork(hub_port=free_port())
     col = Collector()
     with open_session(ZenohSettings(listen=(network.hub(),))) as session, Pipeline(network) as pipe:
         session.declare_subscriber(keys.key(up.rig, keys.CAMERA_TRUTH), lambda s: col.on_truth(s.payload.to_bytes()))
         session.declare_subscriber(keys.key(up.rig, keys.SERVO_COMMAND),
                                    lambda s: col.on_command(s.payload.to_bytes()))
-        start_services(pipe, session, up, mcap_path=None, meta={})
+        start_chain(pipe, session, up)
+        client = GoalClient(session, up.rig)
+        goal = find_goal(client, up)                      # as `up` finds it: the running chain sees the goal
+        start_loop(pipe, session, up, mcap_path=None, meta={})
         time.sleep(0.5)
-        session.put(keys.key(up.rig, keys.SERVO_GOAL), goal.keypoints.encode())
-        time.sleep(1.0)
+        deadline = time.monotonic() + 15.0
+        while not col.snapshot()[1] and time.monotonic() < deadline:  # until the servo has the goal
+            client.put(goal)
+            time.sleep(1.0)
         col.reset()
         _wait_frames(col, b.frames, timeout_s=b.frames / b.rate_hz * 3 + 10)
         frames, commands = col.snapshot()

@@ -1,117 +1,196 @@
-"""Goals the way a user gets them: an image of the arm at the goal, run through the detector.
+"""Goals the way a user sets them: a picture of the arm at the goal, put on ``goal/image``.
 
-``random``: sample a reachable configuration (``common.scene.sample_goal``), render it with the
-same scene as the run, detect its keypoints. ``--image FILE``: detect them in a picture. Either
-way the goal published on ``servo/goal`` is what the detector saw, never the simulator's truth;
-the truth and the joint angles are kept only for scoring.
+The running chain sees that picture the way it sees the arm: the inpainter, when it runs, treats it
+per its policy, and ``detect`` answers on ``servo/goal`` with a ``Keypoints`` of kind ``goal`` whose
+``seq`` is the goal frame's (``services.detect.stage`` states the rule). So ``keyservo up``,
+``keyservo goal --image FILE`` and a user's script set goals the same way, and the goal is seen
+with the chain's own weights and settings. A goal frame is republished until it is answered (and
+by ``up`` until the servo has it); the servo ignores repeats. Keypoints put directly on
+``servo/goal`` stay the contract for keypoint goals.
+
+``random`` (sim only): sample a reachable configuration (``common.scene.sample_goal``), render it
+with the run's scene, and take the first sample in which the chain finds every control keypoint.
+The configuration and the true keypoints are kept for scoring only, never published.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import zenoh
 
 from common import keys
-from common.messages import Keypoints
+from common.messages import Frame, Keypoints, MessageError
 from common.profiles import Profile, get_profile
 from common.scene import Scene, SceneSettings, sample_goal
 from common.settings import ArgumentParser
 from common.zenoh_session import add_zenoh_args, open_session, settings_from_args
-from services.detect.backends import KeypointBackend, make_backend
 
 
 class GoalError(ValueError):
-    """No usable goal: the detector did not find every control keypoint."""
+    """No usable goal: an unreadable picture, no answer from detect, or a control keypoint not found."""
 
 
 @dataclass
 class Goal:
-    keypoints: Keypoints          # kind "goal", every keypoint of the profile
     image: np.ndarray
-    q: np.ndarray | None = None   # sim only: the configuration (all joints)
-    truth: np.ndarray | None = None  # sim only: (K, 2) true marker-centre projections
+    q: np.ndarray | None = None       # sim only: the configuration (all joints)
+    truth: np.ndarray | None = None   # sim only: (K, 2) true marker-centre projections
+    seq: int = 0                      # the goal frame's seq, which detect's answer carries
+    keypoints: Keypoints | None = None  # detect's answer (kind "goal"), once the chain has seen the goal
+
+    def frame(self) -> Frame:
+        return Frame(seq=self.seq, image=self.image, source="goal")
 
 
-def detect_goal(backend: KeypointBackend, profile: Profile, image: np.ndarray) -> Keypoints:
-    det = backend.detect(image)
-    missing = [i for i in profile.control if not det.visible[i]]
-    if missing:
-        raise GoalError(f"goal image: control keypoint(s) {missing} not detected")
-    return Keypoints(kind="goal", xy=det.xy, visible=det.visible, confidence=det.confidence)
+_seq_lock = threading.Lock()
+_last_seq = 0
 
 
-def random_goal(scene: Scene, backend: KeypointBackend, seed: int, tries: int = 20,
-                preprocess: Callable[[np.ndarray], np.ndarray] | None = None) -> Goal:
-    """A reachable goal whose control keypoints the detector finds; deterministic in ``seed``.
-
-    ``preprocess`` runs on the rendered goal image before detection: the run's inpainter, so that an
-    occluded goal image is seen the way the run will see the arm at the goal.
-    """
-    rng = np.random.default_rng(seed)
-    last: GoalError | None = None
-    for _ in range(tries):
-        q = sample_goal(scene, rng)
-        scene.set_q(q)
-        image = scene.render().copy()
-        if preprocess is not None:
-            image = preprocess(image)
-        try:
-            kp = detect_goal(backend, scene.profile, image)
-        except GoalError as exc:
-            last = exc
-            continue
-        return Goal(keypoints=kp, image=image, q=q, truth=scene.truth().copy())
-    raise GoalError(f"no detectable goal in {tries} samples (seed {seed}): {last}")
+def new_goal_seq() -> int:
+    """A fresh goal-frame seq: milliseconds since the epoch, strictly increasing within a process."""
+    global _last_seq
+    with _seq_lock:
+        _last_seq = max(_last_seq + 1, time.time_ns() // 1_000_000)
+        return _last_seq
 
 
-def image_goal(path: str | Path, backend: KeypointBackend, profile: Profile,
-               preprocess: Callable[[np.ndarray], np.ndarray] | None = None) -> Goal:
+def read_image(path: str | Path) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise GoalError(f"--image {path}: cannot read it as an image")
-    if preprocess is not None:
-        image = preprocess(image)
-    return Goal(keypoints=detect_goal(backend, profile, image), image=image)
+    return image
+
+
+def image_goal(path: str | Path) -> Goal:
+    return Goal(image=read_image(path), seq=new_goal_seq())
+
+
+def random_goals(scene: Scene, seed: int, tries: int = 20) -> Iterator[Goal]:
+    """Up to ``tries`` reachable goals, rendered in ``scene``; the same sequence for the same ``seed``."""
+    rng = np.random.default_rng(seed)
+    for _ in range(tries):
+        q = sample_goal(scene, rng)
+        scene.set_q(q)
+        yield Goal(image=scene.render().copy(), q=q, truth=scene.truth().copy(), seq=new_goal_seq())
+
+
+def missing_control(profile: Profile, kp: Keypoints) -> list[int]:
+    if len(kp.visible) != len(profile.markers):
+        return list(profile.control)
+    return [i for i in profile.control if not kp.visible[i]]
+
+
+class GoalClient:
+    """Puts goal frames on ``goal/image`` and collects detect's answers on ``servo/goal``, by seq."""
+
+    def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self.rig = rig
+        self._cond = threading.Condition()
+        self._answers: dict[int, Keypoints] = {}
+        self._pub = session.declare_publisher(keys.key(rig, keys.GOAL_IMAGE))
+        self._sub = session.declare_subscriber(keys.key(rig, keys.SERVO_GOAL), self._on_answer)
+
+    def _on_answer(self, sample: zenoh.Sample) -> None:
+        try:
+            kp = Keypoints.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        if kp.kind == "goal":
+            with self._cond:
+                self._answers[kp.seq] = kp
+                self._cond.notify_all()
+
+    def put(self, goal: Goal) -> None:
+        frame = goal.frame()
+        frame.stamp("goal")
+        self._pub.put(frame.encode())
+
+    def answer(self, seq: int) -> Keypoints | None:
+        with self._cond:
+            return self._answers.get(seq)
+
+    def ask(self, goal: Goal, timeout_s: float = 15.0, period_s: float = 1.0) -> Keypoints:
+        """Put ``goal`` every ``period_s`` until detect answers it; GoalError after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.put(goal)
+            until = min(deadline, time.monotonic() + period_s)
+            with self._cond:
+                while goal.seq not in self._answers and (left := until - time.monotonic()) > 0:
+                    self._cond.wait(left)
+                if goal.seq in self._answers:
+                    return self._answers[goal.seq]
+            if time.monotonic() >= deadline:
+                raise GoalError(f"no answer on servo/goal {timeout_s:g} s after putting the goal on goal/image: "
+                                f"is detect running on rig {self.rig!r}?")
+
+    def close(self) -> None:
+        for res in (self._sub, self._pub):
+            res.undeclare()
+
+
+def resolve_goal(client: GoalClient, profile: Profile, candidates: Iterable[Goal], timeout_s: float = 15.0) -> Goal:
+    """The first candidate in whose answer detect found every control keypoint, with that answer."""
+    last = "no candidate goal"
+    for goal in candidates:
+        kp = client.ask(goal, timeout_s=timeout_s)
+        missing = missing_control(profile, kp)
+        if not missing:
+            goal.keypoints = kp
+            return goal
+        last = f"control keypoint(s) {missing} not detected in the goal image"
+    raise GoalError(last)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``keyservo goal --image FILE``: detect the goal keypoints and publish them on servo/goal."""
+    """``keyservo goal --image FILE``: put the picture on goal/image; the running detect answers on servo/goal."""
     parser = ArgumentParser(prog="keyservo goal", description=main.__doc__)
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--image", help="picture of the arm at the goal, from the run's camera")
     src.add_argument("--random", type=int, metavar="SEED", help="render a random reachable goal (sim)")
     parser.add_argument("--profile", default="panda-3j5kp")
-    parser.add_argument("--detector", default="aruco")
+    parser.add_argument("--detector", default="aruco", help="with --random: aruco renders the markers")
     parser.add_argument("--rig", default=keys.DEFAULT_RIG)
-    parser.add_argument("--repeat", type=int, default=3, help="publish this many times, 0.5 s apart")
+    parser.add_argument("--repeat", type=int, default=3, help="put it at least this many times, 0.5 s apart")
+    parser.add_argument("--timeout-s", type=float, default=15.0, help="give up when detect has not answered")
     add_zenoh_args(parser)
     args = parser.parse_args(argv)
     try:
         profile = get_profile(args.profile)
-        backend = make_backend(args.detector, len(profile.markers), profile=profile.name)
-        if args.image:
-            goal = image_goal(args.image, backend, profile)
-        else:
-            with Scene(SceneSettings(profile=profile.name, markers=args.detector == "aruco")) as scene:
-                goal = random_goal(scene, backend, args.random)
+        keys.check_rig(args.rig)
+        if not args.timeout_s > 0:
+            raise ValueError("--timeout-s must be a positive number of seconds")
+        image = image_goal(args.image) if args.image else None
         zsettings = settings_from_args(args)
     except ValueError as exc:
         parser.exit(2, f"keyservo goal: error: {exc}\n")
     with open_session(zsettings) as session:
-        pub = session.declare_publisher(keys.key(args.rig, keys.SERVO_GOAL))
+        client = GoalClient(session, args.rig)
         time.sleep(0.5)  # let the subscription routes settle
-        for _ in range(max(1, args.repeat)):
-            goal.keypoints.stamp("goal")
-            pub.put(goal.keypoints.encode())
+        try:
+            if image is not None:
+                goal = resolve_goal(client, profile, [image], args.timeout_s)
+            else:
+                with Scene(SceneSettings(profile=profile.name, markers=args.detector == "aruco")) as scene:
+                    goal = resolve_goal(client, profile, random_goals(scene, args.random), args.timeout_s)
+        except GoalError as exc:
+            print(f"keyservo goal: error: {exc}", file=sys.stderr)
+            return 1
+        for _ in range(max(0, args.repeat - 1)):  # for a servo that joins late
             time.sleep(0.5)
-    print(f"published goal for {profile.name}: " + " ".join(
-        f"({x:.1f},{y:.1f})" for x, y in goal.keypoints.xy[list(profile.control)]))
+            client.put(goal)
+        client.close()
+    answer: Keypoints = goal.keypoints  # type: ignore[assignment]  # resolve_goal sets it
+    print(f"goal for {profile.name} (seq {goal.seq}): " + " ".join(
+        f"({x:.1f},{y:.1f})" for x, y in answer.xy[list(profile.control)]))
     return 0
 
 

@@ -4,6 +4,10 @@ The processes form a Zenoh peer mesh on loopback: the launcher's own session lis
 endpoint (``tcp/127.0.0.1:7447`` by default), every service connects to it and listens on a
 port of its own, and gossip links them directly. Any other tool joins with
 ``--connect <hub>``.
+
+Children run in the caller's folder, so a relative path means the same to them as to the caller
+(callers still pass absolute paths). They import the same packages as the launcher: from the
+installed package, or from the folder the launcher imported them from when that is not installed.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import sysconfig
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,17 +26,27 @@ import zenoh
 from common import keys
 from common.zenoh_session import LocalNetwork
 
+# The folder the running packages (common, services, keyservo) were imported from: a checkout, or
+# site-packages. Here only the children's imports use it; it is never their working directory or a data path.
 REPO_ROOT = Path(__file__).resolve().parents[2]
+LAST = ("recorder",)  # stopped after the others have exited, so that it takes their last messages
 
 
 class PipelineError(RuntimeError):
     """A service failed to start or died."""
 
 
+def _installed(root: Path) -> bool:
+    paths = {sysconfig.get_paths()[k] for k in ("purelib", "platlib")}
+    return any(root == Path(p).resolve() for p in paths)
+
+
 def child_env() -> dict[str, str]:
+    """The launcher's environment, with the launcher's own packages importable from any folder."""
     env = dict(os.environ)
     env.setdefault("MUJOCO_GL", "egl")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
+    if not _installed(REPO_ROOT):  # site-packages on PYTHONPATH would come before the standard library
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
     env.setdefault("OMP_NUM_THREADS", "1")
     return env
 
@@ -57,7 +72,7 @@ class Pipeline:
                *self.network.for_service(name).to_args(), *args]
         log_path = (self.log_dir or Path(os.devnull).parent) / f"{name}.log"
         log = open(log_path, "wb") if self.log_dir else subprocess.DEVNULL
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env(), cwd=REPO_ROOT)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env())  # the caller's folder
         child = ServiceProcess(name, proc, log_path)
         self.children.append(child)
         return child
@@ -83,18 +98,20 @@ class Pipeline:
         raise PipelineError(f"services not alive after {timeout_s:.0f} s: {sorted(want - seen)}")
 
     def stop(self, name: str | None = None, timeout_s: float = 10.0) -> None:
-        """SIGINT then wait (SIGKILL after ``timeout_s``); all children in reverse order by default."""
+        """SIGINT then wait (SIGKILL after ``timeout_s``); all children in reverse order by default,
+        those named in :data:`LAST` (the recorder) once the others have exited."""
         targets = [c for c in reversed(self.children) if name is None or c.name == name]
-        for c in targets:
-            if c.proc.poll() is None:
-                c.proc.send_signal(signal.SIGINT)
-        for c in targets:
-            try:
-                c.proc.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait()
-            self.children.remove(c)
+        for group in ([c for c in targets if c.name not in LAST], [c for c in targets if c.name in LAST]):
+            for c in group:
+                if c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGINT)
+            for c in group:
+                try:
+                    c.proc.wait(timeout=timeout_s)
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait()
+                self.children.remove(c)
 
     def __enter__(self) -> Pipeline:
         return self

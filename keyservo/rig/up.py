@@ -1,13 +1,25 @@
 """``keyservo up``: every service as its own process, a goal, live progress, a run directory.
 
+The goal is set the way any goal tool sets it (``keyservo.rig.goal``): ``up`` puts a picture of the
+arm at the goal on ``goal/image`` and the running chain answers on ``servo/goal``, so the goal is
+seen with the chain's own detector, inpainter and settings. ``up`` loads none of them. The order:
+robot_sim, the inpainter and detect and track come up first; the goal is found (``--goal random``
+takes the first sample of the seed whose control keypoints the chain finds); then the recorder
+(with the goal's configuration and truth in its metadata, for scoring), the servo and, last, the
+camera. ``up`` then republishes the goal frame every second until the servo reports a status,
+which it does only once it has a goal.
+
 The run ends when the servo has reported ``converged`` for ``converged_hold_s`` (1 s) or when
 ``duration`` runs out. It then stops the services (the recorder last), scores the recording
-into ``summary.json`` and draws ``report/``.
+into ``summary.json`` and draws ``report/``. Paths on the command line are the caller's: they
+are made absolute before a child gets them, and the children run in the caller's folder.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import sys
 import threading
 import time
@@ -16,7 +28,6 @@ from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from common import keys
@@ -24,9 +35,9 @@ from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import BACKGROUNDS, OCCLUDERS, Scene, SceneSettings
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
-from keyservo.rig.goal import Goal, image_goal, random_goal
+from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
 from keyservo.rig.pipeline import Pipeline
-from services.detect.backends import BACKENDS, make_backend
+from services.detect.backends import BACKENDS
 from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
 
@@ -52,6 +63,7 @@ class UpSettings:
     listen: str = "tcp/127.0.0.1:7447"
     rig: str = keys.DEFAULT_RIG
     camera_hz: float = 10.0
+    converge_px: float = ServoSettings.converge_px  # the servo's threshold on ‖e‖ (px), passed to it
     converged_hold_s: float = 1.0
     report: bool = True
     quiet: bool = False
@@ -72,6 +84,10 @@ class UpSettings:
             raise ValueError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
         if self.duration <= 0:
             raise ValueError("--duration must be positive seconds")
+        if not (math.isfinite(self.converge_px) and self.converge_px > 0):
+            raise ValueError("--converge-px must be a positive number of px")
+        if not (math.isfinite(self.converged_hold_s) and self.converged_hold_s >= 0):
+            raise ValueError("--converged-hold-s must be a number of seconds >= 0")
         if self.goal != "random" and not Path(self.goal).is_file():
             raise ValueError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
         keys.check_rig(self.rig)
@@ -93,42 +109,35 @@ class UpSettings:
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
                              occluder=self.occluder)
 
+    def goal_scene(self) -> SceneSettings:
+        """The scene a random goal is rendered in: the run's, with its occluders only when the inpainter
+        runs (the chain then repaints what they hide, at the goal as in the run); without an inpainter the
+        goal picture shows the whole arm, since a detector alone cannot see behind an occluder."""
+        return self.scene() if self.inpaint_mode != "off" else replace(self.scene(), occluder="none")
+
     def run_dir(self) -> Path:
+        """The run directory, absolute (a relative ``--out`` is the caller's)."""
         if self.out:
-            return Path(self.out)
+            return Path(os.path.abspath(self.out))
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        return Path("runs") / f"{stamp}-{self.profile}"
+        return Path(os.path.abspath(Path("runs") / f"{stamp}-{self.profile}"))
 
 
-def make_goal(s: UpSettings) -> Goal:
-    """The goal keypoints, seen the way the run sees the arm.
+def _path_arg(path: str) -> str:
+    """A path for a child process: absolute, so that it means what it meant to the caller."""
+    return os.path.abspath(path)
 
-    With the inpainter on, the goal image is rendered with the run's occluders and inpainted before
-    detection (the paper's occluded goal frame and its inpainted counterpart), so an inpainting bias
-    on a hidden keypoint is the same at the goal and in the run; ``auto`` inpaints it only when the
-    detector is unsure of it, as the service does. Without an inpainter the goal view has no
-    occluders (a detector alone cannot see behind them).
+
+def find_goal(client: GoalClient, s: UpSettings, picture: Goal | None = None) -> Goal:
+    """The run's goal as the running chain sees it (the chain must be up); GoalError when it finds none.
+
+    ``picture``: the ``--goal`` image, read before anything started; else a random goal of ``--seed``.
     """
     profile = get_profile(s.profile)
-    backend = make_backend(s.detector, len(profile.markers), profile=s.profile, model=s.model)
-    preprocess = None
-    if s.inpaint_mode != "off":
-        from services.inpaint.inpainter import OcclusionInpainter
-        from services.inpaint.stage import AutoGate, InpaintSettings
-
-        inpainter = OcclusionInpainter(s.inpainter or None)
-        policy = InpaintSettings(backend="copy", policy="always" if s.inpaint_mode == "on" else "auto")
-
-        def preprocess(image: np.ndarray) -> np.ndarray:   # the service's policy, on this one goal image
-            gate = AutoGate(policy)
-            if policy.policy == "auto":
-                gate.on_detection(backend.detect(image).confidence, now=0.0)
-            return inpainter(image) if gate.active(now=0.0) else image
-    if s.goal != "random":
-        return image_goal(s.goal, backend, profile, preprocess)
-    scene = s.scene() if preprocess is not None else replace(s.scene(), occluder="none")
-    with Scene(scene) as sc:
-        return random_goal(sc, backend, s.seed, preprocess=preprocess)
+    if picture is not None:
+        return resolve_goal(client, profile, [picture])
+    with Scene(s.goal_scene()) as scene:
+        return resolve_goal(client, profile, random_goals(scene, s.seed))
 
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
@@ -136,7 +145,8 @@ def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode, "track": s.track,
             "background": s.background, "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
             "control": json.dumps(list(profile.control)), "active": json.dumps(list(profile.active)),
-            "dt": str(1.0 / s.camera_hz), "converge_px": str(ServoSettings().converge_px)}
+            "dt": str(1.0 / s.camera_hz), "converge_px": str(float(s.converge_px)),
+            "converged_hold_s": str(float(s.converged_hold_s))}
     if goal.q is not None:
         idx = [profile.joints.index(j) for j in profile.active]
         meta["goal_q"] = json.dumps([float(goal.q[i]) for i in idx])
@@ -145,25 +155,31 @@ def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     return meta
 
 
-def start_services(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_path: Path | None,
-                   meta: dict[str, str]) -> None:
-    """Start the recorder (stopped last), the chain, and once all of them are up, the camera.
+def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
+    """Start robot_sim and the perception chain (inpaint, detect, track): what answers a goal frame."""
+    prof = ["--profile", s.profile]
+    pipe.start("robot_sim", prof)
+    inpainting = s.inpaint_mode != "off"
+    if inpainting:
+        pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto",
+                               *(["--model", _path_arg(s.inpainter)] if s.inpainter else [])])
+    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if inpainting else "camera",
+                          *(["--model", _path_arg(s.model)] if s.model else [])])
+    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
+    pipe.wait_ready(session)
+
+
+def start_loop(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_path: Path | None,
+               meta: dict[str, str]) -> None:
+    """Start the recorder (stopped last of these), the servo, and once they are up, the camera.
 
     The camera goes last so that the recorder and the chain see its first frame: a replay of
     ``camera/image`` then feeds the filters exactly the sequence the run fed them.
     """
     prof = ["--profile", s.profile]
     if mcap_path is not None:
-        pipe.start("recorder", ["--out", str(mcap_path), "--metadata", json.dumps(meta)])
-    pipe.start("robot_sim", prof)
-    inpainting = s.inpaint_mode != "off"
-    if inpainting:
-        pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto",
-                               *(["--model", s.inpainter] if s.inpainter else [])])
-    pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if inpainting else "camera",
-                          *(["--model", s.model] if s.model else [])])
-    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
-    pipe.start("servo", [*prof, "--dt", str(1.0 / s.camera_hz)])
+        pipe.start("recorder", ["--out", _path_arg(str(mcap_path)), "--metadata", json.dumps(meta)])
+    pipe.start("servo", [*prof, "--dt", str(1.0 / s.camera_hz), "--converge-px", str(s.converge_px)])
     pipe.wait_ready(session)
     scene_args = ["--background", s.background, "--occluder", s.occluder,
                   "--markers" if s.markers else "--no-markers"]
@@ -199,6 +215,11 @@ class Progress:
                 else:
                     self.converged_since = None
 
+    def servo_has_goal(self) -> bool:
+        """The servo publishes servo/status only once it has a goal."""
+        with self.lock:
+            return self.counts[keys.SERVO_STATUS] > 0
+
     def converged_for(self) -> float:
         with self.lock:
             return 0.0 if self.converged_since is None else time.monotonic() - self.converged_since
@@ -228,8 +249,8 @@ def run_up(s: UpSettings) -> Path:
     run_dir = s.run_dir()
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "logs").mkdir(exist_ok=True)
-    goal = make_goal(s)
     mcap_path = run_dir / "session.mcap"
+    picture = image_goal(s.goal) if s.goal != "random" else None  # an unreadable picture fails before any start
     network = LocalNetwork(hub_port=int(s.listen.rsplit(":", 1)[1]))
     progress = Progress(s.quiet)
     try:
@@ -241,8 +262,10 @@ def run_up(s: UpSettings) -> Path:
         for stream in (*PROGRESS_STREAMS, keys.SERVO_STATUS):
             session.declare_subscriber(keys.key(s.rig, stream),
                                        lambda smp, st=stream: progress.on_sample(st, smp.payload.to_bytes()))
-        goal_pub = session.declare_publisher(keys.key(s.rig, keys.SERVO_GOAL))
-        start_services(pipe, session, s, mcap_path, run_metadata(s, goal))
+        start_chain(pipe, session, s)
+        client = GoalClient(session, s.rig)
+        goal = find_goal(client, s, picture)
+        start_loop(pipe, session, s, mcap_path, run_metadata(s, goal))
         time.sleep(0.5)  # let subscriptions propagate through the mesh
         t0 = time.monotonic()
         next_goal = next_show = t0
@@ -250,9 +273,8 @@ def run_up(s: UpSettings) -> Path:
             while (elapsed := time.monotonic() - t0) < s.duration:
                 pipe.check_alive()
                 now = time.monotonic()
-                if now >= next_goal:  # republished for late joiners; the servo ignores repeats
-                    goal.keypoints.stamp("goal")
-                    goal_pub.put(goal.keypoints.encode())
+                if now >= next_goal and not progress.servo_has_goal():  # the servo ignores repeats
+                    client.put(goal)
                     next_goal = now + 1.0
                 if now >= next_show:
                     progress.show(elapsed)

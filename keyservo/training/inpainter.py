@@ -27,10 +27,7 @@ continues from it and gives the same weights as an uninterrupted run.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
-import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -41,19 +38,34 @@ import cv2
 import numpy as np
 import torch
 
-from common.dataset import atomic_torch_save
-from common.settings import ArgumentParser
-from keyservo.data.marker_net import count_parameters
 from keyservo.data.occlusion import OverlaySettings, occlude
 from keyservo.evaluate.image_metrics import psnr_from_mse
-from keyservo.training.marker_inpainter import datagen_command
-from services.inpaint.attention_unet import AttentionUNet, Critic, CriticConfig, GeneratorConfig, save_generator
+from keyservo.torch_io import save_generator
+from keyservo.torch_threads import torch_threads
+from keyservo.training import card
+from keyservo.training.critic import Critic, CriticConfig
+from keyservo.training.skeleton import (
+    Checkpoint,
+    Progress,
+    TrainError,
+    TrainResult,
+    add_resume_args,
+    cosine_lr,
+    count_parameters,
+    run_cli,
+    set_lr,
+    smooth,
+    trainer_parser,
+)
+from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig
 
 DEFAULT_WEIGHTS = Path("models/occlusion_inpainter.pt")
 VAL_EVERY = 20
+PROG = "keyservo train inpainter"
+LOOSE = ("steps", "threads", "checkpoint_every")   # config entries that may change between a run and its resumption
 
 
-class TrainInpainterError(ValueError):
+class TrainInpainterError(TrainError):
     """Bad training settings, data folder or checkpoint."""
 
 
@@ -244,15 +256,27 @@ def validate(gen: AttentionUNet, val: PairSet, n: int, batch: int = 8) -> dict[s
 
 
 @dataclass
-class TrainResult:
-    weights: Path
-    history: list[dict[str, Any]]
-    wall_s: float
-    params: int
+class Nets:
+    """The generator, the critic and their optimisers (``opt_l1``: Adam for the L1-only warm-up)."""
 
+    gen: AttentionUNet
+    critic: Critic
+    opt_g: torch.optim.Optimizer
+    opt_l1: torch.optim.Optimizer
+    opt_d: torch.optim.Optimizer
 
-def _checkpoint_path(out: Path, checkpoint: Path | str | None) -> Path:
-    return Path(checkpoint) if checkpoint is not None else Path("runs") / "train" / f"{out.stem}.ckpt.pt"
+    @classmethod
+    def build(cls, cfg: InpainterTrainConfig, device: str) -> Nets:
+        gen = AttentionUNet(cfg.generator_config()).to(device)
+        critic = Critic(CriticConfig(tuple(cfg.critic_widths)), cfg.input_size).to(device)
+        return cls(gen, critic, opt_g=torch.optim.RMSprop(gen.parameters(), lr=cfg.lr),
+                   opt_l1=torch.optim.Adam(gen.parameters(), lr=cfg.lr_l1),
+                   opt_d=torch.optim.RMSprop(critic.parameters(), lr=cfg.lr))
+
+    def parts(self) -> dict[str, Any]:
+        """The checkpoint parts, under the keys of the checkpoint file."""
+        return {"generator": self.gen, "critic": self.critic, "opt_g": self.opt_g, "opt_l1": self.opt_l1,
+                "opt_d": self.opt_d}
 
 
 def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
@@ -261,133 +285,132 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
     """Train (or resume), checkpointing every ``cfg.checkpoint_every`` steps; write the weights and model card.
 
     ``stop_after`` ends this call after that many generator steps (as an interruption would);
-    ``device`` is ``cpu`` or ``cuda`` (the paper preset is meant for a GPU).
+    ``device`` is ``cpu`` or ``cuda`` (the paper preset is meant for a GPU). Uses ``cfg.threads``
+    torch threads while it runs (the caller's count is restored).
     """
-    from tqdm import tqdm
+    data, out, shown = Path(data), Path(out), Progress(progress)
+    with torch_threads(cfg.threads):
+        torch.manual_seed(seed)
+        t_load = time.perf_counter()
+        pairs, val = load_pairs(data, cfg.input_size, cfg.max_frames)
+        load_s = time.perf_counter() - t_load
+        nets = Nets.build(cfg, device)
+        ckpt = Checkpoint.for_weights(out, checkpoint, nets.parts(), error=TrainInpainterError)
+        state = ckpt.resume({"config": cfg.to_dict(), "seed": seed}, loose=LOOSE, map_location=device) \
+            if resume else None
+        if state is not None:
+            shown.note(f"resuming from {ckpt.path} at step {state['step']}")
+        history, wall = _steps(nets, pairs, val, cfg, seed, ckpt, state, stop_after=stop_after, progress=shown,
+                               device=device)
+        gen = nets.gen.cpu().eval()
+        meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_frames": len(pairs),
+                "val_frames": len(val), "load_s": round(load_s, 1), "wall_s": round(wall, 1), "history": history,
+                "command": command, "torch": str(torch.__version__), "params": count_parameters(gen),
+                "critic_params": count_parameters(nets.critic)}
+        save_generator(out, gen, meta)
+        write_model_card(out, meta, data)
+        return TrainResult(out, history, wall, count_parameters(gen))
 
-    data, out = Path(data), Path(out)
-    ckpt_path = _checkpoint_path(out, checkpoint)
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(seed)
-    t_load = time.perf_counter()
-    pairs, val = load_pairs(data, cfg.input_size, cfg.max_frames)
-    load_s = time.perf_counter() - t_load
-    gen = AttentionUNet(cfg.generator_config()).to(device)
-    critic = Critic(CriticConfig(tuple(cfg.critic_widths)), cfg.input_size).to(device)
-    opt_g = torch.optim.RMSprop(gen.parameters(), lr=cfg.lr)
-    opt_l1 = torch.optim.Adam(gen.parameters(), lr=cfg.lr_l1)   # the L1-only warm-up
-    opt_d = torch.optim.RMSprop(critic.parameters(), lr=cfg.lr)
-    step, wall, history = 0, 0.0, []
-    if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
-        loose = ("steps", "threads", "checkpoint_every")
-        if {k: v for k, v in ck["config"].items() if k not in loose} != \
-                {k: v for k, v in cfg.to_dict().items() if k not in loose} or ck["seed"] != seed:
-            raise TrainInpainterError(f"{ckpt_path} was made with another --config or --seed; drop --resume to "
-                                      "start over or pass the same options")
-        gen.load_state_dict(ck["generator"])
-        critic.load_state_dict(ck["critic"])
-        opt_g.load_state_dict(ck["opt_g"])
-        opt_l1.load_state_dict(ck["opt_l1"])
-        opt_d.load_state_dict(ck["opt_d"])
-        step, wall, history = ck["step"], ck["wall_s"], ck["history"]
-        if progress:
-            print(f"resuming from {ckpt_path} at step {step}", file=sys.stderr)
+
+def _steps(nets: Nets, pairs: PairSet, val: PairSet, cfg: InpainterTrainConfig, seed: int, ckpt: Checkpoint,
+           state: dict[str, Any] | None, *, stop_after: int | None, progress: Progress,
+           device: str) -> tuple[list[dict[str, Any]], float]:
+    """Generator steps from the resumed ``state`` (if any), validated and checkpointed; (history, wall)."""
+    step, wall, history = (state["step"], state["wall_s"], state["history"]) if state is not None else (0, 0.0, [])
     if not history:
-        history.append({"step": 0, **validate(gen, val, cfg.val_frames), "wall_s": 0.0})
+        history.append({"step": 0, **validate(nets.gen, val, cfg.val_frames), "wall_s": 0.0})
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     running: dict[str, float] = {}
-    bar = tqdm(total=cfg.steps, initial=step, desc="train inpainter", unit="step", disable=not progress,
-               dynamic_ncols=True)
-    gen.train()
-    critic.train()
+    bar = progress.bar(cfg.steps, "train inpainter", initial=step)
+    nets.gen.train()
+    nets.critic.train()
     t0 = time.perf_counter()
     while step < end:
-        rng = np.random.default_rng([seed, step])
-        trng = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        parts: dict[str, float] = {}
-        adversarial = step >= cfg.l1_steps
-        opt = opt_g if adversarial else opt_l1
-        if not adversarial:     # cosine from lr_l1 to lr_l1 / 10 over the warm-up
-            for group in opt_l1.param_groups:
-                group["lr"] = cfg.lr_l1 * (0.1 + 0.45 * (1 + math.cos(math.pi * step / max(cfg.l1_steps, 1))))
-        if adversarial:
-            for _ in range(cfg.n_critic):
-                x, y, _ = (t.to(device) for t in sample_batch(pairs, rng, cfg))
-                with torch.no_grad():
-                    fake = gen(x)
-                gp = gradient_penalty(critic, y, fake, trng)
-                w_dist = critic(y).mean() - critic(fake).mean()
-                loss_d = -w_dist + cfg.gp_lambda * gp
-                opt_d.zero_grad(set_to_none=True)
-                loss_d.backward()
-                opt_d.step()
-            parts.update(w_dist=w_dist.item(), gp=gp.item())
-        x, y, m = (t.to(device) for t in sample_batch(pairs, rng, cfg))
-        pred = gen(x)
-        loss_g, rec = reconstruction_loss(pred, y, m, cfg)
-        if adversarial:
-            adv = -critic(pred).mean()
-            loss_g = loss_g + cfg.w_adv * adv
-            parts["adv"] = adv.item()
-        opt.zero_grad(set_to_none=True)
-        loss_g.backward()
-        opt.step()
+        smooth(running, train_step(nets, pairs, cfg, step, seed, device))
         step += 1
-        for k, v in {"loss": loss_g.item(), **rec, **parts}.items():
-            running[k] = v if k not in running else 0.95 * running[k] + 0.05 * v
         bar.update(1)
         bar.set_postfix({k: f"{v:.3f}" for k, v in running.items() if k in ("loss", "hole", "w_dist")}, refresh=False)
         if step % cfg.checkpoint_every == 0 or step == end:
             wall += time.perf_counter() - t0
             t0 = time.perf_counter()
-            history.append({"step": step, "phase": "adversarial" if adversarial else "l1",
+            history.append({"step": step, "phase": "adversarial" if step - 1 >= cfg.l1_steps else "l1",
                             **{k: round(v, 5) for k, v in running.items()},
-                            **validate(gen, val, cfg.val_frames), "wall_s": round(wall, 1)})
-            if progress:
+                            **validate(nets.gen, val, cfg.val_frames), "wall_s": round(wall, 1)})
+            if progress.enabled:
                 h = history[-1]
                 bar.write(f"step {step}: val PSNR in the masks {h['val_psnr_mask']:.2f} dB (input "
                           f"{h['val_psnr_mask_input']:.2f}), on clean frames {h['val_psnr_identity']:.2f} dB, "
                           f"wall {wall:.0f} s")
-            atomic_torch_save(ckpt_path, {"generator": gen.state_dict(), "critic": critic.state_dict(),
-                                          "opt_g": opt_g.state_dict(), "opt_l1": opt_l1.state_dict(),
-                                          "opt_d": opt_d.state_dict(), "step": step,
-                                          "wall_s": wall, "history": history, "config": cfg.to_dict(),
-                                          "seed": seed})
+            ckpt.save(step=step, wall_s=wall, history=history, config=cfg.to_dict(), seed=seed)
     bar.close()
-    gen = gen.cpu().eval()
-    meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_frames": len(pairs),
-            "val_frames": len(val), "load_s": round(load_s, 1), "wall_s": round(wall, 1), "history": history,
-            "command": command, "torch": str(torch.__version__), "params": count_parameters(gen),
-            "critic_params": count_parameters(critic)}
-    save_generator(out, gen, meta)
-    write_model_card(out, meta, data)
-    return TrainResult(out, history, wall, count_parameters(gen))
+    return history, wall
+
+
+def train_step(nets: Nets, pairs: PairSet, cfg: InpainterTrainConfig, step: int, seed: int,
+               device: str) -> dict[str, float]:
+    """Generator step ``step`` (after ``n_critic`` critic steps once adversarial); its losses.
+
+    Every draw comes from ``default_rng([seed, step])``. Before ``l1_steps`` the generator learns
+    from the L1 terms alone with Adam, lr cosine from ``lr_l1`` to ``lr_l1 / 10`` (:func:`cosine_lr`).
+    """
+    rng = np.random.default_rng([seed, step])
+    trng = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    adversarial = step >= cfg.l1_steps
+    parts = _critic_steps(nets, pairs, cfg, rng, trng, device) if adversarial else {}
+    if not adversarial:
+        set_lr(nets.opt_l1, cosine_lr(cfg.lr_l1, 0.1, math.pi * step / max(cfg.l1_steps, 1)))
+    x, y, m = (t.to(device) for t in sample_batch(pairs, rng, cfg))
+    pred = nets.gen(x)
+    loss_g, rec = reconstruction_loss(pred, y, m, cfg)
+    if adversarial:
+        adv = -nets.critic(pred).mean()
+        loss_g = loss_g + cfg.w_adv * adv
+        parts["adv"] = adv.item()
+    opt = nets.opt_g if adversarial else nets.opt_l1
+    opt.zero_grad(set_to_none=True)
+    loss_g.backward()
+    opt.step()
+    return {"loss": loss_g.item(), **rec, **parts}
+
+
+def _critic_steps(nets: Nets, pairs: PairSet, cfg: InpainterTrainConfig, rng: np.random.Generator,
+                  trng: torch.Generator, device: str) -> dict[str, float]:
+    """``n_critic`` steps on L_D (module docstring) against the current generator; the last w_dist and gp."""
+    for _ in range(cfg.n_critic):
+        x, y, _ = (t.to(device) for t in sample_batch(pairs, rng, cfg))
+        with torch.no_grad():
+            fake = nets.gen(x)
+        gp = gradient_penalty(nets.critic, y, fake, trng)
+        w_dist = nets.critic(y).mean() - nets.critic(fake).mean()
+        loss_d = -w_dist + cfg.gp_lambda * gp
+        nets.opt_d.zero_grad(set_to_none=True)
+        loss_d.backward()
+        nets.opt_d.step()
+    return {"w_dist": w_dist.item(), "gp": gp.item()}
+
+
+# --------------------------------------------------------------------------------------------- model card
 
 
 def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
     """``<weights>.md``: the configuration, command, data recipe, wall time and validation scores."""
     cfg = meta["train_config"]
-    data_meta = json.loads((data / "meta.json").read_text()) if (data / "meta.json").is_file() else {}
-    last = meta["history"][-1]
-    lines = [
+    data_meta = card.read_meta(data)
+    return card.write(weights, [
         f"# Model card: {weights.name}",
         "",
         "Mask-free occlusion inpainter (the paper's Attention U-Net generator, trained as a WGAN-GP with an L1 "
-        "term). Code: `services/inpaint/attention_unet.py` (networks), `services/inpaint/inpainter.py` (run time), "
-        "`keyservo/train_inpainter.py` (training).",
+        "term). Code: `services/inpaint/attention_unet.py` (generator), `services/inpaint/inpainter.py` (run time), "
+        "`keyservo/training/critic.py` and `keyservo/training/inpainter.py` (training).",
         "",
         f"**Configuration: `{cfg['name']}`** ({'the paper preset' if cfg['name'] == 'paper' else 'the CPU recipe'}).",
         "",
-        "## Command",
-        "",
-        f"    {meta['command'] or '(called from Python)'}",
-        "",
+        *card.command(meta["command"] or "(called from Python)"),
         "## Data",
         "",
         f"- folder `{meta['data']}`: {meta['train_frames']} training pairs, {meta['val_frames']} held out "
         f"(every {VAL_EVERY}th); loaded at {cfg['input_size']} x {cfg['input_size']} in {meta['load_s']} s",
-        f"- made with: `{datagen_command(data_meta, data)}` (3D occluder renders: "
+        f"- made with: `{card.datagen_command(data_meta, data)}` (3D occluder renders: "
         f"{data_meta.get('render3d_share')} of the frames, 2D overlays the rest)",
         f"- per step: the stored pair, or (p {cfg['p_fresh']}) a fresh 2D overlay, or (p {cfg['p_identity']}) the "
         "clean frame as its own target",
@@ -399,6 +422,15 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         f"- critic: 5 spectral-norm downsampling blocks {cfg['critic_widths']}, padded conv, instance norm, linear; "
         f"{meta['critic_params']:,} parameters (not stored)",
         "",
+        *_card_training(meta),
+    ])
+
+
+def _card_training(meta: dict[str, Any]) -> list[str]:
+    cfg, last = meta["train_config"], meta["history"][-1]
+    rows = [[str(h["step"]), str(h.get("phase", "-")), f"{h['val_psnr_mask']:.2f}", f"{h['val_psnr_mask_input']:.2f}",
+             f"{h['val_psnr_identity']:.2f}", f"{h['wall_s']:.0f}"] for h in meta["history"]]
+    return [
         "## Training",
         "",
         f"- {cfg['steps']} generator steps, the first {cfg['l1_steps']} on the L1 terms only "
@@ -407,58 +439,43 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         f"λ = {cfg['gp_lambda']}, n_critic {cfg['n_critic']}; RMSprop lr {cfg['lr']}, batch {cfg['batch']}",
         f"- loss weights: adversarial {cfg['w_adv']}, L1 {cfg['w_l1']}, L1 inside the occluder mask {cfg['w_hole']}",
         f"- seed {meta['seed']}, torch {meta['torch']}, {cfg['threads']} CPU thread(s) "
-        f"({platform.processor() or platform.machine()}); wall time {meta['wall_s'] / 60:.1f} min",
+        f"({card.host()}); wall time {meta['wall_s'] / 60:.1f} min",
         f"- final validation: PSNR inside the occluder masks {last['val_psnr_mask']:.2f} dB (the occluded input: "
         f"{last['val_psnr_mask_input']:.2f} dB); whole clean frames passed through: {last['val_psnr_identity']:.2f} dB",
         "",
-        "| step | phase | val PSNR in masks (dB) | input (dB) | clean frames (dB) | wall (s) |",
-        "|---|---|---|---|---|---|",
+        *card.table(["step", "phase", "val PSNR in masks (dB)", "input (dB)", "clean frames (dB)", "wall (s)"], rows),
     ]
-    for h in meta["history"]:
-        lines.append(f"| {h['step']} | {h.get('phase', '-')} | {h['val_psnr_mask']:.2f} | "
-                     f"{h['val_psnr_mask_input']:.2f} | {h['val_psnr_identity']:.2f} | {h['wall_s']:.0f} |")
-    card = weights.with_suffix(".md")
-    card.write_text("\n".join(lines) + "\n")
-    return card
 
 
 # --------------------------------------------------------------------------------------------- CLI
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(prog="keyservo train inpainter",
-                                description="train the mask-free occlusion inpainter (WGAN-GP + L1)")
-    p.add_argument("--data", type=Path, required=True, help="a `keyservo datagen --markers off --occlusion on` folder")
-    p.add_argument("--out", type=Path, default=DEFAULT_WEIGHTS, help="weights file to write")
+    p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
+                       "a `keyservo datagen --markers off --occlusion on` folder", DEFAULT_WEIGHTS)
     p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an earlier run")
-    p.add_argument("--checkpoint", type=Path, default=None, help="default runs/train/<out stem>.ckpt.pt")
-    p.add_argument("--seed", type=int, default=0)
+    add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="cuda: train on the GPU")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        cfg = CONFIGS[args.config]
-        if args.steps is not None:
-            cfg = replace(cfg, steps=args.steps)
-        if args.threads is not None:
-            cfg = replace(cfg, threads=args.threads)
-        kept = [a for a in argv if a != "--resume"]
-        if args.device == "cuda" and not torch.cuda.is_available():
-            raise TrainInpainterError("--device cuda: this torch has no CUDA device; use --device cpu")
-        result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
-                       command="keyservo train inpainter " + shlex.join(kept), device=args.device)
-    except ValueError as exc:
-        parser.exit(2, f"{parser.prog}: error: {exc}\n")
-    print(f"weights: {result.weights} ({result.params:,} parameters, {result.wall_s / 60:.1f} min); "
-          f"model card: {result.weights.with_suffix('.md')}")
+    return run_cli(build_parser(), _run, argv)
+
+
+def _run(args: argparse.Namespace, argv: list[str]) -> int:
+    cfg = CONFIGS[args.config]
+    if args.steps is not None:
+        cfg = replace(cfg, steps=args.steps)
+    if args.threads is not None:
+        cfg = replace(cfg, threads=args.threads)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise TrainInpainterError("--device cuda: this torch has no CUDA device; use --device cpu")
+    result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
+                   command=card.command_line(PROG, card.reproducing_argv(argv)), device=args.device)
+    print(result.line())
     return 0
 
 

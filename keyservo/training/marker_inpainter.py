@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
-import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -37,21 +35,32 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from common.dataset import atomic_torch_save
-from common.settings import ArgumentParser
-from keyservo.data.marker_net import DEFAULT_WEIGHTS, InpainterConfig, MarkerInpainter, count_parameters, save_weights
+from keyservo.data.marker_net import DEFAULT_WEIGHTS, InpainterConfig, MarkerInpainter
 from keyservo.data.marker_removal import MarkerRemover
 from keyservo.data.masks import MaskSettings, random_mask
 from keyservo.evaluate.image_metrics import psnr_from_mse
 from keyservo.evaluate.marker_removal import evaluate, format_table
+from keyservo.torch_io import save_marker_inpainter
+from keyservo.torch_threads import torch_threads
+from keyservo.training import card
+from keyservo.training.skeleton import (
+    Checkpoint,
+    Progress,
+    TrainError,
+    TrainResult,
+    add_resume_args,
+    count_parameters,
+    run_cli,
+    set_lr,
+    smooth,
+    trainer_parser,
+    warmup_cosine,
+)
 
 FOREGROUND_LEVEL = 10        # a pixel whose largest channel exceeds this is arm, not background
 VAL_EVERY = 20               # every 20th image is a validation image
-
-
-class TrainError(ValueError):
-    """Bad training settings, data folder or checkpoint."""
-
+PROG = "keyservo train marker-inpainter"
+LOOSE = ("epochs", "threads")    # config entries that may change between a run and its resumption
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -208,14 +217,6 @@ def inpaint_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     return total, {"hole": hole.item(), "valid": rest.item(), "grad": grad.item(), "mse": sq.item()}
 
 
-def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
-    """Linear warm-up over ``warmup_steps``, then cosine from ``lr`` to ``lr · lr_final``."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    t = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
-    return cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
-
-
 # --------------------------------------------------------------------------------------------- validation
 
 
@@ -258,16 +259,6 @@ def validate(model: MarkerInpainter, val: ValSet, batch: int) -> dict[str, float
 # --------------------------------------------------------------------------------------------- training
 
 
-@dataclass
-class TrainResult:
-    weights: Path
-    history: list[dict[str, float]]
-    wall_s: float
-    params: int
-    evaluations: list[dict[str, Any]] = field(default_factory=list)
-
-
-
 def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
           resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True,
           command: str = "", eval_dirs: Sequence[Path | str] = (), stop_after: int | None = None) -> TrainResult:
@@ -275,108 +266,99 @@ def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_WEIGH
 
     ``stop_after`` ends this call after that many epochs of ``cfg.epochs`` (as an interruption
     would; the learning-rate schedule still spans ``cfg.epochs``), to be continued with ``resume``.
+    Uses ``cfg.threads`` torch threads while it runs (the caller's count is restored).
     """
-    from tqdm import tqdm
+    data, out, shown = Path(data), Path(out), Progress(progress)
+    with torch_threads(cfg.threads):
+        torch.manual_seed(seed)
+        train_paths, val_paths = split_images(data, cfg.max_images)
+        images = load_arm_images(train_paths)
+        val_images = load_arm_images(val_paths) or images
+        if not images:
+            raise TrainError(f"{data}/images: no image shows the arm (all pixels black)")
+        model = MarkerInpainter(cfg.model_config()).to(memory_format=torch.channels_last)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.99))
+        ckpt = Checkpoint.for_weights(out, checkpoint, {"model": model, "optimizer": opt})
+        state = ckpt.resume({"config": cfg.to_dict(), "seed": seed}, loose=LOOSE) if resume else None
+        if state is not None:
+            shown.note(f"resuming from {ckpt.path} after epoch {state['epoch']}")
+        history, wall = _epochs(model, opt, images, make_val_set(val_images, cfg, seed), cfg, seed, ckpt, state,
+                                end=cfg.epochs if stop_after is None else min(cfg.epochs, stop_after),
+                                progress=shown)
+        model = model.to(memory_format=torch.contiguous_format).eval()
+        meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_images": len(images),
+                "val_images": len(val_paths), "wall_s": round(wall, 1), "history": history, "command": command,
+                "torch": torch.__version__, "params": count_parameters(model)}
+        save_marker_inpainter(out, model, meta)
+        evaluations = []
+        if eval_dirs:
+            remover = MarkerRemover(model)
+            evaluations = [evaluate(d, weights=out, remover=remover, progress=progress) for d in eval_dirs]
+            meta["evaluations"] = evaluations
+            save_marker_inpainter(out, model, meta)
+        write_model_card(out, meta, data)
+        return TrainResult(out, history, wall, count_parameters(model), evaluations)
 
-    data, out = Path(data), Path(out)
-    ckpt_path = Path(checkpoint) if checkpoint is not None else Path("runs") / "train" / f"{out.stem}.ckpt.pt"
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(seed)
-    train_paths, val_paths = split_images(data, cfg.max_images)
-    images = load_arm_images(train_paths)
-    val_images = load_arm_images(val_paths) or images
-    if not images:
-        raise TrainError(f"{data}/images: no image shows the arm (all pixels black)")
-    model = MarkerInpainter(cfg.model_config()).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=(0.9, 0.99))
-    steps_per_epoch = math.ceil(cfg.crops_per_epoch / cfg.batch)
-    total_steps = steps_per_epoch * cfg.epochs
-    start_epoch, step, wall, history = 0, 0, 0.0, []
-    if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        loose = ("epochs", "threads")      # may change between a run and its resumption
-        if {k: v for k, v in ck["config"].items() if k not in loose} != \
-                {k: v for k, v in cfg.to_dict().items() if k not in loose} or ck["seed"] != seed:
-            raise TrainError(f"{ckpt_path} was made with another --config or --seed; drop --resume to start over "
-                             "or pass the same options")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch, step, wall, history = ck["epoch"], ck["step"], ck["wall_s"], ck["history"]
-        if progress:
-            print(f"resuming from {ckpt_path} after epoch {start_epoch}", file=sys.stderr)
-    val = make_val_set(val_images, cfg, seed)
+
+def _epochs(model: MarkerInpainter, opt: torch.optim.Optimizer, images: list[ArmImage], val: ValSet,
+            cfg: TrainConfig, seed: int, ckpt: Checkpoint, state: dict[str, Any] | None, *, end: int,
+            progress: Progress) -> tuple[list[dict[str, float]], float]:
+    """Epochs up to ``end`` (from the resumed ``state``, if any), each validated and checkpointed; (history, wall)."""
+    start_epoch, step, wall, history = (state["epoch"], state["step"], state["wall_s"], state["history"]) \
+        if state is not None else (0, 0, 0.0, [])
     wall_at_start = wall
     if not history:                       # the untrained network's score, for comparison
         history.append({"epoch": 0, **validate(model, val, cfg.batch), "wall_s": 0.0})
     model.train()
-    end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, stop_after)
-    for epoch in range(start_epoch, end_epoch):
+    for epoch in range(start_epoch, end):
         t0 = time.perf_counter()
-        rng = np.random.default_rng([seed, epoch])
-        running: dict[str, float] = {}
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                   disable=not progress, leave=True, dynamic_ncols=True)
-        for _ in bar:
-            for group in opt.param_groups:
-                group["lr"] = lr_at(step, total_steps, cfg)
-            crops, holes = sample_batch(images, rng, cfg.batch, cfg.crop, cfg.masks)
-            x, m = to_tensors(crops, holes)
-            loss, parts = inpaint_loss(model.raw(x, m), x, m, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            step += 1
-            for k, v in {"loss": loss.item(), **parts}.items():
-                running[k] = v if k not in running else 0.95 * running[k] + 0.05 * v
-            bar.set_postfix(loss=f"{running['loss']:.4f}", hole=f"{running['hole']:.4f}",
-                            lr=f"{opt.param_groups[0]['lr']:.1e}")
-        bar.close()
+        running, step = _epoch(model, opt, images, cfg, np.random.default_rng([seed, epoch]), step,
+                               progress.bar(_steps_per_epoch(cfg), f"epoch {epoch + 1}/{cfg.epochs}"))
         wall += time.perf_counter() - t0
         metrics = {"epoch": epoch + 1, "loss": running.get("loss", float("nan")),
                    "hole_l1": running.get("hole", float("nan")), **validate(model, val, cfg.batch),
                    "wall_s": round(wall, 1)}
         history.append(metrics)
-        if progress:
-            left = (end_epoch - epoch - 1) * (wall - wall_at_start) / (epoch + 1 - start_epoch)
-            print(f"epoch {epoch + 1}: loss {metrics['loss']:.4f}  val PSNR in holes {metrics['val_psnr']:.2f} dB "
-                  f"(Telea {metrics['val_telea_psnr']:.2f})  wall {wall:.0f} s  eta {left:.0f} s", file=sys.stderr)
-        atomic_torch_save(ckpt_path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch + 1,
-                                "step": step, "wall_s": wall, "history": history, "config": cfg.to_dict(),
-                                "seed": seed})
-    model = model.to(memory_format=torch.contiguous_format).eval()
-    meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_images": len(images),
-            "val_images": len(val_paths), "wall_s": round(wall, 1), "history": history, "command": command,
-            "torch": torch.__version__, "params": count_parameters(model)}
-    save_weights(out, model, meta)
-    evaluations = []
-    if eval_dirs:
-        remover = MarkerRemover(model)
-        evaluations = [evaluate(d, weights=out, remover=remover, progress=progress) for d in eval_dirs]
-        meta["evaluations"] = evaluations
-        save_weights(out, model, meta)
-    write_model_card(out, meta, data)
-    return TrainResult(out, history, wall, count_parameters(model), evaluations)
+        left = (end - epoch - 1) * (wall - wall_at_start) / (epoch + 1 - start_epoch)
+        progress.note(f"epoch {epoch + 1}: loss {metrics['loss']:.4f}  val PSNR in holes {metrics['val_psnr']:.2f} "
+                      f"dB (Telea {metrics['val_telea_psnr']:.2f})  wall {wall:.0f} s  eta {left:.0f} s")
+        ckpt.save(epoch=epoch + 1, step=step, wall_s=wall, history=history, config=cfg.to_dict(), seed=seed)
+    return history, wall
 
 
-def datagen_command(meta: dict[str, Any], folder: Path) -> str:
-    """The ``keyservo datagen`` line that makes a folder like ``folder`` (from its meta.json)."""
-    if not {"profile", "frames", "seed", "markers", "traversal"} <= meta.keys():
-        note = f": {meta['note']}" if meta.get("note") else ""
-        return f"{folder} (not made by keyservo datagen{note})"
-    occlusion = " --occlusion on" if meta.get("occlusion") == "on" else ""
-    return (f"keyservo datagen --profile {meta['profile']} --frames {meta['frames']} --seed {meta['seed']} "
-            f"--markers {meta['markers']}{occlusion} --out {folder}")
+def _steps_per_epoch(cfg: TrainConfig) -> int:
+    return math.ceil(cfg.crops_per_epoch / cfg.batch)
+
+
+def _epoch(model: MarkerInpainter, opt: torch.optim.Optimizer, images: list[ArmImage], cfg: TrainConfig,
+           rng: np.random.Generator, step: int, bar: Any) -> tuple[dict[str, float], int]:
+    """One epoch of steps on fresh crops (lr: :func:`warmup_cosine`); (running losses, the step count after it)."""
+    total_steps = _steps_per_epoch(cfg) * cfg.epochs
+    running: dict[str, float] = {}
+    for _ in range(_steps_per_epoch(cfg)):
+        set_lr(opt, warmup_cosine(step, total_steps, cfg.lr, cfg.lr_final, cfg.warmup_steps))
+        crops, holes = sample_batch(images, rng, cfg.batch, cfg.crop, cfg.masks)
+        x, m = to_tensors(crops, holes)
+        loss, parts = inpaint_loss(model.raw(x, m), x, m, cfg)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        smooth(running, {"loss": loss.item(), **parts})
+        bar.update(1)
+        bar.set_postfix(loss=f"{running['loss']:.4f}", hole=f"{running['hole']:.4f}",
+                        lr=f"{opt.param_groups[0]['lr']:.1e}")
+    bar.close()
+    return running, step
+
+
+# --------------------------------------------------------------------------------------------- model card
 
 
 def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
     """``<weights>.md`` next to the weights: command, data recipe, config, wall time, scores."""
     cfg = meta["train_config"]
-    data_meta = {}
-    if (data / "meta.json").is_file():
-        data_meta = json.loads((data / "meta.json").read_text())
-    last = meta["history"][-1] if meta["history"] else {}
-    size_kb = weights.stat().st_size / 1024
     lines = [
         f"# Model card: {weights.name}",
         "",
@@ -385,24 +367,47 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         "mask only. Code: `keyservo/data/marker_net.py` and "
         "`keyservo/data/marker_removal.py`, training: `keyservo/training/marker_inpainter.py`.",
         "",
-        "## Command",
-        "",
-        f"    {meta['command'] or '(called from Python)'}",
-        "",
-        "## Data",
-        "",
-        f"- folder: `{meta['data']}`; {meta['train_images']} training images, {meta['val_images']} held out "
-        f"(every {VAL_EVERY}th)",
-        f"- made with: `{datagen_command(data_meta, data)}`",
-        f"- its meta.json: `{json.dumps({k: v for k, v in data_meta.items() if k != 'last_run'}, sort_keys=True)}`",
-        f"- crops {cfg['crop']} px centred (± crop/4) on random arm pixels; masks: keyservo.data.masks.random_mask "
-        "(marker quads on the arm, LaMa strokes and boxes)",
+        *card.command(meta["command"] or "(called from Python)"),
+        *_card_data(meta, data),
         "",
         "## Network",
         "",
         f"- U-Net widths {cfg['widths']}, {cfg['ffc_blocks']} FFC (Fourier) residual blocks at the bottleneck",
-        f"- {meta['params']:,} parameters, {size_kb:.0f} KiB on disk (float32 state_dict + config, no pickled model)",
+        f"- {meta['params']:,} parameters, {weights.stat().st_size / 1024:.0f} KiB on disk (float32 state_dict "
+        "+ config, no pickled model)",
         "",
+        *_card_training(meta),
+    ]
+    for i, ev in enumerate(meta.get("evaluations", [])):
+        recipe = card.read_meta(Path(ev["dataset"]))
+        lines += ["", f"## Evaluation {i + 1} (inside the masks, against the clean twin)", "",
+                  f"Data: `{card.datagen_command(recipe, Path(ev['dataset']))}`", "", format_table(ev)]
+    if meta.get("evaluations"):
+        lines += ["", "PSNR mean = mean of per-frame PSNR; pooled = PSNR of the MSE over all masked pixels of all "
+                  "frames; SSIM: Gaussian 11x11, sigma 1.5, per channel, averaged over the masked pixels."]
+    return card.write(weights, lines)
+
+
+def _card_data(meta: dict[str, Any], data: Path) -> list[str]:
+    cfg, data_meta = meta["train_config"], card.read_meta(data)
+    return [
+        "## Data",
+        "",
+        f"- folder: `{meta['data']}`; {meta['train_images']} training images, {meta['val_images']} held out "
+        f"(every {VAL_EVERY}th)",
+        f"- made with: `{card.datagen_command(data_meta, data)}`",
+        f"- its meta.json: `{json.dumps({k: v for k, v in data_meta.items() if k != 'last_run'}, sort_keys=True)}`",
+        f"- crops {cfg['crop']} px centred (± crop/4) on random arm pixels; masks: keyservo.data.masks.random_mask "
+        "(marker quads on the arm, LaMa strokes and boxes)",
+    ]
+
+
+def _card_training(meta: dict[str, Any]) -> list[str]:
+    cfg = meta["train_config"]
+    last = meta["history"][-1] if meta["history"] else {}
+    rows = [[str(h["epoch"]), f"{h['loss']:.4f}" if "loss" in h else "- (untrained)", f"{h['val_psnr']:.2f}",
+             f"{h['val_telea_psnr']:.2f}", f"{h.get('wall_s', 0.0):.0f}"] for h in meta["history"]]
+    return [
         "## Training",
         "",
         f"- config `{cfg['name']}`: {cfg['epochs']} epochs x {cfg['crops_per_epoch']} crops, batch {cfg['batch']}, "
@@ -410,44 +415,25 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         f"- loss weights: hole L1 {cfg['w_hole']}, valid L1 {cfg['w_valid']}, edge/gradient L1 {cfg['w_grad']}, "
         f"hole MSE {cfg['w_mse']}",
         f"- seed {meta['seed']}, torch {meta['torch']}, {cfg['threads']} CPU thread{'s' if cfg['threads'] > 1 else ''} "
-        f"({platform.processor() or platform.machine()})",
+        f"({card.host()})",
         f"- wall time: {meta['wall_s'] / 60:.1f} min",
         f"- final epoch: loss {last.get('loss', float('nan')):.4f}; validation crops (marker quads): PSNR in the holes "
         f"{last.get('val_psnr', float('nan')):.2f} dB vs Telea {last.get('val_telea_psnr', float('nan')):.2f} dB",
         "",
-        "| epoch | train loss | val PSNR in holes (dB) | Telea on the same crops (dB) | wall (s) |",
-        "|---|---|---|---|---|",
+        *card.table(["epoch", "train loss", "val PSNR in holes (dB)", "Telea on the same crops (dB)", "wall (s)"],
+                    rows),
     ]
-    for h in meta["history"]:
-        loss = f"{h['loss']:.4f}" if "loss" in h else "- (untrained)"
-        lines.append(f"| {h['epoch']} | {loss} | {h['val_psnr']:.2f} | "
-                     f"{h['val_telea_psnr']:.2f} | {h.get('wall_s', 0.0):.0f} |")
-    for i, ev in enumerate(meta.get("evaluations", [])):
-        ev_meta = Path(ev["dataset"]) / "meta.json"
-        recipe = json.loads(ev_meta.read_text()) if ev_meta.is_file() else {}
-        lines += ["", f"## Evaluation {i + 1} (inside the masks, against the clean twin)", "",
-                  f"Data: `{datagen_command(recipe, Path(ev['dataset']))}`", "", format_table(ev)]
-    if meta.get("evaluations"):
-        lines += ["", "PSNR mean = mean of per-frame PSNR; pooled = PSNR of the MSE over all masked pixels of all "
-                  "frames; SSIM: Gaussian 11x11, sigma 1.5, per channel, averaged over the masked pixels."]
-    card = weights.with_suffix(".md")
-    card.write_text("\n".join(lines) + "\n")
-    return card
 
 
 # --------------------------------------------------------------------------------------------- CLI
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(prog="keyservo train marker-inpainter",
-                                description="train the marker inpainter on marker-free images")
-    p.add_argument("--data", type=Path, required=True, help="a `keyservo datagen --markers off` folder")
-    p.add_argument("--out", type=Path, default=Path("models/marker_inpainter.pt"), help="weights file to write")
+    p = trainer_parser(PROG, "train the marker inpainter on marker-free images",
+                       "a `keyservo datagen --markers off` folder", Path("models/marker_inpainter.pt"))
     p.add_argument("--epochs", type=int, default=None, help="override the config's epoch count")
     p.add_argument("--config", choices=sorted(CONFIGS), default="default")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoint of an earlier run")
-    p.add_argument("--checkpoint", type=Path, default=None, help="default runs/train/<out stem>.ckpt.pt")
-    p.add_argument("--seed", type=int, default=0)
+    add_resume_args(p)
     p.add_argument("--threads", type=int, choices=(1, 2), default=None,
                    help="torch CPU threads (default: the config's, 2); 1 is faster on a busy machine")
     p.add_argument("--eval", type=Path, action="append", default=[], metavar="DIR",
@@ -457,22 +443,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    cfg = CONFIGS[args.config]
-    try:
-        if args.epochs is not None:
-            cfg = replace(cfg, epochs=args.epochs)
-        if args.threads is not None:
-            cfg = replace(cfg, threads=args.threads)
-        command = "keyservo train marker-inpainter " + shlex.join(argv)
-        result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
-                       command=command, eval_dirs=args.eval)
-    except (TrainError, ValueError) as exc:
-        parser.exit(2, f"{parser.prog}: error: {exc}\n")
-    print(f"weights: {result.weights} ({result.params:,} parameters, {result.wall_s / 60:.1f} min); "
-          f"model card: {result.weights.with_suffix('.md')}")
+    return run_cli(build_parser(), _run, argv)
+
+
+def _run(args: argparse.Namespace, argv: list[str]) -> int:
+    cfg = replace(CONFIGS[args.config], **{k: v for k, v in (("epochs", args.epochs), ("threads", args.threads))
+                                          if v is not None})
+    result = train(args.data, cfg, out=args.out, seed=args.seed, resume=args.resume, checkpoint=args.checkpoint,
+                   command=card.command_line(PROG, argv), eval_dirs=args.eval)
+    print(result.line())
     for ev in result.evaluations:
         print(json.dumps(ev) if args.json else format_table(ev))
     return 0

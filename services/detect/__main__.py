@@ -1,11 +1,22 @@
-"""``python -m services.detect`` (or ``keyservo run detect``): detect keypoints in each image."""
+"""``python -m services.detect`` (or ``keyservo run detect``): detect keypoints in each image, answer goal images."""
 
 import sys
 
 from common.service import ServiceSpec, run_spec
 from services.detect.stage import DetectSettings, DetectStage
 
-SPEC = ServiceSpec("detect", "Detect keypoints in each image.", DetectSettings, DetectStage)
+
+def start(settings: DetectSettings) -> DetectStage:
+    """Set the process's torch threads (``--threads``; process-wide, so once, here), then build the stage."""
+    if settings.backend != "aruco":
+        import torch
+
+        torch.set_num_threads(settings.threads)
+    return DetectStage(settings)
+
+
+SPEC = ServiceSpec("detect", "Detect keypoints in each image; answer each goal/image on servo/goal.", DetectSettings,
+                   start)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,7 +31,7 @@ MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 
 
 def default_model_path(profile: str) -> Path:
-    """Where the committed detector of a profile lives: ``models/<profile>/detector.pt``."""
+    """``models/<profile>/detector.pt``: a profile's committed detector (training writes it, the backend reads it)."""
     return MODELS_DIR / profile / "detector.pt"
 
 

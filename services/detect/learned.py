@@ -16,7 +16,6 @@ Coordinates. An image coordinate x (px) and the continuous cell coordinate c of 
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import io
 from dataclasses import dataclass
@@ -28,22 +27,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from common.dataset import atomic_torch_save
+from common.fuse import fuse_batchnorm
 from services.detect.backends import Detection
 
-CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"
-REPO_ROOT = Path(__file__).resolve().parents[2]
+CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"   # the weights file; written by keyservo.torch_io.save_detector
 
 
 class ModelError(ValueError):
     """A detector checkpoint that is missing, corrupt, or does not fit the rig it is used on."""
-
-
-def default_model_path(profile: str) -> Path:
-    """``models/<profile>/detector.pt`` in this repository: where training writes and the backend looks."""
-    return REPO_ROOT / "models" / profile / "detector.pt"
 
 
 # --------------------------------------------------------------------------------------------- config
@@ -248,23 +240,6 @@ def resize_input(image_bgr: np.ndarray, size: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------- files
 
 
-def checkpoint_dict(model: HeatmapModel, *, half: bool = False) -> dict[str, Any]:
-    """What a weights file holds: {"format", "config": plain dict, "state_dict": tensors}.
-
-    ``half`` stores floating-point tensors as float16 (half the file; they load back as float32).
-    """
-    def store(v: torch.Tensor) -> torch.Tensor:
-        v = v.detach().clone()
-        return v.half() if half and v.is_floating_point() else v
-    return {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(),
-            "state_dict": {k: store(v) for k, v in model.state_dict().items()}}
-
-
-def save_model(model: HeatmapModel, path: str | Path, *, half: bool = True) -> Path:
-    """Write the weights file atomically (temp file, then rename); float16 tensors unless ``half=False``."""
-    return atomic_torch_save(path, checkpoint_dict(model, half=half))
-
-
 def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel:
     """Load a weights file (``torch.load(weights_only=True)``) into an eval-mode :class:`HeatmapModel`.
 
@@ -303,31 +278,12 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
 @dataclass(frozen=True)
 class LearnedSettings:
     threshold: float = 0.3     # visible = confidence >= threshold
-    threads: int = 1           # torch intra-op threads (process-wide); see LearnedBackend
     fuse: bool = True          # fold each BatchNorm into its convolution (same outputs, faster)
     warmup: int = 2            # frames run at start-up so the first real frame is not slow
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:
             raise ModelError(f"threshold must be in [0, 1], got {self.threshold}")
-        if not (isinstance(self.threads, int) and self.threads >= 1):
-            raise ModelError(f"threads must be a positive integer, got {self.threads!r}")
-
-
-def fuse_batchnorm(model: nn.Module) -> nn.Module:
-    """An eval-mode copy in which every Conv2d followed by a BatchNorm2d is one Conv2d.
-
-    With BN(z) = γ (z − μ) / √(σ² + ε) + β the fused weights are W' = W γ/√(σ² + ε) and
-    b' = (b − μ) γ/√(σ² + ε) + β: the same function with one pass over the activations fewer.
-    """
-    fused = copy.deepcopy(model).eval()
-    for mod in fused.modules():
-        if isinstance(mod, nn.Sequential):
-            for i in range(len(mod) - 1):
-                if isinstance(mod[i], nn.Conv2d) and isinstance(mod[i + 1], nn.BatchNorm2d):
-                    mod[i] = fuse_conv_bn_eval(mod[i], mod[i + 1])
-                    mod[i + 1] = nn.Identity()
-    return fused
 
 
 class LearnedBackend:
@@ -336,16 +292,16 @@ class LearnedBackend:
     ``detect`` runs the whole chain for one frame at batch 1 (resize, normalise, network, decode);
     ``xy`` is NaN where a keypoint is not visible (confidence below ``settings.threshold``).
 
-    It sets torch's thread count for the process (the detect service owns its process). One thread
-    is the default: the model needs ~12 ms a frame on one core, and with two threads OpenMP's
-    barriers stall for whole scheduler slices whenever another process holds the second core
-    (measured: 0.5-0.7 s a frame on this 2-core machine under load, against 12-17 ms with one).
+    It leaves torch's (process-wide) thread count to the process's entry point: the detect service
+    sets one thread (``services.detect.__main__``). One thread is the right count there: the model
+    needs ~12 ms a frame on one core, and with two threads OpenMP's barriers stall for whole
+    scheduler slices whenever another process holds the second core (measured: 0.5-0.7 s a frame on
+    this 2-core machine under load, against 12-17 ms with one).
     """
 
     def __init__(self, n_keypoints: int, model_path: str | Path, settings: LearnedSettings | None = None) -> None:
         self.settings = settings = settings or LearnedSettings()
         self.n_keypoints = n_keypoints
-        torch.set_num_threads(settings.threads)
         self.model = load_model(model_path, n_keypoints)
         self.config = cfg = self.model.config
         self._net = fuse_batchnorm(self.model) if settings.fuse else self.model

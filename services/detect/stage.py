@@ -1,10 +1,24 @@
-"""The detect service: ``camera/image`` (or ``inpaint/image``) → ``detect/keypoints``.
+"""The detect service: ``camera/image`` (or ``inpaint/image``) → ``detect/keypoints``; ``goal/image`` → ``servo/goal``.
 
-With ``--input inpaint`` it subscribes to both streams and detects on ``inpaint/image``. When no
-inpainted frame has arrived for ``fallback_s`` (0.5 s: the inpainter died, hangs or was never
-started) it detects on the raw ``camera/image`` frames instead, and goes back to the inpainted
-ones as soon as they return. A frame older than the last one detected (a late inpainted frame
-after a fallback) is skipped, so ``detect/keypoints`` never runs backwards in ``seq``.
+Live frames. With ``--input inpaint`` it subscribes to both streams and detects on ``inpaint/image``.
+When no inpainted frame has arrived for ``fallback_s`` (0.5 s: the inpainter died, hangs or was never
+started) it detects on the raw ``camera/image`` frames instead, and goes back to the inpainted ones as
+soon as they return. A frame older than the last one detected (a late inpainted frame after a
+fallback) is skipped, so ``detect/keypoints`` never runs backwards in ``seq``.
+
+Goal frames. A ``goal/image`` Frame is a picture of the arm at the goal; detect answers it on
+``servo/goal`` with a ``Keypoints`` of kind ``goal`` whose ``seq`` and stamps are the goal frame's.
+Goal frames never enter ``detect/keypoints`` and never move the live frames' ``seq`` order. With
+``--input camera`` detect reads the goal frame itself. With ``--input inpaint`` the goal frame takes
+the live frames' way: detect publishes its reading of the goal frame itself on ``detect/goal`` (the
+inpainter's ``auto`` policy decides from its confidence whether to repaint, as it does from
+``detect/keypoints``) and answers from the inpainter's version on ``inpaint/goal``. It answers from
+the goal frame itself when no inpainted version has come ``goal_wait_s`` after it, or at once while
+the live frames are on ``camera/image`` (the inpainter silent); a late inpainted version then still
+answers, as long as no newer goal frame has come. Every arrival is answered (goal tools republish
+until the servo has the goal; the servo ignores repeats). A goal frame in which a control keypoint
+was not found is answered all the same, with that keypoint not visible, so that the goal tool can
+say why; the servo refuses such a goal.
 """
 
 from __future__ import annotations
@@ -28,6 +42,8 @@ class DetectSettings:
     input: str = "camera"    # camera → camera/image; inpaint → inpaint/image, camera/image while it is silent
     model: str = ""          # weights for learned backends
     fallback_s: float = 0.5  # inpaint input: use camera/image after this long without inpaint/image
+    goal_wait_s: float = 2.0  # inpaint input: answer a goal frame from goal/image after this long without inpaint/goal
+    threads: int = 1          # torch threads of the process (learned backends); its start-up sets them
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -35,8 +51,15 @@ class DetectSettings:
             raise ValueError(f"--backend {self.backend!r}: choose one of {', '.join(BACKENDS)}")
         if self.input not in INPUTS:
             raise ValueError(f"--input {self.input!r}: choose one of {', '.join(INPUTS)}")
+        if self.backend == "aruco" and self.input == "inpaint":
+            raise ValueError("--backend aruco cannot read --input inpaint: the inpainter removes the markers "
+                             "that ArUco detects; use --input camera, or --backend learned")
         if not self.fallback_s > 0:
             raise ValueError("--fallback-s must be a positive number of seconds")
+        if not self.goal_wait_s > 0:
+            raise ValueError("--goal-wait-s must be a positive number of seconds")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 1:
+            raise ValueError(f"--threads {self.threads!r}: use a positive integer (1 on a shared 2-core host)")
 
 
 class InputSelector:
@@ -81,25 +104,82 @@ class InputSelector:
         return True
 
 
+class GoalSelector:
+    """Which reading answers a goal frame (``--input inpaint``): the inpainter's version's, else the frame's own.
+
+    :meth:`offer_raw` keeps detect's reading of the newest goal frame itself; :meth:`take_inpainted`
+    says whether an inpainted goal frame belongs to the newest goal frame (and then drops the waiting
+    raw reading); :meth:`due_raw` hands the raw reading out once ``wait_s`` has passed since its goal
+    frame first came, or at once when ``inpainter_silent``. A repeat of the waiting goal frame does not
+    restart the wait.
+    """
+
+    def __init__(self, wait_s: float) -> None:
+        self.wait_s = wait_s
+        self.pending: Keypoints | None = None
+        self._since = 0.0
+        self._seq: int | None = None  # the newest goal frame's seq
+        self.fallbacks = 0            # goal frames answered from goal/image
+
+    def offer_raw(self, reading: Keypoints, now: float) -> None:
+        if self.pending is None or self.pending.seq != reading.seq:
+            self._since = now
+        self.pending, self._seq = reading, reading.seq
+
+    def take_inpainted(self, frame: Frame) -> bool:
+        if self._seq is not None and frame.seq != self._seq:   # an older goal frame's late version
+            return False
+        self._seq, self.pending = frame.seq, None
+        return True
+
+    def due_raw(self, now: float, inpainter_silent: bool = False) -> Keypoints | None:
+        if self.pending is None or (not inpainter_silent and now - self._since <= self.wait_s):
+            return None
+        reading, self.pending = self.pending, None
+        self.fallbacks += 1
+        return reading
+
+
 class DetectStage:
     def __init__(self, settings: DetectSettings) -> None:
         self.settings = settings
-        n = len(get_profile(settings.profile).markers)
+        self.profile = get_profile(settings.profile)
+        n = len(self.profile.markers)
         self.backend = make_backend(settings.backend, n, profile=settings.profile, model=settings.model)
         self.selector = InputSelector(settings.fallback_s)
+        self.goals = GoalSelector(settings.goal_wait_s)
 
-    def process(self, frame: Frame) -> Keypoints:
+    def _keypoints(self, frame: Frame, kind: str) -> Keypoints:
         det = self.backend.detect(frame.image)
-        out = Keypoints(seq=frame.seq, stamps=dict(frame.stamps), kind="detect",
-                        xy=det.xy, visible=det.visible,
-                        confidence=det.confidence)
+        h, w = frame.image.shape[:2]
+        out = Keypoints(seq=frame.seq, stamps=dict(frame.stamps), kind=kind, xy=det.xy, visible=det.visible,
+                        confidence=det.confidence, image_size=(w, h))
         out.stamp("detect")
         return out
+
+    def process(self, frame: Frame) -> Keypoints:
+        """A live frame's keypoints (kind ``detect``)."""
+        return self._keypoints(frame, "detect")
+
+    def read_goal(self, frame: Frame) -> Keypoints:
+        """A goal frame's keypoints (kind ``goal``, the goal frame's ``seq`` and stamps)."""
+        return self._keypoints(frame, "goal")
+
+    def missing_control(self, kp: Keypoints) -> list[int]:
+        return [i for i in self.profile.control if not kp.visible[i]]
+
+    def _answer(self, service: Service, kp: Keypoints) -> None:
+        missing = self.missing_control(kp)
+        if missing:
+            service.limited.warn("goal", f"goal frame {kp.seq}: control keypoint(s) {missing} not found; "
+                                         "servo/goal says so and the servo will refuse it")
+        service.publish(keys.SERVO_GOAL, kp)
 
     def run(self, service: Service) -> None:
         if self.settings.input == "camera":
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))
+            service.subscribe(keys.GOAL_IMAGE, Frame, lambda f: self._answer(service, self.read_goal(f)))
             service.run()
             return
 
@@ -123,6 +203,28 @@ class DetectStage:
             self.selector.offer_raw(f)
             detect_raw()
 
+        def answer_raw_goal() -> None:
+            reading = self.goals.due_raw(time.monotonic(), inpainter_silent=self.selector.using_raw)
+            if reading is not None:
+                service.log.warning("no inpaint/goal for goal frame %d: answering it from goal/image", reading.seq)
+                self._answer(service, reading)
+
+        def on_goal(f: Frame) -> None:
+            reading = self.read_goal(f)
+            service.publish(keys.DETECT_GOAL, reading)
+            self.goals.offer_raw(reading, time.monotonic())
+            answer_raw_goal()
+
+        def on_inpainted_goal(f: Frame) -> None:
+            if self.goals.take_inpainted(f):
+                self._answer(service, self.read_goal(f))
+
+        def tick() -> None:
+            detect_raw()
+            answer_raw_goal()
+
         service.subscribe(keys.INPAINT_IMAGE, Frame, on_inpainted)
         service.subscribe(keys.CAMERA_IMAGE, Frame, on_raw)
-        service.run(tick=detect_raw, period_s=0.02)
+        service.subscribe(keys.GOAL_IMAGE, Frame, on_goal)          # before inpaint/goal: one batch offers, then takes
+        service.subscribe(keys.INPAINT_GOAL, Frame, on_inpainted_goal)
+        service.run(tick=tick, period_s=0.02)

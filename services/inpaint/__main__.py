@@ -5,7 +5,17 @@ import sys
 from common.service import ServiceSpec, run_spec
 from services.inpaint.stage import InpaintSettings, InpaintStage
 
-SPEC = ServiceSpec("inpaint", "Remove occlusions before detection.", InpaintSettings, InpaintStage)
+
+def start(settings: InpaintSettings) -> InpaintStage:
+    """Set the process's torch threads (``--threads``; process-wide, so once, here), then build the stage."""
+    if settings.backend == "net":
+        import torch
+
+        torch.set_num_threads(settings.threads)
+    return InpaintStage(settings)
+
+
+SPEC = ServiceSpec("inpaint", "Remove occlusions before detection.", InpaintSettings, start)
 
 
 def main(argv: list[str] | None = None) -> int:

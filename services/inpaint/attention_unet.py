@@ -1,4 +1,4 @@
-"""The mask-free occlusion inpainter: an Attention U-Net generator and its spectral-normalised critic.
+"""The mask-free occlusion inpainter: the Attention U-Net generator (its training critic: keyservo.training.critic).
 
 Generator (the paper's "Attention U-Net", after Oktay et al.). Eight encoder stages, each two
 3x3 conv-BN-ReLU at its resolution (its output e_k is the skip) followed by 2x2 max pooling;
@@ -14,10 +14,6 @@ that convolution also sees the input image itself, ``out = tanh(W [d_1; x] + b)`
 that makes the identity (an unoccluded pixel stays as it is) cheap to learn, so the stages spend
 their width on what to paint. The input x is the occluded image in [−1, 1] (BGR, S x S); no mask
 is given: the coefficients α act as learned soft masks.
-
-Critic: five downsampling blocks (spectral-normalised 4x4 stride-2 convolution, LeakyReLU 0.2),
-a padded 3x3 spectral-normalised convolution, instance normalisation, LeakyReLU, and a
-spectral-normalised linear layer giving one scalar score per image (not a patch map).
 """
 
 from __future__ import annotations
@@ -30,11 +26,8 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.nn.utils.parametrizations import spectral_norm
 
-from common.dataset import atomic_torch_save
-
-CHECKPOINT_FORMAT = "keyservo.OcclusionInpainter/1"
+CHECKPOINT_FORMAT = "keyservo.OcclusionInpainter/1"   # the weights file: {"format", "config", "state_dict", "meta"}
 STAGES = 8
 
 
@@ -70,15 +63,6 @@ class GeneratorConfig:
         except TypeError as exc:
             raise InpainterModelError(f"inpainter config {d} does not fit this keyservo ({exc}); retrain with "
                                       "`keyservo train inpainter`") from None
-
-
-@dataclass(frozen=True)
-class CriticConfig:
-    widths: tuple[int, ...] = (8, 16, 32, 64, 64)   # the five downsampling blocks
-
-    def __post_init__(self) -> None:
-        if len(self.widths) != 5 or min(self.widths) < 1:
-            raise InpainterModelError(f"the critic has five downsampling blocks; widths {self.widths}")
 
 
 def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
@@ -134,35 +118,7 @@ class AttentionUNet(nn.Module):
         return torch.tanh(self.out(torch.cat([x, image], dim=1)))
 
 
-class Critic(nn.Module):
-    """(B, 3, S, S) image in [−1, 1] → (B,) realism score; see the module docstring."""
-
-    def __init__(self, config: CriticConfig | None = None, input_size: int = 256) -> None:
-        super().__init__()
-        self.config = config = config or CriticConfig()
-        layers: list[nn.Module] = []
-        cin = 3
-        for c in config.widths:
-            layers += [spectral_norm(nn.Conv2d(cin, c, 4, 2, 1)), nn.LeakyReLU(0.2, inplace=True)]
-            cin = c
-        layers += [spectral_norm(nn.Conv2d(cin, cin, 3, 1, 1)), nn.InstanceNorm2d(cin, affine=True),
-                   nn.LeakyReLU(0.2, inplace=True)]
-        self.features = nn.Sequential(*layers)
-        side = input_size // 32
-        self.linear = spectral_norm(nn.Linear(cin * side * side, 1))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.linear(self.features(x).flatten(1)).squeeze(1)
-
-
 # --------------------------------------------------------------------------------------------- files
-
-
-def save_generator(path: Path | str, model: AttentionUNet, meta: dict[str, Any] | None = None) -> Path:
-    """Write the generator's weights (float16) with its config and ``meta`` atomically."""
-    state = {k: (v.detach().half() if v.is_floating_point() else v.detach()) for k, v in model.state_dict().items()}
-    return atomic_torch_save(path, {"format": CHECKPOINT_FORMAT, "config": model.config.to_dict(),
-                                    "state_dict": state, "meta": meta or {}})
 
 
 def load_generator(path: Path | str) -> tuple[AttentionUNet, dict[str, Any]]:

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from services.detect.learned import fuse_batchnorm
+from common.fuse import fuse_batchnorm
 from services.inpaint.attention_unet import load_generator
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -32,12 +32,11 @@ DEFAULT_INPAINTER = REPO_ROOT / "models" / "occlusion_inpainter.pt"
 class InpainterSettings:
     change_level: float = 24.0   # τ: grey levels of change that count as repainted
     dilate_px: int = 2           # r, at the network's resolution
-    threads: int = 1             # torch intra-op threads for this process
     device: str = "cpu"          # or "cuda" on a GPU host with a CUDA build of torch
 
     def __post_init__(self) -> None:
-        if not (self.change_level >= 0 and self.dilate_px >= 0 and self.threads >= 1):
-            raise ValueError("need change_level >= 0, dilate_px >= 0 and threads >= 1")
+        if not (self.change_level >= 0 and self.dilate_px >= 0):
+            raise ValueError("need change_level >= 0 and dilate_px >= 0")
         if self.device != "cpu" and not (self.device.startswith("cuda") and torch.cuda.is_available()):
             raise ValueError(f"--device {self.device!r}: this torch has no CUDA device; use cpu")
 
@@ -47,7 +46,6 @@ class OcclusionInpainter:
 
     def __init__(self, weights: Path | str | None = None, settings: InpainterSettings | None = None) -> None:
         self.settings = settings = settings or InpainterSettings()
-        torch.set_num_threads(settings.threads)
         model, self.meta = load_generator(weights or DEFAULT_INPAINTER)
         self.size = model.config.input_size
         self._net = fuse_batchnorm(model).to(settings.device)

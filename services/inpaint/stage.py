@@ -10,6 +10,12 @@ Policies (``keyservo up --inpaint on`` runs ``always``, ``--inpaint auto`` runs 
 ``auto_confidence`` (a keypoint the detector is unsure of, or has lost); other frames are
 forwarded unchanged, so detect can read ``inpaint/image`` under both policies. Every output carries
 the ``inpaint`` stamp; its ``source`` ends in ``+inpainted`` when the network repainted it.
+
+Goal frames (``goal/image``) get the same policy, on their own: the inpainter's version goes to
+``inpaint/goal`` (same ``seq``, the ``inpaint`` stamp), never to ``inpaint/image``, and the live gate
+neither opens nor closes for them. ``always`` repaints a goal frame at once; ``auto`` waits for
+detect's reading of that goal frame (``detect/goal``, same ``seq``) and repaints it only when that
+reading's lowest confidence is below ``auto_confidence``.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import keys
-from common.messages import Frame, Keypoints
+from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
 
 INPAINT_BACKENDS = ("net", "copy")
@@ -65,30 +71,64 @@ class InpaintStage:
     def __init__(self, settings: InpaintSettings) -> None:
         self.settings = settings
         self.gate = AutoGate(settings)
+        self._goal: Frame | None = None              # auto: the newest goal frame, until detect's reading of it
+        self._goal_reading: Keypoints | None = None
         self._inpainter = None
         if settings.backend == "net":
             from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
 
             self._inpainter = OcclusionInpainter(settings.model or None,
-                                                 InpainterSettings(threads=settings.threads, device=settings.device))
+                                                 InpainterSettings(device=settings.device))
 
     def inpaint(self, image: np.ndarray) -> np.ndarray:
         return image if self._inpainter is None else self._inpainter(image)
 
-    def process(self, frame: Frame, now: float | None = None) -> Frame:
-        now = time.monotonic() if now is None else now
-        active = self._inpainter is not None and self.gate.active(now)
+    def _version(self, frame: Frame, repaint: bool) -> Frame:
+        active = self._inpainter is not None and repaint
         image = self.inpaint(frame.image) if active else frame.image
         out = Frame(seq=frame.seq, stamps=dict(frame.stamps), image=image,
                     source=frame.source + ("+inpainted" if active else ""))
         out.stamp("inpaint")
         return out
 
+    def process(self, frame: Frame, now: float | None = None) -> Frame:
+        """A live frame's version, per the live gate."""
+        return self._version(frame, self.gate.active(time.monotonic() if now is None else now))
+
     def on_detection(self, kp: Keypoints) -> None:
         self.gate.on_detection(np.asarray(kp.confidence, float), time.monotonic())
 
+    def on_goal_image(self, frame: Frame) -> Frame | None:
+        """``always``: the goal frame's version at once. ``auto``: it waits for detect's reading of it."""
+        if self.settings.policy == "always":
+            return self._version(frame, True)
+        self._goal = frame
+        return self._goal_due()
+
+    def on_goal_reading(self, kp: Keypoints) -> Frame | None:
+        """``auto``: detect's reading of a goal frame; the goal frame's version once both are here."""
+        if kp.kind != "goal":
+            raise MessageError(f"detect/goal takes kind 'goal', got {kp.kind!r}")
+        self._goal_reading = kp
+        return self._goal_due()
+
+    def _goal_due(self) -> Frame | None:
+        frame, reading = self._goal, self._goal_reading
+        if frame is None or reading is None or frame.seq != reading.seq:
+            return None
+        self._goal = self._goal_reading = None
+        gate = AutoGate(self.settings)            # this goal frame's own gate: only its reading counts
+        gate.on_detection(np.asarray(reading.confidence, float), now=0.0)
+        return self._version(frame, gate.active(now=0.0))
+
     def run(self, service: Service) -> None:
+        def publish_goal(out: Frame | None) -> None:
+            if out is not None:
+                service.publish(keys.INPAINT_GOAL, out)
+
         service.subscribe(keys.CAMERA_IMAGE, Frame, lambda f: service.publish(keys.INPAINT_IMAGE, self.process(f)))
+        service.subscribe(keys.GOAL_IMAGE, Frame, lambda f: publish_goal(self.on_goal_image(f)))
         if self.settings.policy == "auto":
             service.subscribe(keys.DETECT_KEYPOINTS, Keypoints, self.on_detection)
+            service.subscribe(keys.DETECT_GOAL, Keypoints, lambda kp: publish_goal(self.on_goal_reading(kp)))
         service.run()

@@ -56,6 +56,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.checks import InvalidTimestep, check_timestep, finite_number  # noqa: F401 (one of its errors)
+
 PHASES = ("excite", "servo", "converged")
 
 
@@ -83,10 +85,6 @@ class InvalidVelocityLimit(ServoError):
     """q̇_max is not a positive finite number."""
 
 
-class InvalidTimestep(ServoError):
-    """Δt is not a positive finite number."""
-
-
 class InvalidExcitation(ServoError):
     """The excitation pattern cannot identify Ĵ (too short, or an amplitude out of range)."""
 
@@ -105,11 +103,6 @@ class InvalidShape(ServoError):
 
 class GoalNotSet(ServoError):
     """``step`` was called before ``set_goal``."""
-
-
-def _num(v: object) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) \
-        and bool(np.isfinite(v))  # type: ignore[arg-type]
 
 
 def _int(v: object) -> bool:
@@ -146,35 +139,34 @@ class ServoSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (_num(self.gain) and self.gain > 0):
+        if not (finite_number(self.gain) and self.gain > 0):
             raise InvalidGain(f"gain {self.gain!r} must be a positive number (1/s); try 2.0")
-        if not (_num(self.dt) and self.dt > 0):
-            raise InvalidTimestep(f"dt {self.dt!r} must be a positive number of seconds (1 / loop rate)")
+        check_timestep(self.dt)
         if self.gain * self.dt >= 1.0:
             raise InvalidGain(f"gain·dt = {self.gain * self.dt:.3g} must be < 1 or the loop overshoots every "
                               f"step; lower gain below {1.0 / self.dt:.3g}")
         if not (_int(self.window) and self.window >= 1):
             raise InvalidWindow(f"window {self.window!r} must be a positive int (pairs); try 10")
-        if not (_num(self.gamma) and 0 < self.gamma < 2):
+        if not (finite_number(self.gamma) and 0 < self.gamma < 2):
             raise InvalidGamma(f"gamma {self.gamma!r} must be in (0, 2) (normalised step); try 0.5")
-        if not (_num(self.damping) and self.damping >= 0):
+        if not (finite_number(self.damping) and self.damping >= 0):
             raise InvalidDamping(f"damping {self.damping!r} must be >= 0 (px/rad); try 10")
-        if not (_num(self.qdot_max) and self.qdot_max > 0):
+        if not (finite_number(self.qdot_max) and self.qdot_max > 0):
             raise InvalidVelocityLimit(f"qdot_max {self.qdot_max!r} must be a positive number (rad/s)")
         if not (_int(self.excite_steps) and self.excite_steps >= 2):
             raise InvalidExcitation(f"excite_steps {self.excite_steps!r} must be an int >= 2 per joint")
-        if not (_num(self.excite_amplitude) and 0 < self.excite_amplitude <= self.qdot_max):
+        if not (finite_number(self.excite_amplitude) and 0 < self.excite_amplitude <= self.qdot_max):
             raise InvalidExcitation(f"excite_amplitude {self.excite_amplitude!r} must be in (0, qdot_max = "
                                     f"{self.qdot_max}] rad/s")
-        if not (_num(self.min_excitation) and 0 < self.min_excitation <= 1):
+        if not (finite_number(self.min_excitation) and 0 < self.min_excitation <= 1):
             raise InvalidExcitation(f"min_excitation {self.min_excitation!r} must be in (0, 1]")
-        if not (_num(self.converge_px) and self.converge_px > 0):
+        if not (finite_number(self.converge_px) and self.converge_px > 0):
             raise InvalidThreshold(f"converge_px {self.converge_px!r} must be a positive number of px")
-        if not (_num(self.rearm_factor) and self.rearm_factor >= 1):
+        if not (finite_number(self.rearm_factor) and self.rearm_factor >= 1):
             raise InvalidThreshold(f"rearm_factor {self.rearm_factor!r} must be >= 1")
         if not (_int(self.stall_steps) and self.stall_steps >= 0):
             raise InvalidThreshold(f"stall_steps {self.stall_steps!r} must be an int >= 0 (0 disables re-excitation)")
-        if not (_num(self.stall_px) and self.stall_px >= self.converge_px):
+        if not (finite_number(self.stall_px) and self.stall_px >= self.converge_px):
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
             raise InvalidSeed(f"seed {self.seed!r} must be a non-negative int")

@@ -1,19 +1,28 @@
 """The servo service: ``track/keypoints`` + ``servo/goal`` → ``servo/command`` + ``servo/status``.
 
 Features are the profile's control keypoints, flattened p = [x0, y0, x1, y1, …]. The servo
-never reads ``robot/state``: the loop is encoder-free. When the newest tracked keypoints are
-older than ``stale_s`` the servo commands zero and reports phase ``hold``.
+never reads ``robot/state``: the loop is encoder-free. It never servos blind: it commands zero and
+reports phase ``hold``, with the reason on ``servo/status``, when
+
+* the newest tracked keypoints are older than ``stale_s`` (the chain has stopped);
+* fewer than ``min_measured`` control keypoints were *measured* (track status ``measured``, not a
+  prediction) in the last ``measured_within_s``: Ĵ (2K × N) needs at least ⌈N/2⌉ measured keypoints,
+  two rows each, to see all N joints, so that is the default;
+* a control keypoint is not visible (the tracker lost it past its coast bound).
+
+It resumes by itself on the first frame where none of these holds (Ĵ kept, a fresh data pair).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from common import keys
-from common.messages import JointCommand, Keypoints, MessageError, ServoStatus
+from common.messages import KP_MEASURED, JointCommand, Keypoints, MessageError, ServoStatus
 from common.profiles import Profile, get_profile
 from common.service import Service
 from services.servo.ibvs import AdaptiveIBVS, ServoSettings
@@ -24,11 +33,18 @@ class ServoServiceSettings(ServoSettings):
     profile: str = "panda-3j5kp"
     stale_s: float = 0.5
     watch_hz: float = 20.0
+    min_measured: int = 0            # control keypoints measured recently to servo; 0: ⌈active joints / 2⌉
+    measured_within_s: float = 0.5
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)
-        if self.stale_s <= 0 or self.watch_hz <= 0:
-            raise ValueError("--stale-s and --watch-hz must be positive")
+        profile = get_profile(self.profile)
+        if self.stale_s <= 0 or self.watch_hz <= 0 or self.measured_within_s <= 0:
+            raise ValueError("--stale-s, --watch-hz and --measured-within-s must be positive")
+        if self.min_measured == 0:
+            self.min_measured = math.ceil(len(profile.active) / 2)
+        if not 1 <= self.min_measured <= len(profile.control):
+            raise ValueError(f"--min-measured {self.min_measured}: use 1..{len(profile.control)} (the control "
+                             f"keypoints of {profile.name}), or 0 for ⌈active joints / 2⌉")
         parent = getattr(super(), "__post_init__", None)
         if parent is not None:
             parent()
@@ -52,6 +68,8 @@ class ServoStage:
         self.ibvs = AdaptiveIBVS(len(self.profile.active), n_features, settings)
         self.goal: np.ndarray | None = None
         self._last_track_t = 0.0
+        self._last_seq = 0
+        self._measured_at = np.full(len(self.profile.control), -np.inf)  # monotonic s of each control kp
         self._holding = False
         self._last_error_px = 0.0
 
@@ -68,14 +86,25 @@ class ServoStage:
     def on_track(self, service: Service, kp: Keypoints) -> None:
         if kp.kind != "track":
             raise MessageError(f"servo takes track keypoints, got kind {kp.kind!r}")
-        self._last_track_t = time.monotonic()
+        now = self._last_track_t = time.monotonic()
+        self._last_seq = kp.seq
+        if len(kp.status) == len(self.profile.markers):
+            self._measured_at[kp.status[list(self.profile.control)] == KP_MEASURED] = now
         if self.goal is None:
             return
+        fresh = int(np.sum(now - self._measured_at <= self.settings.measured_within_s))
         try:
             p = control_features(self.profile, kp)
         except MessageError as exc:
             self._hold(service, kp.seq, dict(kp.stamps), str(exc))
             return
+        if fresh < self.settings.min_measured:
+            self._hold(service, kp.seq, dict(kp.stamps),
+                       f"{fresh} of {len(self._measured_at)} control keypoints measured in the last "
+                       f"{self.settings.measured_within_s:g} s; {self.settings.min_measured} needed")
+            return
+        if self._holding:
+            service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
         step = self.ibvs.step(p)
         self._last_error_px = step.error_px
@@ -96,12 +125,16 @@ class ServoStage:
         service.publish(keys.SERVO_COMMAND, cmd)
         service.publish(keys.SERVO_STATUS, ServoStatus(seq=seq, stamps=dict(cmd.stamps), phase="hold",
                                                        error_px=self._last_error_px, cond=self.ibvs.cond,
-                                                       dq=qdot))
+                                                       dq=qdot, reason=why))
 
     def watch(self, service: Service) -> None:
-        """Hold when the tracked keypoints are stale."""
+        """Hold when the tracked keypoints are stale.
+
+        The hold carries the ``seq`` of the last frame the servo saw, and only its own stamp: it was not
+        caused by that frame, so it must not count as that frame's (late) end-to-end latency.
+        """
         if self.goal is not None and time.monotonic() - self._last_track_t > self.settings.stale_s:
-            self._hold(service, 0, {}, f"tracked keypoints older than {self.settings.stale_s} s")
+            self._hold(service, self._last_seq, {}, f"tracked keypoints older than {self.settings.stale_s} s")
 
     def run(self, service: Service) -> None:
         service.subscribe(keys.SERVO_GOAL, Keypoints, lambda kp: self.on_goal(service, kp))

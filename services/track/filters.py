@@ -58,6 +58,15 @@ applies unchanged; there is no substitute (3): a held keypoint does not move.
 
 A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
 first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
+
+**Bounded coast** (never report a guess as a keypoint). A keypoint whose last accepted measurement is
+more than ``max_coast_s`` old (n·Δt > max_coast_s, n frames since it), or whose coasting estimate lies
+outside the image (x ∉ [0, W), y ∉ [0, H), when the detections say the image size), is *lost*: it is
+reported not visible with NaN position (status ``KP_MISSING``, or ``KP_GATED`` when a detection was
+rejected), and its filter stops predicting. The gate (1, 2) still guards its re-acquisition: after the gap
+a detection must be confirmed by the next one, and is then taken as a fresh start (filter re-initialised).
+Substitutes and predictions therefore bridge short occlusions only; no estimate drifts without bound, or
+off the image, when perception is gone.
 """
 
 from __future__ import annotations
@@ -68,6 +77,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from common.checks import InvalidTimestep, check_timestep, finite_number, positive_number  # noqa: F401 (one of its errors)
 from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
 
 KALMAN_FILTERS = ("ukf", "kf", "ekf")
@@ -81,10 +91,6 @@ class TrackError(ValueError):
 
 class InvalidFilter(TrackError):
     """``filter`` names no known filter."""
-
-
-class InvalidTimestep(TrackError):
-    """``dt`` is not a positive finite number."""
 
 
 class InvalidGate(TrackError):
@@ -113,7 +119,8 @@ class TrackSettings:
     precision in P).
 
     ``min_confidence`` in [0, 1]: a detection less confident than this is treated as missing (every
-    mode). ``p0`` … ``kappa`` are unused by ``hold``.
+    mode). ``max_coast_s``: the longest a keypoint is predicted without a measurement before it is
+    reported missing (the bounded coast). ``p0`` … ``kappa`` are unused by ``hold``.
     """
 
     filter: str = "ukf"
@@ -127,42 +134,36 @@ class TrackSettings:
     kappa: float = 0.0
     reacquire_frames: int = 5
     min_confidence: float = 0.0
+    max_coast_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
             raise InvalidFilter(f"filter {self.filter!r} unknown; use one of {FILTERS}")
-        if not _positive(self.dt):
-            raise InvalidTimestep(f"dt {self.dt!r} must be a positive number of seconds (1 / loop rate)")
-        if not _positive(self.gate_px):
+        check_timestep(self.dt)
+        if not positive_number(self.max_coast_s):
+            raise InvalidGate(f"max_coast_s {self.max_coast_s!r} must be a positive number of seconds "
+                              "(about 1 s bridges an occlusion without servoing blind)")
+        if not positive_number(self.gate_px):
             raise InvalidGate(f"gate_px {self.gate_px!r} must be a positive number of pixels")
         if isinstance(self.reacquire_frames, bool) or not isinstance(self.reacquire_frames, int) \
                 or self.reacquire_frames < 2:
             raise InvalidGate(f"reacquire_frames {self.reacquire_frames!r} must be an int >= 2 "
                               "(1 would accept every outlier)")
-        if not (_finite_number(self.min_confidence) and 0.0 <= float(self.min_confidence) <= 1.0):
+        if not (finite_number(self.min_confidence) and 0.0 <= float(self.min_confidence) <= 1.0):
             raise InvalidGate(f"min_confidence {self.min_confidence!r} must be a number in [0, 1]")
         self.min_confidence = float(self.min_confidence)
         for name, n in (("p0", DIM_X), ("q", DIM_X), ("r", DIM_Z)):
             val = tuple(getattr(self, name))
-            if len(val) != n or not all(_positive(v) for v in val):
+            if len(val) != n or not all(positive_number(v) for v in val):
                 raise InvalidCovariance(f"{name} {val!r} must be {n} positive variances "
                                         f"(the diagonal of {name.upper()})")
             setattr(self, name, tuple(float(v) for v in val))
-        if not (_positive(self.alpha) and self.alpha <= 1.0):
+        if not (positive_number(self.alpha) and self.alpha <= 1.0):
             raise InvalidSigmaPoints(f"alpha {self.alpha!r} must be in (0, 1]; 0.1 is a safe choice")
         if not (np.isfinite(self.beta) and self.beta >= 0):
             raise InvalidSigmaPoints(f"beta {self.beta!r} must be >= 0; 2 is optimal for Gaussians")
         if not (np.isfinite(self.kappa) and self.kappa > -DIM_X):
             raise InvalidSigmaPoints(f"kappa {self.kappa!r} must be > -{DIM_X}; 0 or {3 - DIM_X} are usual")
-
-
-def _finite_number(v: object) -> bool:
-    return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) \
-        and bool(np.isfinite(v))  # type: ignore[arg-type]
-
-
-def _positive(v: object) -> bool:
-    return _finite_number(v) and float(v) > 0  # type: ignore[arg-type]
 
 
 def transition_matrix(dt: float) -> np.ndarray:
@@ -294,8 +295,8 @@ class TrackResult:
     """One frame's tracker output for K keypoints.
 
     ``xy`` (K, 2) px and ``velocity`` (K, 2) px/s: the posterior estimates (NaN for a keypoint never
-    seen); ``status`` (K,) uint8, one of KP_MEASURED / KP_PREDICTED / KP_GATED / KP_MISSING;
-    ``visible`` (K,) bool, False only for a keypoint never seen.
+    seen or lost); ``status`` (K,) uint8, one of KP_MEASURED / KP_PREDICTED / KP_GATED / KP_MISSING;
+    ``visible`` (K,) bool, False for a keypoint never seen or lost (past the coast bound).
     """
 
     xy: np.ndarray
@@ -326,10 +327,13 @@ class KeypointTracker:
         self._age = np.zeros(k, int)                  # frames since the last accepted position
         self._last_raw = np.full((k, 2), np.nan)      # previous frame's detection (NaN if none)
         self._gated_run = np.zeros(k, int)            # consecutive self-consistent gated detections
+        self._lost = np.zeros(k, bool)                # seen, but past the coast bound (reported missing)
 
-    def update(self, xy: np.ndarray, visible: np.ndarray, confidence: np.ndarray | None = None) -> TrackResult:
-        """Advance every filter one frame with detections ``xy`` (K, 2) px, flags ``visible`` (K,) and
-        ``confidence`` (K,) in [0, 1] (None: all confident)."""
+    def update(self, xy: np.ndarray, visible: np.ndarray, confidence: np.ndarray | None = None,
+               image_wh: tuple[int, int] | None = None) -> TrackResult:
+        """Advance every filter one frame with detections ``xy`` (K, 2) px, flags ``visible`` (K,),
+        ``confidence`` (K,) in [0, 1] (None: all confident) and the image size ``(W, H)`` px (None:
+        unknown, no image bound)."""
         xy = np.asarray(xy, float)
         visible = np.asarray(visible)
         if xy.shape != (self.n, 2) or visible.shape != (self.n,):
@@ -345,7 +349,7 @@ class KeypointTracker:
         k = self.n
         status = np.full(k, KP_MISSING, np.uint8)
         prior = np.full((k, DIM_X), np.nan)
-        for i in np.flatnonzero(self._seen):
+        for i in np.flatnonzero(self._seen & ~self._lost):
             prior[i] = self._filters[i].predict()
         self._age[self._seen] += 1
 
@@ -385,7 +389,7 @@ class KeypointTracker:
             else:
                 status[i] = KP_GATED
 
-        substitute = self._seen & (status != KP_MEASURED)
+        substitute = self._seen & ~self._lost & (status != KP_MEASURED)
         for i in np.flatnonzero(substitute):
             if self._filters[i].substitutes:
                 v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas)
@@ -396,14 +400,28 @@ class KeypointTracker:
                 status[i] = KP_PREDICTED
 
         self._last_raw = np.where(visible[:, None], xy, np.nan)
+        self._lose_coasting(status, image_wh)
         out_xy = np.full((k, 2), np.nan)
         out_v = np.full((k, 2), np.nan)
-        for i in np.flatnonzero(self._seen):
+        shown = self._seen & ~self._lost
+        for i in np.flatnonzero(shown):
             st = self._filters[i].x
             out_xy[i], out_v[i] = st[:2], st[2:4]
-        return TrackResult(xy=out_xy, velocity=out_v, status=status, visible=self._seen.copy())
+        return TrackResult(xy=out_xy, velocity=out_v, status=status, visible=shown)
+
+    def _lose_coasting(self, status: np.ndarray, image_wh: tuple[int, int] | None) -> None:
+        """Mark lost every unmeasured keypoint past the coast bound or off the image (predicted → missing)."""
+        s = self.settings
+        for i in np.flatnonzero(self._seen & (status != KP_MEASURED)):
+            x, y = self._filters[i].x[:2]
+            off_image = image_wh is not None and not (0.0 <= x < image_wh[0] and 0.0 <= y < image_wh[1])
+            if self._lost[i] or self._age[i] * s.dt > s.max_coast_s or off_image:
+                self._lost[i] = True
+                if status[i] == KP_PREDICTED:
+                    status[i] = KP_MISSING
 
     def _accept(self, i: int, z: np.ndarray) -> None:
+        self._lost[i] = False
         self._last_acc[i] = z
         self._age[i] = 0
         self._gated_run[i] = 0

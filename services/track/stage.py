@@ -37,9 +37,9 @@ class TrackStage:
         if camera_restarted(kp.seq, self._last_seq):  # a new stream: the filters start over
             self.tracker.reset()
         self._last_seq = kp.seq
-        res = self.tracker.update(kp.xy, kp.visible, kp.confidence)
+        res = self.tracker.update(kp.xy, kp.visible, kp.confidence, image_wh=kp.image_size)
         out = Keypoints(seq=kp.seq, stamps=dict(kp.stamps), kind="track", xy=res.xy, visible=res.visible,
-                        confidence=kp.confidence, status=res.status)
+                        confidence=kp.confidence, status=res.status, image_size=kp.image_size)
         out.stamp("track")
         return out
 
