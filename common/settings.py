@@ -68,6 +68,17 @@ def load_config(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"--config {p}: cannot parse: {exc}") from None
 
 
+def parse_settings(prog: str, description: str, cls: type, argv: list[str] | None) -> Any:
+    """``cls`` from the command line (``--config FILE`` and one flag per field), or exit 2 with one line."""
+    parser = ArgumentParser(prog=prog, description=description)
+    add_settings_args(parser, cls)
+    args = parser.parse_args(argv)
+    try:
+        return settings_from_namespace(args, cls)
+    except ValueError as exc:
+        parser.exit(2, f"{prog}: error: {exc}\n")
+
+
 def settings_from_namespace(args: argparse.Namespace, cls: type) -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
     values: dict[str, Any] = {}

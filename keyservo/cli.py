@@ -7,7 +7,7 @@ import json
 import sys
 
 from common.service import add_service_args
-from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.settings import ArgumentParser, parse_settings
 
 SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")
 COMMANDS = {
@@ -25,6 +25,9 @@ COMMANDS = {
     "train": "train detector | marker-inpainter | inpainter",
     "eval": "eval detector: accuracy on fresh marker-free renders",
     "ablation": "the occlusion ablation: occluded sequences and their twins through every pipeline, scored",
+    "models": "which weight files are found, and from where",
+    "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
+    "check": "check driver: the conformance check a real arm driver must pass",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -50,13 +53,7 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
     from keyservo.rig.up import UpSettings, run_up
 
     prog = "keyservo demo" if demo else "keyservo up"
-    parser = ArgumentParser(prog=prog, description=COMMANDS["demo" if demo else "up"])
-    add_settings_args(parser, UpSettings)
-    args = parser.parse_args(argv)
-    try:
-        settings = settings_from_namespace(args, UpSettings)
-    except ValueError as exc:
-        parser.exit(2, f"{prog}: error: {exc}\n")
+    settings = parse_settings(prog, COMMANDS["demo" if demo else "up"], UpSettings, argv)
     try:
         run_dir = run_up(settings)
     except PipelineError as exc:
@@ -119,6 +116,9 @@ HANDLERS = {
     "train": _sub("train", TRAINERS),
     "eval": _sub("eval", EVALUATORS),
     "ablation": _module_main("keyservo.evaluate.ablation"),
+    "models": _module_main("keyservo.deploy.models"),
+    "secure": _module_main("keyservo.deploy.secure"),
+    "check": _module_main("keyservo.deploy.check"),
 }
 
 

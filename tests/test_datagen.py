@@ -185,9 +185,7 @@ def test_a_run_killed_mid_frame_leaves_no_half_frame(tmp_path, monkeypatch):
 def test_other_settings_error_names_the_setting(tmp_path, capsys):
     out = tmp_path / "dg"
     run_datagen(_settings(out, frames=2))
-    with pytest.raises(SystemExit) as e:
-        datagen.main([*FAST, "--frames", "2", "--out", str(out), "--seed", "7"])
-    assert e.value.code == 2
+    assert datagen.main([*FAST, "--frames", "2", "--out", str(out), "--seed", "7"]) == 2
     err = capsys.readouterr().err
     assert "seed" in err and "new --out" in err and err.count("\n") == 1
 

@@ -40,7 +40,7 @@ from common.dataset import (
     write_label,
 )
 from common.profiles import get_profile
-from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.settings import parse_settings
 from keyservo.data.errors import DatagenError
 from keyservo.data.labels import (
     ARUCO_QUAD_SHARE,
@@ -422,19 +422,14 @@ def format_summary(s: DatagenSettings, summary: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = ArgumentParser(prog="keyservo datagen", description=__doc__.splitlines()[0])
-    add_settings_args(parser, DatagenSettings)
-    args = parser.parse_args(argv)
-    try:
-        settings = settings_from_namespace(args, DatagenSettings)
-    except ValueError as exc:
-        parser.exit(2, f"keyservo datagen: error: {exc}\n")
+    settings = parse_settings("keyservo datagen", __doc__.splitlines()[0], DatagenSettings, argv)
     from common.scene import SceneError
 
     try:
         summary = run_datagen(settings)
     except (DatagenError, DatasetError, SceneError) as exc:
-        parser.exit(2, f"keyservo datagen: error: {exc}\n")
+        print(f"keyservo datagen: error: {exc}", file=sys.stderr)
+        return 2
     print(format_summary(settings, summary))
     return 0
 

@@ -35,7 +35,7 @@ from common.mcap_io import McapRecorder, read_messages
 from common.messages import Frame, Keypoints
 from common.metrics import keypoint_metrics
 from common.profiles import get_profile
-from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.settings import parse_settings
 from keyservo.evaluate.score import reported
 
 # pipeline → (its detections: the clean detector on the occluded frame, on the inpainted frame, or the
@@ -309,14 +309,12 @@ def format_table(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = ArgumentParser(prog="keyservo ablation", description=__doc__.splitlines()[0])
-    add_settings_args(parser, AblationSettings)
-    args = parser.parse_args(argv)
+    settings = parse_settings("keyservo ablation", __doc__.splitlines()[0], AblationSettings, argv)
     try:
-        settings = settings_from_namespace(args, AblationSettings)
         result = run_ablation(settings)
     except ValueError as exc:
-        parser.exit(2, f"keyservo ablation: error: {exc}\n")
+        print(f"keyservo ablation: error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(result, indent=1) if settings.json else format_table(result))
     return 0
 

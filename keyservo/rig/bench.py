@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from common import keys
 from common.messages import JointCommand, Keypoints
 from common.metrics import latency_ms
-from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.settings import parse_settings
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
 from keyservo.rig.goal import GoalClient
 from keyservo.rig.pipeline import Pipeline
@@ -156,14 +156,12 @@ def format_table(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = ArgumentParser(prog="keyservo bench", description=__doc__.splitlines()[0])
-    add_settings_args(parser, BenchSettings)
-    args = parser.parse_args(argv)
+    b = parse_settings("keyservo bench", __doc__.splitlines()[0], BenchSettings, argv)
     try:
-        b = settings_from_namespace(args, BenchSettings)
         UpSettings(profile=b.profile, detector=b.detector)
     except ValueError as exc:
-        parser.exit(2, f"keyservo bench: error: {exc}\n")
+        print(f"keyservo bench: error: {exc}", file=sys.stderr)
+        return 2
     result = run_bench(b)
     print(json.dumps(result, indent=2) if b.json else format_table(result))
     return 0
