@@ -1,7 +1,10 @@
 # The pipeline spread over containers around one Zenoh router.
 #   docker compose up            # every service, recorder included
-# Each service joins the router as a peer; put inpaint on a GPU host by running only it there with
-#   keyservo run inpaint --connect tcp/<router-host>:7447
+# Each service joins the router as a peer. The image's torch is the CPU build, so inpaint runs with --device cpu
+# and reserves no GPU. To put inpaint on a GPU host: build the image there with a CUDA torch
+# (docker build --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cuXXX -t keyservo:gpu .) and run only it:
+#   docker run --gpus all keyservo:gpu keyservo run inpaint --device cuda --connect tcp/<router-host>:7447
+# tests/test_compose.py runs every command below for real (router on loopback) and checks the router's tag.
 x-service: &service
   image: keyservo:latest
   build: .
@@ -10,7 +13,7 @@ x-service: &service
 
 services:
   router:
-    image: eclipse/zenoh:1.0.0
+    image: eclipse/zenoh:1.10.2        # the eclipse-zenoh version the Python services use
     command: ["--listen", "tcp/0.0.0.0:7447"]
     ports: ["7447:7447"]
 
@@ -25,14 +28,7 @@ services:
 
   inpaint:
     <<: *service
-    command: ["keyservo", "run", "inpaint", "--connect", "tcp/router:7447"]
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
+    command: ["keyservo", "run", "inpaint", "--connect", "tcp/router:7447", "--device", "cpu"]
 
   detect:
     <<: *service

@@ -25,10 +25,22 @@ derivative with the translational site Jacobian (``mj_jacSite``) on the active j
 
     ∂(u, v)/∂q = [[f/Z, 0, −f X/Z²], [0, f/Z, −f Y/Z²]] · F Rᵀ · J_site(q)
 
-Rendering: ``mujoco.Renderer`` (``MUJOCO_GL=egl`` for headless), no shadows, reflections,
-skybox, fog or MSAA; the image comes back BGR like OpenCV's. The background is black (nothing
-but the arm and its plates is drawn) or ``clutter``; visual-only occluders
+Rendering: ``mujoco.Renderer`` (``MUJOCO_GL=egl`` for headless), no reflections, skybox, fog or
+MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
+Backgrounds (:func:`check_background`): ``black`` (nothing but the arm and its plates is drawn),
+``clutter`` (a textured backdrop and shapes), ``room`` (the randomised scene of :mod:`common.room`,
+drawn from ``default_rng([seed, ROOM_SALT])``), or an image (a file ``PATH``, or ``skimage:NAME``)
+on a wall behind the arm and, darker, on the floor. Visual-only occluders
 (:mod:`common.scene_objects`) can stand between the camera and the arm.
+
+Camera offset (:func:`offset_camera`): ``(DX, DY, DZ, ROLL, PITCH, YAW)`` in metres and degrees, in
+the camera's own OpenCV axes (x right, y down, z forward). With ``C = R F`` those axes as columns::
+
+    o' = o + C (DX, DY, DZ),      C' = C · R_y(YAW) · R_x(PITCH) · R_z(ROLL)
+
+so +YAW pans right, +PITCH tilts up and +ROLL turns the camera's right edge down, each about the
+camera's own (moved) axes. The world (arm, occluders, backdrop) stays where it is; the truth, the
+Jacobian and the intrinsics read the live camera (``data.cam_xpos``, ``cam_xmat``, ``model.cam_fovy``).
 """
 
 from __future__ import annotations
@@ -38,6 +50,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import mujoco
@@ -54,8 +67,25 @@ from common.scene_objects import (
     occluder_pose,
     random_colour,
 )
+from common.scene_options import (  # noqa: F401  (re-exported: every command checks its options here)
+    BACKGROUNDS,
+    NO_OFFSET,
+    SKIMAGE_PREFIX,
+    BackgroundError,
+    CameraOffsetError,
+    SceneError,
+    background_image,
+    background_kind,
+    check_background,
+    offset_camera,
+    parse_camera_offset,
+)
 
-BACKGROUNDS = ("black", "clutter")
+if TYPE_CHECKING:
+    from common.envelope import ArmEnvelope
+    from common.room import RoomRanges, SceneRandomizer
+
+ROOM_SALT = 17                                # the room of seed s is drawn from default_rng([s, ROOM_SALT])
 OCCLUDERS = ("none", "small", "large", "moving")
 
 CAMERA_NAME = "cam"
@@ -76,30 +106,30 @@ HEADLIGHT = (0.25, 0.45, 0.0)       # MuJoCo's camera headlight
 _PANDA_ASSETS = ("envs", "assets", "kitchen_franka", "franka_assets")
 
 
-class SceneError(ValueError):
-    """Bad scene settings, a bad argument to a :class:`Scene` method, or no goal found."""
-
-
 @dataclass(frozen=True)
 class SceneSettings:
     profile: str = "panda-3j5kp"
     width: int = 480
     height: int = 480
     markers: bool = True        # ArUco plates on (data collection) or off (run time); sites stay
-    background: str = "black"   # "black", or "clutter": a textured backdrop and distractor shapes behind the arm
+    background: str = "black"   # black | clutter | room | skimage:NAME | PATH (check_background)
     light_scale: float = 1.0    # multiplies every light's ambient, diffuse and specular colour
     occluder: str = "none"      # "none", or a set of visual-only occluders: "small", "large", "moving"
     occluder_pool: int = 0      # extra hidden occluders that :meth:`Scene.randomize_occluders` places (datagen)
-    seed: int = 0               # for the randomised scene options (the clutter)
+    seed: int = 0               # the clutter layout and the room (ROOM_SALT)
     mesh_reduction: float = 0.8  # share of the Panda's visual-mesh triangles removed (0 = the original meshes)
+    camera_offset: tuple[float, ...] = NO_OFFSET   # DX, DY, DZ (m), ROLL, PITCH, YAW (deg): offset_camera
+    camera_jitter: bool = False   # Scene.randomize draws the camera's pose and fov (common.room)
+    light_jitter: bool = False    # Scene.randomize draws 1..4 lights and shadows (always so for "room")
+    material_jitter: bool = False  # Scene.randomize draws the arm's tint and specularity
 
     def __post_init__(self) -> None:
         get_profile(self.profile)   # ProfileError (a ValueError) names the valid ones
         if not (isinstance(self.width, int) and isinstance(self.height, int)) or \
                 not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
             raise SceneError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
-        if self.background not in BACKGROUNDS:
-            raise SceneError(f"background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        check_background(self.background)
+        object.__setattr__(self, "camera_offset", parse_camera_offset(self.camera_offset))
         if self.occluder not in OCCLUDERS:
             raise SceneError(f"occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
         if not (isinstance(self.occluder_pool, int) and 0 <= self.occluder_pool <= 16):
@@ -108,6 +138,12 @@ class SceneSettings:
             raise SceneError(f"mesh_reduction must be in [0, 1), got {self.mesh_reduction}")
         if not (math.isfinite(self.light_scale) and self.light_scale >= 0):
             raise SceneError(f"light_scale must be a finite number >= 0, got {self.light_scale}")
+
+    @property
+    def randomized(self) -> bool:
+        """Whether :meth:`Scene.randomize` has anything to draw."""
+        return background_kind(self.background) == "room" or self.camera_jitter or self.light_jitter or \
+            self.material_jitter
 
 
 # --------------------------------------------------------------------------------------------- model
@@ -303,7 +339,13 @@ def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1], rgba=[0, 0, 0, 0],
                    contype=1, conaffinity=1, group=COLLISION_GROUP)
     cam = profile.camera
-    world.add_camera(name=CAMERA_NAME, pos=list(cam.pos), quat=_camera_quat(cam).tolist(), fovy=cam.fovy)
+    if settings.camera_offset == NO_OFFSET:
+        world.add_camera(name=CAMERA_NAME, pos=list(cam.pos), quat=_camera_quat(cam).tolist(), fovy=cam.fovy)
+    else:
+        pos, rot = offset_camera(np.asarray(cam.pos, float), _camera_axes(cam), settings.camera_offset)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, rot.ravel())
+        world.add_camera(name=CAMERA_NAME, pos=pos.tolist(), quat=quat.tolist(), fovy=cam.fovy)
     s = settings.light_scale
     for name, pos, direction, (amb, dif, spe) in (("key", [1.0, -2.0, 3.0], [-0.35, 0.6, -0.7], KEY_LIGHT),
                                                    ("fill", [-1.0, -2.0, 0.5], [0.5, 0.8, 0.2], FILL_LIGHT)):
@@ -320,7 +362,25 @@ def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
     _add_occluders(spec, settings, frame)
     if settings.background == "clutter":
         _add_clutter(spec, settings, frame)
+    _add_random_slots(spec, settings)
     return spec
+
+
+def _add_random_slots(spec: mujoco.MjSpec, settings: SceneSettings) -> None:
+    """The elements a randomised or image background edits in place after compiling (:mod:`common.room`)."""
+    kind = background_kind(settings.background)
+    if not (settings.randomized or kind == "image"):
+        return
+    from common import room
+
+    if kind == "room":
+        room.add_room_slots(spec)
+    if kind == "image":
+        room.add_backdrop_slots(spec, BACKGROUND_GROUP)
+    if kind == "room" or settings.light_jitter:
+        room.add_light_slots(spec)
+    if settings.material_jitter:
+        room.add_arm_materials(spec, ARM_VISUAL_GROUP)
 
 
 def joint_addresses(model: mujoco.MjModel, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -378,7 +438,21 @@ class Scene:
                                for i in range(settings.occluder_pool)], np.intp)
         self._rgb = np.zeros((settings.height, settings.width, 3), np.uint8)
         self._jacp = np.zeros((3, self.model.nv))
+        self.shadows = False                    # the renderer's shadow flag (a random draw may set it)
+        self._camera_moved = settings.camera_offset != NO_OFFSET
+        self._envelope: ArmEnvelope | None = None
+        self._randomizer: SceneRandomizer | None = None
         self.set_q(p.home)
+        kind = background_kind(settings.background)
+        if kind == "image":
+            from common.room import place_backdrop
+            place_backdrop(self, background_image(settings.background))
+        if settings.randomized:
+            from common.room import SceneRandomizer
+            self._randomizer = SceneRandomizer(self, room=kind == "room",
+                                               lights=kind == "room" or settings.light_jitter,
+                                               camera=settings.camera_jitter, material=settings.material_jitter)
+            self.randomize(np.random.default_rng([settings.seed, ROOM_SALT]))
 
     # ---- lifecycle
     def close(self) -> None:
@@ -428,7 +502,7 @@ class Scene:
         """
         if not len(self._pool):
             raise SceneError("this scene has no occluder pool; build it with SceneSettings(occluder_pool=N)")
-        cam, (w_img, h_img) = self.camera_frame, (self.settings.width, self.settings.height)
+        cam, (w_img, h_img) = self.live_camera_frame(), (self.settings.width, self.settings.height)
         n = int(rng.integers(1, len(self._pool) + 1))
         anchors = np.atleast_2d(np.asarray(anchors_px, float))
         for k, gid in enumerate(self._pool):
@@ -448,7 +522,57 @@ class Scene:
         mujoco.mj_kinematics(self.model, self.data)
         return n
 
+    # ---- randomised scene
+    def randomize(self, rng: np.random.Generator, ranges: RoomRanges | None = None) -> dict[str, Any]:
+        """Draw a new random scene from ``rng`` and apply it in place (:mod:`common.room`); returns its summary.
+
+        What is drawn follows the settings: the room (background ``room``), lights (``room`` or
+        ``light_jitter``), the camera (``camera_jitter``), the arm's material (``material_jitter``).
+        ``ranges``: a :class:`common.room.RoomRanges` (default: its defaults).
+        """
+        if self._randomizer is None:
+            raise SceneError("nothing to randomise: build the scene with background='room' or camera_jitter, "
+                             "light_jitter or material_jitter")
+        from common.room import DEFAULT_RANGES
+        draw = self._randomizer.draw(rng, ranges or DEFAULT_RANGES)
+        self._randomizer.apply(draw)
+        self._camera_moved = self._camera_moved or draw.camera is not None
+        return draw.summary()
+
+    def arm_envelope(self) -> ArmEnvelope:
+        """The arm's envelope (:class:`common.envelope.ArmEnvelope`), computed once per scene."""
+        if self._envelope is None:
+            from common.envelope import ArmEnvelope
+            self._envelope = ArmEnvelope.of(self)
+        return self._envelope
+
+    def upload_textures(self, texture_ids: list[int]) -> None:
+        """Push edited ``model.tex_data`` to the GPU, and the materials' texture ids and tiling, which the
+        render context copies when it is made (a renderer not made yet reads the model when it is)."""
+        r = self._renderer
+        if r is None:
+            return
+        ctx, m = r._mjr_context, self.model
+        ctx.mat_texid[:m.mat_texid.size] = m.mat_texid.ravel()
+        ctx.mat_texrepeat[:m.mat_texrepeat.size] = m.mat_texrepeat.ravel()
+        ctx.mat_texuniform[:m.nmat] = m.mat_texuniform
+        if texture_ids and getattr(r, "_gl_context", None) is not None:
+            r._gl_context.make_current()
+        for tid in texture_ids:
+            mujoco.mjr_uploadTexture(m, ctx, int(tid))
+
     # ---- camera
+    @property
+    def camera_id(self) -> int:
+        return int(self._cam)
+
+    def live_camera_frame(self) -> CameraFrame:
+        """The camera as it is now (offset or jittered): its pose, focal length and image size."""
+        if not self._camera_moved:
+            return self.camera_frame
+        return CameraFrame(self.data.cam_xpos[self._cam].copy(), self.data.cam_xmat[self._cam].reshape(3, 3).copy(),
+                           self.focal_px, self.settings.width, self.settings.height)
+
     @property
     def focal_px(self) -> float:
         return 0.5 * self.settings.height / math.tan(math.radians(self.model.cam_fovy[self._cam]) / 2)
@@ -496,8 +620,9 @@ class Scene:
         to_cam = self.data.cam_xpos[self._cam] - self.data.site_xpos[self._site]
         return np.einsum("ij,ij->i", normals, to_cam) / np.linalg.norm(to_cam, axis=1)
 
-    def marker_occluded(self) -> np.ndarray:
-        """(K,) bool: the arm's visual geometry hides a plate's centre or a corner from the camera."""
+    def marker_occluded(self, *, background: bool = False) -> np.ndarray:
+        """(K,) bool: the arm's visual geometry (with ``background``, also the backdrop, room and
+        clutter geoms) hides a plate's centre or a corner from the camera."""
         origin = self.data.cam_xpos[self._cam].copy()
         rots = self.data.site_xmat[self._site].reshape(-1, 3, 3)
         pts = self.data.site_xpos[self._site][:, None, :] + np.einsum("kij,kcj->kci", rots, self._plate_corners)
@@ -508,6 +633,7 @@ class Scene:
         geom = np.full(len(vec), -1, np.int32)
         group = np.zeros(6, np.uint8)
         group[ARM_VISUAL_GROUP] = 1
+        group[BACKGROUND_GROUP] = int(background)
         mujoco.mj_multiRay(self.model, self.data, origin, vec.ravel(), group, 1, -1, geom, hit, None,
                            len(vec), float(dist.max() + 1.0))
         blocked = (hit >= 0) & (hit < dist - 1e-4)
@@ -543,6 +669,7 @@ class Scene:
             for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
                          mujoco.mjtRndFlag.mjRND_SKYBOX, mujoco.mjtRndFlag.mjRND_FOG, mujoco.mjtRndFlag.mjRND_HAZE):
                 flags[flag] = 0
+        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
         self._option.geomgroup[MARKER_GROUP] = int(show)
         self._option.geomgroup[OCCLUDER_GROUP] = int(occluders)
         self._renderer.update_scene(self.data, self._cam, self._option)

@@ -6,7 +6,9 @@ store the newest payload of a key (a payload replaced before it was read is coun
 all decoding and processing run on one thread in :meth:`Service.run`, so stage code needs no
 locks. A payload that does not decode is counted as bad and warned about at a limited rate; it
 never stops the service. The counters answer Zenoh queries on ``keyservo/<rig>/stats/<name>``
-as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly.
+as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly. With ``--secure DIR`` a service
+presents the certificate named after itself (``DIR/<name>.crt``), so the router grants it its own
+keys only.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import zenoh
@@ -27,7 +29,7 @@ import zenoh
 from common import keys
 from common.messages import Message, MessageError
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
-from common.zenoh_session import ZenohSettings, add_zenoh_args, open_session, settings_from_args
+from common.zenoh_session import LinkError, ZenohSettings, add_zenoh_args, open_session, settings_from_args
 
 
 @dataclass
@@ -79,7 +81,7 @@ class ServiceOptions:
 def add_service_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default=keys.DEFAULT_RIG, help="rig name in keyservo/<rig>/... (default sim0)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    add_zenoh_args(parser)
+    add_zenoh_args(parser, secure=True)
 
 
 def options_from_args(args: argparse.Namespace) -> ServiceOptions:
@@ -102,10 +104,15 @@ class Service:
         self._publishers: dict[str, zenoh.Publisher] = {}
 
     # -- lifecycle -----------------------------------------------------------------------------
+    def session_settings(self) -> ZenohSettings:
+        """The network settings; in secure mode the service presents the certificate named after itself."""
+        zs = self.options.zenoh
+        return replace(zs, identity=self.name) if zs.secure and not zs.identity else zs
+
     def __enter__(self) -> Service:
         logging.basicConfig(level=self.options.log_level, stream=sys.stderr,
                             format="%(asctime)s %(name)s %(levelname)s %(message)s")
-        self._session = open_session(self.options.zenoh)
+        self._session = open_session(self.session_settings())
         self._resources.append(self._session.liveliness().declare_token(keys.alive(self.rig, self.name)))
         self._resources.append(self._session.declare_queryable(keys.stats(self.rig, self.name), self._answer_stats))
         if threading.current_thread() is threading.main_thread():
@@ -255,6 +262,9 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
         stage = spec.build(settings)
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"keyservo run {spec.name}: error: {exc}")
-    with Service(spec.name, options) as service:
-        stage.run(service)
+    try:
+        with Service(spec.name, options) as service:
+            stage.run(service)
+    except LinkError as exc:  # no router, or a certificate or endpoint the router refuses: one line
+        sys.exit(f"keyservo run {spec.name}: error: {exc}")
     return 0

@@ -5,6 +5,13 @@ As in zenoh-python's examples, one place defines the network options of every pr
 Multicast scouting is off unless ``--scout`` is given: explicit endpoints make a network
 deterministic (tests, ``keyservo up``); gossip still lets peers that share one endpoint find
 each other.
+
+Secure mode (``--secure DIR``, a ``keyservo secure init`` folder): every link is mutual TLS
+(``tls/HOST:PORT``) with the certificate of the program's identity (a service's name, ``operator``,
+``recorder``; a router uses ``router`` and enforces the folder's access-control policy). A secure
+program other than the router is a client of that router, so no message reaches a service without
+passing the policy. A session that cannot open or connect raises :class:`LinkError` with one line
+that says why (:mod:`common.tls`).
 """
 
 from __future__ import annotations
@@ -17,7 +24,10 @@ from pathlib import Path
 
 import zenoh
 
+from common.tls import LinkError, SecureFolder
+
 MODES = ("peer", "client", "router")
+ROUTER_IDENTITY = "router"
 
 
 @dataclass(frozen=True)
@@ -27,6 +37,8 @@ class ZenohSettings:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     scout: bool = False
+    secure: str | None = None   # a `keyservo secure init` folder: mutual TLS and the access policy
+    identity: str = ""          # whose certificate a secure client presents (a router presents "router")
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -36,6 +48,24 @@ class ZenohSettings:
                 raise ValueError(f"endpoint {ep!r} must look like tcp/127.0.0.1:7447")
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise ValueError(f"--zenoh-config {self.config_file}: no such file")
+        if self.secure is not None:
+            self._check_secure()
+
+    def _check_secure(self) -> None:
+        if not Path(self.secure).is_dir():
+            raise ValueError(f"--secure {self.secure}: no such folder; "
+                             f"make it with `keyservo secure init {self.secure}`")
+        if self.mode == "peer":
+            raise ValueError("--secure: a secure program is a client of the secure router, which enforces the "
+                             "policy; use --mode client (the default with --secure), not --mode peer")
+        for ep in (*self.connect, *self.listen):
+            if not ep.startswith("tls/"):
+                raise ValueError(f"--secure speaks TLS only: use tls/{ep.partition('/')[2]} instead of {ep}")
+
+    @property
+    def identity_name(self) -> str:
+        """The certificate a secure session presents: the router's, or the program's identity."""
+        return ROUTER_IDENTITY if self.mode == "router" else self.identity
 
     def to_args(self) -> list[str]:
         """The CLI arguments that rebuild these settings in a child process."""
@@ -48,26 +78,49 @@ class ZenohSettings:
             out += ["--zenoh-config", self.config_file]
         if self.scout:
             out.append("--scout")
+        if self.secure:
+            out += ["--secure", self.secure]
         return out
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+def add_zenoh_args(parser: argparse.ArgumentParser, *, secure: bool = False) -> None:
+    """The shared network options; ``secure``: also ``--secure DIR`` (for programs that know their identity)."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", default="peer", choices=MODES, help="zenoh session mode (default peer)")
+    g.add_argument("--mode", default=None, choices=MODES,
+                   help="zenoh session mode (default peer; client with --secure)")
     g.add_argument("--connect", "-e", action="append", default=[], metavar="EP",
                    help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
     g.add_argument("--listen", "-l", action="append", default=[], metavar="EP",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
     g.add_argument("--scout", action="store_true", help="enable multicast scouting (off by default)")
+    if secure:
+        g.add_argument("--secure", default=None, metavar="DIR",
+                       help="mutual TLS with the certificates of a `keyservo secure init DIR` folder")
 
 
-def settings_from_args(args: argparse.Namespace) -> ZenohSettings:
-    return ZenohSettings(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
-                         config_file=args.zenoh_config, scout=args.scout)
+def settings_from_args(args: argparse.Namespace, identity: str = "") -> ZenohSettings:
+    """The settings the shared options name; ``identity``: whose certificate a secure client presents."""
+    secure = getattr(args, "secure", None)
+    mode = args.mode or ("client" if secure else "peer")
+    return ZenohSettings(mode=mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                         config_file=args.zenoh_config, scout=args.scout, secure=secure, identity=identity)
+
+
+def _tls_keys(s: ZenohSettings) -> dict[str, object]:
+    """``transport/link/tls`` for a secure session: our CA, mutual TLS, the identity's certificate."""
+    folder, ident = SecureFolder(Path(s.secure).resolve()), s.identity_name
+    tls: dict[str, object] = {"root_ca_certificate": str(folder.ca), "enable_mtls": True,
+                              "verify_name_on_connect": True,
+                              "connect_private_key": str(folder.key(ident)),
+                              "connect_certificate": str(folder.cert(ident))}
+    if s.mode == "router":
+        tls.update(listen_private_key=str(folder.key(ident)), listen_certificate=str(folder.cert(ident)))
+    return tls
 
 
 def make_config(s: ZenohSettings) -> zenoh.Config:
+    """The zenoh config of ``s``; in secure mode the TLS keys and, for a router, the folder's policy."""
     conf = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(s.mode))
     if s.connect:
@@ -75,12 +128,68 @@ def make_config(s: ZenohSettings) -> zenoh.Config:
     if s.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(s.scout))
+    if s.secure:
+        for name, value in _tls_keys(s).items():
+            conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+        if s.mode == "router":
+            conf.insert_json5("access_control", json.dumps(SecureFolder(Path(s.secure)).access_control()))
     return conf
 
 
+def _explain(s: ZenohSettings, detail: str) -> str:
+    """Why ``s`` could not connect: the first endpoint whose probe names a fault, else zenoh's own words."""
+    from common.tls import diagnose
+
+    folder = SecureFolder(Path(s.secure)) if s.secure else None
+    for ep in s.connect:
+        why = diagnose(ep, folder, s.identity_name if folder else None)
+        if why:
+            return why
+    eps = ", ".join(s.connect) or "(no --connect endpoint)"
+    return f"cannot connect to {eps}: {detail.split(' at /', 1)[0].strip()}"
+
+
 def open_session(s: ZenohSettings) -> zenoh.Session:
-    """Open a session; use it as ``with open_session(s) as session:``."""
-    return zenoh.open(make_config(s))
+    """Open a session; use it as ``with open_session(s) as session:``.
+
+    Raises :class:`LinkError` (one line) when a secure identity's files cannot pass the router's check,
+    when a client cannot connect, or when a plain peer's only endpoint is a TLS router (zenoh itself
+    would open that session and retry in silence). A listener that cannot bind raises zenoh's error.
+    """
+    if s.secure:
+        from common.tls import check_identity
+
+        if not s.identity_name:
+            raise LinkError("--secure: this program has no identity to present (a bug: set ZenohSettings.identity)")
+        check_identity(SecureFolder(Path(s.secure)), s.identity_name)
+    conf = make_config(s)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        if s.connect and "connect" in str(exc).lower():
+            raise LinkError(_explain(s, str(exc))) from None
+        raise
+    if s.mode == "peer" and s.connect and not s.secure and not _linked(session):
+        why = _explain_plain_peer(s)
+        if why:
+            session.close()
+            raise LinkError(why)
+    return session
+
+
+def _linked(session: zenoh.Session) -> bool:
+    return bool(list(session.info.routers_zid()) or list(session.info.peers_zid()))
+
+
+def _explain_plain_peer(s: ZenohSettings) -> str | None:
+    """A plain peer whose endpoints did not answer: a fault only if one of them is a TLS router."""
+    from common.tls import diagnose
+
+    for ep in s.connect:
+        why = diagnose(ep, None)
+        if why and "TLS router" in why:
+            return why
+    return None
 
 
 def free_port() -> int:
@@ -96,14 +205,35 @@ def loopback(port: int) -> str:
 
 @dataclass
 class LocalNetwork:
-    """Endpoints for a peer mesh on loopback: one hub that tools join, one listener per service."""
+    """Endpoints on loopback for a rig on one machine.
+
+    Plain: a peer mesh, one hub (the launcher's own session) that tools join, one listener per service.
+    Secure (``secure`` is a secure folder): a router on the hub enforces the folder's policy, and the
+    launcher (as ``operator``) and every service (as itself) are its TLS clients.
+    """
 
     hub_port: int
     ports: dict[str, int] = field(default_factory=dict)
+    secure: str | None = None
 
     def hub(self) -> str:
-        return loopback(self.hub_port)
+        return f"tls/127.0.0.1:{self.hub_port}" if self.secure else loopback(self.hub_port)
 
     def for_service(self, name: str) -> ZenohSettings:
+        if self.secure:
+            return ZenohSettings(mode="client", connect=(self.hub(),), secure=self.secure, identity=name)
         port = self.ports.setdefault(name, free_port())
         return ZenohSettings(mode="peer", connect=(self.hub(),), listen=(loopback(port),))
+
+    def launcher(self, listen: str | None = None) -> ZenohSettings:
+        """The launcher's own session: the hub's listener (on ``listen``, whose port is the hub's, when given),
+        or (secure) the operator's client of the hub's router."""
+        if self.secure:
+            return ZenohSettings(mode="client", connect=(self.hub(),), secure=self.secure, identity="operator")
+        return ZenohSettings(mode="peer", listen=(listen or self.hub(),))
+
+    def router(self, listen: str | None = None) -> ZenohSettings:
+        """The hub's router (secure only): it listens on the hub (``listen`` over TLS, when given) and enforces
+        the folder's policy."""
+        ep = f"tls/{listen.partition('/')[2]}" if listen else self.hub()
+        return ZenohSettings(mode="router", listen=(ep,), secure=self.secure)

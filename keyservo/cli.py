@@ -81,6 +81,7 @@ def _record(argv: list[str]) -> int:
     import os
 
     from common.service import Service, options_from_args
+    from common.zenoh_session import LinkError
     from services.recorder.stage import RecorderSettings, RecorderStage
 
     parser = ArgumentParser(prog="keyservo record", description=COMMANDS["record"])
@@ -92,8 +93,12 @@ def _record(argv: list[str]) -> int:
         stage = RecorderStage(RecorderSettings(out=os.path.abspath(args.out)))
     except ValueError as exc:
         parser.exit(2, f"keyservo record: error: {exc}\n")
-    with Service("recorder", options) as service:
-        stage.run(service)
+    try:
+        with Service("recorder", options) as service:  # with --secure DIR: the recorder's certificate
+            stage.run(service)
+    except LinkError as exc:
+        print(f"keyservo record: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

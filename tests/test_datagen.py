@@ -378,3 +378,93 @@ def test_bad_occlusion_settings_give_one_line_errors(argv, words, capsys, tmp_pa
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1
     assert not (tmp_path / "x").exists()                        # rejected before anything is written
+
+
+# --------------------------------------------------------------------------------------------- randomised scenes
+
+RANDOM = dict(background="room", camera_jitter="on", light_jitter="on", material_jitter="on")
+
+
+@pytest.fixture(scope="module")
+def room_set(tmp_path_factory):
+    """The smoke configuration of randomised data: planar3 in a new room per frame, every jitter on, markers on."""
+    import time
+
+    out = tmp_path_factory.mktemp("room") / "dg"
+    t0 = time.perf_counter()
+    summary = run_datagen(_settings(out, frames=4, **RANDOM))
+    return out, summary, time.perf_counter() - t0
+
+
+def test_randomised_smoke_run_records_a_scene_per_frame(room_set):
+    out, summary, seconds = room_set
+    assert seconds < 60 and (summary["written"], summary["skipped"]) == (4, 0)
+    meta = json.loads((out / "meta.json").read_text())
+    rnd = meta["randomize"]
+    assert rnd["room"] and rnd["camera"] and rnd["lights"] and rnd["material"] and rnd["scene_every"] == 1
+    assert "rocket" in rnd["held_out_photos"] and "rocket" not in rnd["ranges"]["photos"]
+    assert meta["label_error_px"]["mean"] < 0.5 and sum(meta["undetected"].values()) == 0
+    labels = list(_labels(out).values())
+    assert [lab["scene"]["draw"] for lab in labels] == [0, 1, 2, 3]
+    assert len({json.dumps(lab["scene"]["camera"]) for lab in labels}) == 4     # a new camera per frame
+    assert all({"lights", "surfaces", "distractors", "arm"} <= set(lab["scene"]) for lab in labels)
+    ds = load_dataset(out)
+    for s in ds:                                    # the labels follow each frame's own (jittered) camera
+        assert np.linalg.norm(s.keypoints - s.truth, axis=1).max() < 1.0
+
+
+def test_the_clean_twin_shows_the_same_room_and_camera(room_set):
+    out = room_set[0]
+    for i in range(4):
+        raw = cv2.imread(str(out / "raw" / f"{i:06d}.png"))
+        clean = cv2.imread(str(out / "clean" / f"{i:06d}.png"))
+        mask = cv2.imread(str(out / "masks" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0   # plates and their shading
+        assert (raw[~near] == clean[~near]).all() and (raw[mask] != clean[mask]).any()
+
+
+def test_randomised_resume_redoes_frames_byte_identically(room_set, tmp_path):
+    import shutil
+
+    out = tmp_path / "dg"
+    shutil.copytree(room_set[0], out)
+    before, labels = _png_bytes(out), _labels(out)
+    (out / "raw" / "000002.png").unlink()
+    (out / "labels" / "000001.json").unlink()
+    again = run_datagen(_settings(out, frames=4, **RANDOM))
+    assert (again["written"], again["skipped"]) == (2, 2)
+    assert _png_bytes(out) == before and _labels(out) == labels
+    with pytest.raises(DatagenError, match="randomize"):
+        run_datagen(_settings(out, frames=4, **{**RANDOM, "camera_jitter": "off"}))
+
+
+def test_scene_every_draws_one_scene_per_group(tmp_path):
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, frames=3, markers="off", width=160, height=160, background="room", scene_every=2))
+    scenes = [lab["scene"] for lab in _labels(out).values()]
+    assert [s["draw"] for s in scenes] == [0, 0, 1]
+    assert scenes[0] == scenes[1] != scenes[2]
+
+
+def test_occlusion_pairs_over_random_rooms(tmp_path):
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, **{**OCC, "frames": 3, "background": "room"}))
+    for i in range(3):
+        img, occ = (cv2.imread(str(out / d / f"{i:06d}.png")) for d in ("images", "occluded"))
+        mask = cv2.imread(str(out / "occluder_masks" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(mask == 255, (occ != img).any(axis=2))
+        assert (img.max(axis=2) > 0).mean() > 0.9 and mask.any()              # a room behind, an occluder on top
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--camera-jitter", "yes"], "choose on or off"),
+    (["--scene-every", "0"], "--scene-every"),
+    (["--background", "lab.png"], "no such file"),
+    (["--camera-offset", "0,0,0"], "DX,DY,DZ,ROLL,PITCH,YAW"),
+])
+def test_bad_scene_settings_give_one_line_errors(argv, words, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        datagen.main([*FAST, "--out", str(tmp_path / "x")] + argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert words in err and err.count("\n") == 1

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from keyservo.data.marker_net import (
-    DEFAULT_WEIGHTS,
     InpainterConfig,
     MarkerInpainter,
     MarkerInpaintError,
+    default_weights,
     load_model,
 )
 from keyservo.data.marker_removal import MarkerRemover, plan_windows, telea
@@ -127,8 +127,9 @@ def test_remover_only_writes_inside_the_mask(small_remover: MarkerRemover) -> No
 
 
 def test_the_committed_weights_keep_the_outside() -> None:
-    assert DEFAULT_WEIGHTS.is_file(), "commit models/marker_inpainter.pt (keyservo train marker-inpainter)"
-    assert DEFAULT_WEIGHTS.stat().st_size < 3 * 1024 * 1024
+    weights = default_weights()     # found as the defaults find it: $KEYSERVO_MODELS, then the installed package
+    assert weights.is_file(), "commit models/marker_inpainter.pt (keyservo train marker-inpainter)"
+    assert weights.stat().st_size < 3 * 1024 * 1024
     img = _arm_image(np.random.default_rng(4), 480)
     mask = np.zeros((480, 480), np.uint8)
     for i, (x, y) in enumerate(((100, 120), (300, 200), (240, 400))):

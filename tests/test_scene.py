@@ -11,7 +11,17 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from common.profiles import ProfileError  # noqa: E402
-from common.scene import Scene, SceneError, SceneSettings, marker_texture, sample_goal  # noqa: E402
+from common.scene import (  # noqa: E402
+    BackgroundError,
+    CameraOffsetError,
+    Scene,
+    SceneError,
+    SceneSettings,
+    check_background,
+    marker_texture,
+    parse_camera_offset,
+    sample_goal,
+)
 
 PANDA = ("panda-2j3kp", "panda-3j5kp", "panda-4j6kp")
 SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
@@ -361,3 +371,128 @@ def test_clutter_background_fills_the_frame_and_follows_the_seed(plain_small: Sc
     assert len(np.unique(a.reshape(-1, 3), axis=0)) > 50                 # textured, not one flat colour
     np.testing.assert_array_equal(a, b)
     assert _changed(a, c).mean() > 0.2
+
+
+# ---- camera offset, image backdrops, the one background check
+
+def _rodrigues(axis: int, deg: float) -> np.ndarray:
+    v = np.zeros(3)
+    v[axis] = np.radians(deg)
+    return cv2.Rodrigues(v)[0]
+
+
+@pytest.mark.parametrize("offset", [(0.05, 0.0, 0.0, 0.0, 0.0, 3.0), (0.01, -0.03, 0.05, 2.0, -3.0, 1.5)])
+def test_camera_offset_moves_the_truth_as_an_independent_projection_does(offset: tuple[float, ...]) -> None:
+    """truth() through the moved camera = OpenCV's projection of the sites through a pose composed here:
+    o' = o + C t and C' = C R_y(yaw) R_x(pitch) R_z(roll), C the profile camera's OpenCV axes."""
+    with Scene(SceneSettings(profile="panda-3j5kp", markers=False)) as base, \
+            Scene(SceneSettings(profile="panda-3j5kp", markers=False, camera_offset=offset)) as moved:
+        q = sample_goal(base, np.random.default_rng(4))
+        base.set_q(q)
+        moved.set_q(q)
+        spec = moved.profile.camera
+        right, up = np.array(spec.xyaxes[:3]), np.array(spec.xyaxes[3:])
+        c0 = np.column_stack([right, -up, np.cross(right, -up)])          # right, down, forward
+        dx, dy, dz, roll, pitch, yaw = offset
+        c1 = c0 @ _rodrigues(1, yaw) @ _rodrigues(0, pitch) @ _rodrigues(2, roll)
+        o1 = np.asarray(spec.pos) + c0 @ np.array([dx, dy, dz])
+        sites = np.array([moved.data.site(f"kp{m.id}").xpos for m in moved.profile.markers])
+        uv, _ = cv2.projectPoints(sites, cv2.Rodrigues(c1.T)[0], -c1.T @ o1, moved.intrinsics, None)
+        np.testing.assert_allclose(moved.truth(), uv.reshape(-1, 2), atol=1e-6)
+        np.testing.assert_array_equal(moved.data.site_xpos, base.data.site_xpos)       # the world stays
+        shift = moved.truth() - base.truth()
+        if offset == (0.05, 0.0, 0.0, 0.0, 0.0, 3.0):                  # right and panned right: all move left
+            assert (shift[:, 0] < -20).all() and np.abs(shift[:, 1]).max() < 5
+        img = moved.render()
+        assert _changed(img, base.render()).mean() > 0.01
+
+
+def test_jacobian_follows_the_moved_camera() -> None:
+    with Scene(SceneSettings(profile="planar3", markers=False, camera_offset=(0.02, 0.03, -0.04, 2, -2, 3))) as scene:
+        q = sample_goal(scene, np.random.default_rng(2))
+        scene.set_q(q)
+        jac, numeric, h = scene.jacobian(), np.zeros((2 * len(scene.profile.markers), 3)), 1e-6
+        for col in range(3):
+            dq = np.zeros(3)
+            dq[col] = h
+            scene.set_q(q + dq)
+            plus = scene.truth().ravel()
+            scene.set_q(q - dq)
+            numeric[:, col] = (plus - scene.truth().ravel()) / (2 * h)
+        np.testing.assert_allclose(jac, numeric, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_a_zero_offset_is_today_s_camera(planar: Scene) -> None:
+    with Scene(SceneSettings(profile="planar3", camera_offset=(0, 0, 0, 0, 0, 0))) as same:
+        same.set_q(planar.q)
+        np.testing.assert_array_equal(same.render(), planar.render())
+        np.testing.assert_array_equal(same.truth(), planar.truth())
+
+
+@pytest.mark.parametrize("text", ["1,2,3", "a,b,c,d,e,f", "0,0,0,0,0,90", "2,0,0,0,0,0", "nan,0,0,0,0,0"])
+def test_bad_camera_offsets_say_the_format(text: str) -> None:
+    with pytest.raises(CameraOffsetError, match="camera-offset") as e:
+        parse_camera_offset(text)
+    assert "\n" not in str(e.value)
+
+
+def test_an_image_file_is_the_backdrop_behind_the_arm_and_darker_on_the_floor(tmp_path, planar: Scene) -> None:
+    path = tmp_path / "green.png"
+    cv2.imwrite(str(path), np.full((60, 90, 3), (40, 200, 60), np.uint8))     # BGR
+    planar.set_q(planar.profile.home)
+    with Scene(SceneSettings(profile="planar3", background=str(path))) as scene:
+        scene.set_q(planar.profile.home)
+        img = scene.render()
+        np.testing.assert_array_equal(scene.truth(), planar.truth())
+        black = planar.render()
+        bg = black.max(axis=2) == 0                                         # where black shows no arm
+        wall, floor = img[:120][bg[:120]].astype(float), img[-30:][bg[-30:]].astype(float)
+        assert bg[:120].mean() > 0.5 and (wall[:, 1] > 2 * wall[:, 0]).all() and (wall[:, 1] > 2 * wall[:, 2]).all()
+        assert wall[:, 1].mean() > 150 and 20 < floor[:, 1].mean() < 0.7 * wall[:, 1].mean()
+        arm = ~bg & (np.abs(img.astype(int) - black).max(axis=2) == 0)
+        assert arm.sum() > 0.8 * (~bg).sum()                                # the arm itself looks as on black
+
+
+def test_a_held_out_skimage_photograph_is_a_backdrop() -> None:
+    with Scene(SceneSettings(profile="planar3", markers=False, background="skimage:rocket", width=160,
+                             height=160)) as scene:
+        img = scene.render()
+    assert (img.max(axis=2) > 0).mean() > 0.9 and len(np.unique(img.reshape(-1, 3), axis=0)) > 500
+
+
+def test_check_background_is_one_line(tmp_path) -> None:
+    assert check_background("room") == "room"
+    for value, words in ((str(tmp_path / "none.png"), "no such file"), ("skimage:eagle", "choose one of"),
+                         ("", "choose one of")):
+        with pytest.raises(BackgroundError, match=words) as e:
+            check_background(value)
+        assert "\n" not in str(e.value)
+    (tmp_path / "bad.jpg").write_bytes(b"\x00" * 10)
+    with pytest.raises(BackgroundError, match="cannot read it as an image"):
+        SceneSettings(profile="planar3", background=str(tmp_path / "bad.jpg"))
+
+
+def _cli_mains():
+    from keyservo import cli
+    from keyservo.data import datagen
+    from keyservo.evaluate import ablation
+    from keyservo.evaluate import detector as eval_detector
+    from keyservo.rig import bench, goal
+    from services.camera import __main__ as camera
+
+    return {"up": lambda a: cli.main(["up", *a]), "datagen": lambda a: datagen.main(["--out", "x", *a]),
+            "eval detector": eval_detector.main, "ablation": ablation.main, "bench": bench.main,
+            "run camera": camera.main, "goal": lambda a: goal.main(["--random", "1", *a])}
+
+
+@pytest.mark.parametrize("command", ["up", "datagen", "eval detector", "ablation", "bench", "run camera", "goal"])
+def test_every_cli_says_a_missing_backdrop_and_a_bad_offset_in_one_line(command: str, tmp_path, capsys) -> None:
+    main = _cli_mains()[command]
+    for argv, words in ((["--background", str(tmp_path / "lab.png")], "no such file"),
+                        (["--camera-offset", "5,cm"], "DX,DY,DZ,ROLL,PITCH,YAW")):
+        try:
+            rc = main(["--profile", "planar3", *argv])
+        except SystemExit as exc:
+            rc = exc.code
+        err = capsys.readouterr().err
+        assert rc == 2 and words in err and err.strip().count("\n") == 0, (command, err)

@@ -308,6 +308,76 @@ def test_a_stall_triggers_a_fresh_excitation_and_the_loop_recovers() -> None:
     assert phases[-1] == "converged"
 
 
+def _unreachable_goal() -> tuple[np.ndarray, np.ndarray, float]:
+    """A start pose and a goal the 3-link plant cannot reach: the features of a reachable pose with every
+    point moved 10 px sideways (the base is fixed, so the arm cannot translate). Also the least ‖e‖ any
+    pose gives, found by Gauss-Newton from the reachable pose."""
+    q0, q1 = sample_start_goal(np.random.default_rng(4), 3)
+    goal = project(q1) + np.tile([10.0, 0.0], 5)
+    q = q1.copy()
+    for _ in range(50):
+        q = q - np.linalg.lstsq(plant_jacobian(q), project(q) - goal, rcond=None)[0]
+    return q0, goal, float(np.linalg.norm(project(q) - goal))
+
+
+def test_a_goal_the_loop_cannot_reach_ends_in_a_hold_after_at_most_max_reexcite_kicks() -> None:
+    """The law of the docstring's "Unreachable goal": the error stalls above stall_px, the servo
+    re-excites at most ``max_reexcite`` times, then holds (q̇ = 0, phase "hold", a reason) for good: no
+    periodic kick. A new goal re-arms it, and a reachable one is then reached."""
+    q0, goal, least = _unreachable_goal()
+    s = ServoSettings()
+    assert least > s.stall_px                           # no pose gets ‖e‖ under stall_px: unreachable
+    rng = np.random.default_rng(0)
+    ctrl = AdaptiveIBVS(3, 10, s)
+    ctrl.set_goal(goal)
+    q, phases, qdots = q0.copy(), [], []
+    for _ in range(600):
+        out = ctrl.step(project(q) + rng.uniform(-0.3, 0.3, 10))
+        phases.append(out.phase)
+        qdots.append(out.qdot)
+        q = q + s.dt * out.qdot
+    excitations = sum(1 for a, b in zip(phases, phases[1:]) if b == "excite" and a != "excite")
+    assert excitations == s.max_reexcite == ctrl.reexcitations
+    held = phases.index("hold")
+    assert held < 300 and set(phases[held:]) == {"hold"}          # held early, and for good
+    assert not np.any(qdots[held:])                                 # holding still
+    assert "goal not reached" in out.reason and f"{s.max_reexcite} re-excitation" in out.reason
+    assert ctrl.phase == "hold" and ctrl.reason == out.reason
+    assert out.error_px >= least - 1.0                               # it did get close to the best it can
+    # a new (reachable) goal re-arms the loop and the budget
+    ctrl.set_goal(project(q0))
+    assert ctrl.phase != "hold" and ctrl.reason == "" and ctrl.reexcitations == 0
+    for _ in range(150):
+        out = ctrl.step(project(q) + rng.uniform(-0.3, 0.3, 10))
+        q = q + s.dt * out.qdot
+        if out.phase == "converged":
+            break
+    assert out.phase == "converged" and out.reason == ""
+
+
+@pytest.mark.parametrize("budget", [0, 1, 3])
+def test_a_blocked_arm_gets_exactly_max_reexcite_kicks_then_holds(budget: int) -> None:
+    """Commands have no effect at all (the arm is blocked): max_reexcite re-excitations, then a hold."""
+    s = ServoSettings(max_reexcite=budget)
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
+    ctrl = AdaptiveIBVS(2, 4, s)
+    ctrl.set_goal(np.zeros(4))
+    q = np.array([0.4, -0.3])
+    phases = []
+    for k in range(400):
+        out = ctrl.step(j @ q)
+        phases.append(out.phase)
+        if k < s.excite_steps:                  # the first excitation moves it, so Ĵ is identified
+            q = q + s.dt * out.qdot
+    starts = [k for k in range(1, len(phases)) if phases[k] == "excite" and phases[k - 1] != "excite"]
+    assert len(starts) == budget
+    held = phases.index("hold")
+    assert set(phases[held:]) == {"hold"} and not out.qdot.any()
+    # the hold follows the last excitation's fit by one stall period
+    last = starts[-1] + s.excite_steps if starts else s.excite_steps
+    assert held <= last + s.stall_steps + 2
+
+
 def test_hold_returns_zero_keeps_state_and_skips_the_gap_pair() -> None:
     s = ServoSettings(excite_steps=4)
     ctrl = AdaptiveIBVS(2, 4, s)
@@ -358,6 +428,8 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"min_excitation": 0.0}, InvalidExcitation),
     ({"converge_px": 0.0}, InvalidThreshold),
     ({"rearm_factor": 0.5}, InvalidThreshold),
+    ({"max_reexcite": -1}, InvalidThreshold),
+    ({"max_reexcite": 1.5}, InvalidThreshold),
     ({"seed": -1}, InvalidSeed),
     ({"seed": 1.5}, InvalidSeed),
 ])

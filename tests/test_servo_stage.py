@@ -79,3 +79,49 @@ def test_a_stale_hold_answers_the_last_frame_seen(servo_and_tap) -> None:
     st = _statuses(tap, 2)[-1]
     assert st.phase == "hold" and "older than" in st.reason
     assert st.seq == 7 and "capture" not in st.stamps and "servo" in st.stamps
+
+
+def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_tap, monkeypatch) -> None:
+    """A linear arm, p = HOME + J q, and a goal 12 px sideways of every reachable pose: after at most
+    max_reexcite re-excitations the servo publishes phase ``hold`` with the reason and zero commands for
+    good; a new goal re-arms it."""
+    _, service, tap = servo_and_tap
+    settings = ServoServiceSettings(profile="planar3", excite_steps=12, stall_steps=10, max_reexcite=1)
+    stage = ServoStage(settings)
+    j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
+                  [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
+                  [60.0, 40.0, 20.0]])   # (2K, N): the base point does not move, so a sideways shift is unreachable
+    reach = HOME + (j @ np.array([0.2, -0.1, 0.15])).reshape(-1, 2)
+    stage.on_goal(service, Keypoints(seq=1, kind="goal", xy=reach + [12.0, 0.0]))
+    commands: list[JointCommand] = []
+    publish = service.publish
+
+    def spy(key: str, msg) -> None:
+        if key == keys.SERVO_COMMAND:
+            commands.append(msg)
+        publish(key, msg)
+
+    monkeypatch.setattr(service, "publish", spy)
+    q = np.zeros(3)
+    measured = np.full(len(HOME), KP_MEASURED)
+    n = 200
+    for seq in range(1, n + 1):
+        xy = HOME + (j @ q).reshape(-1, 2)
+        stage.on_track(service, Keypoints(seq=seq, stamps={"capture": time.time_ns()}, kind="track", xy=xy,
+                                          visible=np.ones(len(HOME), bool), status=measured.astype(np.uint8)))
+        q = q + settings.dt * commands[-1].qdot
+    st = _statuses(tap, n)
+    phases = [s.phase for s in st]
+    kicks = sum(1 for a, b in zip(phases, phases[1:]) if b == "excite" and a != "excite")
+    assert kicks <= settings.max_reexcite
+    held = phases.index("hold")
+    assert set(phases[held:]) == {"hold"}, "the hold must last until a new goal"
+    assert all("goal not reached" in s.reason and "re-excitation" in s.reason for s in st[held:])
+    assert all(s.reason == "" for s in st[:held])
+    assert all(not c.qdot.any() for c in commands[held:])
+    assert st[-1].error_px > settings.stall_px
+    # the same goal again does not re-arm; a new one does
+    stage.on_goal(service, Keypoints(seq=2, kind="goal", xy=reach + [12.0, 0.0]))
+    assert stage.ibvs.phase == "hold"
+    stage.on_goal(service, Keypoints(seq=3, kind="goal", xy=reach))
+    assert stage.ibvs.phase != "hold" and stage.ibvs.reason == ""

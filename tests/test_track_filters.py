@@ -198,6 +198,9 @@ def test_reset_forgets_everything() -> None:
     ({"alpha": 0.0}, InvalidSigmaPoints),
     ({"beta": -1.0}, InvalidSigmaPoints),
     ({"kappa": -6.0}, InvalidSigmaPoints),
+    ({"weak_confidence": 0.0}, InvalidGate),
+    ({"weak_confidence": 1.5}, InvalidGate),
+    ({"weak_confidence": float("nan")}, InvalidGate),
 ])
 def test_bad_settings_raise(kwargs: dict, error: type[Exception]) -> None:
     with pytest.raises(error):
@@ -412,3 +415,113 @@ def test_no_coasting_estimate_leaves_the_image() -> None:
 def test_max_coast_s_must_be_positive() -> None:
     with pytest.raises(InvalidGate, match="max_coast_s"):
         TrackSettings(max_coast_s=0.0)
+
+
+# --- weak detections (rules 4 and 5) -----------------------------------------------------------------
+
+WEAK = 0.2          # a confidence below the detector's 0.3 and above weak_confidence (0.1)
+THREE = np.array([[100.0, 100.0], [200.0, 100.0], [300.0, 100.0]])
+
+
+def _frame(xy: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Detections as the learned detector sends them: visible at c >= 0.3, xy kept down to 0.1."""
+    conf = np.asarray(conf, float)
+    xy = np.where((conf >= 0.1)[:, None], xy, np.nan)
+    return xy, conf >= 0.3, conf
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_by_default_a_weak_detection_never_starts_a_keypoint(kind: str) -> None:
+    """Rule 5 is off by default: a keypoint hidden from the first frame is reported from its first
+    confident detection on, never from an unchecked weak peak."""
+    tr = KeypointTracker(3, TrackSettings(filter=kind))
+    for _ in range(3):
+        res = tr.update(*_frame(THREE, [0.9, 0.9, WEAK]))
+        assert res.status[2] == KP_MISSING and not res.visible[2] and np.isnan(res.xy[2]).all()
+    res = tr.update(*_frame(THREE, [0.9, 0.9, 0.9]))
+    assert res.status[2] == KP_MEASURED
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_a_keypoint_hidden_from_the_first_frame_starts_on_its_weak_detection(kind: str) -> None:
+    """Rule 5 (weak_start): every other keypoint measured, the never-seen one is reported at its weak
+    detection (predicted, not measured); its first confident detection takes over with no gate, even
+    40 px away."""
+    tr = KeypointTracker(3, TrackSettings(filter=kind, weak_start=True))
+    res = tr.update(*_frame(THREE, [0.9, 0.9, WEAK]))
+    assert res.visible.all() and list(res.status) == [KP_MEASURED, KP_MEASURED, KP_PREDICTED]
+    np.testing.assert_allclose(res.xy[2], THREE[2])
+    res = tr.update(*_frame(THREE + [[0, 0], [0, 0], [40.0, 0]], [0.9, 0.9, 0.8]))
+    assert res.status[2] == KP_MEASURED
+    np.testing.assert_allclose(res.xy[2], [340.0, 100.0])
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_no_weak_start_unless_every_other_keypoint_is_measured(kind: str) -> None:
+    tr = KeypointTracker(3, TrackSettings(filter=kind, weak_start=True))
+    for _ in range(3):
+        res = tr.update(*_frame(THREE, [0.9, 0.05, WEAK]))        # keypoint 1 not found: no evidence
+    assert res.status[2] == KP_MISSING and not res.visible[2] and np.isnan(res.xy[2]).all()
+    alone = KeypointTracker(1, TrackSettings(filter=kind, weak_start=True))   # no other keypoint: never
+    assert not alone.update(*_frame(THREE[:1], [WEAK])).visible[0]
+    off = KeypointTracker(3, TrackSettings(filter=kind, weak=False, weak_start=True))
+    assert off.update(*_frame(THREE, [0.9, 0.9, WEAK])).status[2] == KP_MISSING
+    faint = KeypointTracker(3, TrackSettings(filter=kind, weak_confidence=0.25, weak_start=True))
+    assert faint.update(*_frame(THREE, [0.9, 0.9, WEAK])).status[2] == KP_MISSING
+
+
+@pytest.mark.parametrize("kind", KALMAN_FILTERS)
+def test_weak_detections_near_the_prediction_carry_a_track_past_the_coast_bound(kind: str) -> None:
+    """Rule 4: a keypoint whose detection fades below the threshold but stays where the track predicts
+    is carried on it (predicted, at the weak position), longer than max_coast_s; it is lost max_coast_s
+    after the weak detections stop."""
+    tr = KeypointTracker(3, TrackSettings(filter=kind, max_coast_s=1.0))
+    v = np.array([20.0, 0.0])                                     # px/frame, every keypoint
+    for k in range(10):
+        tr.update(*_frame(THREE + k * v, [0.9, 0.9, 0.9]))
+    for k in range(10, 40):                                       # 3 s of weak detections for keypoint 2
+        res = tr.update(*_frame(THREE + k * v, [0.9, 0.9, WEAK]))
+        assert res.status[2] == KP_PREDICTED and res.visible[2]
+        assert np.linalg.norm(res.xy[2] - (THREE[2] + k * v)) < 1.0
+    statuses = []
+    for k in range(40, 55):                                       # gone: coast, then lost
+        statuses.append(int(tr.update(*_frame(THREE + k * v, [0.9, 0.9, 0.0])).status[2]))
+    assert statuses[:10] == [KP_PREDICTED] * 10 and statuses[10:] == [KP_MISSING] * 5
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_a_weak_detection_off_the_prediction_is_ignored_and_never_reacquires(kind: str) -> None:
+    """A weak detection 30 px (> gate_px) from the prediction is not taken: the keypoint coasts as if
+    missing and is lost after max_coast_s; once lost, weak detections (even on the spot) do not bring it
+    back: re-acquisition needs confident, confirmed detections (rules 1-2)."""
+    tr = KeypointTracker(3, TrackSettings(filter=kind, max_coast_s=1.0))
+    for _ in range(10):
+        tr.update(*_frame(THREE, [0.9, 0.9, 0.9]))
+    far = THREE + [[0, 0], [0, 0], [30.0, 0.0]]
+    statuses = []
+    for _ in range(13):
+        res = tr.update(*_frame(far, [0.9, 0.9, WEAK]))
+        statuses.append(int(res.status[2]))
+        if res.visible[2]:
+            assert np.linalg.norm(res.xy[2] - THREE[2]) < 1.0     # not pulled towards the far weak peak
+    assert statuses[:10] == [KP_PREDICTED] * 10 and statuses[10:] == [KP_MISSING] * 3
+    res = tr.update(*_frame(THREE, [0.9, 0.9, WEAK]))
+    assert res.status[2] == KP_MISSING and not res.visible[2]
+    tr.update(*_frame(THREE, [0.9, 0.9, 0.9]))                      # confident: first unconfirmed ...
+    res = tr.update(*_frame(THREE, [0.9, 0.9, 0.9]))                # ... then confirmed
+    assert res.status[2] == KP_MEASURED
+
+
+@pytest.mark.parametrize("kind", FILTERS)
+def test_a_weak_detection_never_confirms_a_gated_one(kind: str) -> None:
+    """After a gap, a confident detection needs a confident one before it (rule 1); a weak one at the
+    same place does not count as that confirmation, nor does it reset the gate's frame count."""
+    tr = KeypointTracker(3, TrackSettings(filter=kind, max_coast_s=5.0))
+    for _ in range(10):
+        tr.update(*_frame(THREE, [0.9, 0.9, 0.9]))
+    for _ in range(3):                                             # hidden: predicted
+        tr.update(*_frame(THREE, [0.9, 0.9, 0.0]))
+    jump = THREE + [[0, 0], [0, 0], [45.0, 0.0]]                   # 45 px: beyond the prediction gate
+    tr.update(*_frame(jump, [0.9, 0.9, WEAK]))                      # weak there: ignored (off the prediction)
+    res = tr.update(*_frame(jump, [0.9, 0.9, 0.9]))                  # confident, unconfirmed by a confident one
+    assert res.status[2] == KP_GATED

@@ -18,6 +18,7 @@ from keyservo.training.detector_data import (
     augment,
     decoy_mask,
     decoy_remover_spec,
+    jpeg_round_trip,
     load_samples,
     load_training_set,
     refill_masks,
@@ -261,3 +262,23 @@ def test_eval_json_has_the_contract_fields(capsys, smoke_run):
 def test_model_card_command_drops_resume_and_stop_after():
     argv = ["--data", "d", "--epochs", "10", "--stop-after", "4", "--resume", "--stop-after=2", "--seed", "0"]
     assert reproducing_argv(argv) == ["--data", "d", "--epochs", "10", "--seed", "0"]
+
+
+def test_jpeg_augmentation_adds_artefacts_and_keeps_older_recipes_streams():
+    """The room recipe's JPEG round trip changes pixels (not labels); with jpeg_p = 0 it draws nothing, so a
+    recipe without it gives exactly the batch it gave before the step existed."""
+    rng_img = np.random.default_rng(0)
+    images = rng_img.integers(0, 256, size=(3, 64, 64, 3), dtype=np.uint8)
+    xy = rng_img.uniform(10, 50, size=(3, 2, 2))
+    known = np.ones((3, 2), bool)
+    base = dataclasses.replace(RECIPES["default"], input_size=64, shift_p=0.0)
+    a, la = augment(images, xy, known, base, (64, 64), np.random.default_rng(5))
+    b, lb = augment(images, xy, known, dataclasses.replace(base, jpeg_quality=(1, 2)), (64, 64),
+                    np.random.default_rng(5))
+    np.testing.assert_array_equal(a, b)
+    c, lc = augment(images, xy, known, dataclasses.replace(base, jpeg_p=1.0, jpeg_quality=(10, 10)), (64, 64),
+                    np.random.default_rng(5))
+    np.testing.assert_array_equal(la, lc)
+    assert 0.01 < float(np.abs(c - a).mean()) < 0.3                   # quality 10: visible blocking, same image
+    np.testing.assert_allclose(jpeg_round_trip(np.full((16, 16, 3), 0.5, np.float32), 95), 0.5, atol=0.01)
+    assert RECIPES["room"].jpeg_p > 0 and RECIPES["default"].jpeg_p == 0

@@ -11,18 +11,28 @@ keypoint with the diagonal intersection of its quad, mask each detected quad sca
 ``MODULE:FUNC`` inpainter: :mod:`keyservo.data.removal`) and record the truth and ``q`` in the
 label (written last). Labelling: :mod:`keyservo.data.labels`. A marker that is not detected gets
 ``v = 0`` and is counted. With markers off the scene has no plates; ``images/`` is the plain render
-and labels come from the truth (``v = 1`` inside the image).
+and labels come from the truth (``v = 1`` inside the image and not hidden by the scene).
 Folder layout and label format: :mod:`common.dataset` and the README.
+
+**Randomised scenes.** ``--background room`` and ``--camera-jitter``, ``--light-jitter`` and
+``--material-jitter on`` draw a new random scene (:mod:`common.room`) for every group of
+``--scene-every`` frames: frame ``i`` is rendered in the draw of ``default_rng([seed, i // scene_every,
+SCENE_SEED_SALT])``, applied in place before its state is found, so a resumed run writes the same frames.
+The raw render, its clean twin and the occluded render of a frame share that scene and camera; the
+label records the draw (``"scene"``: camera pose and fov, lights, textures, distractors) and the truth
+is the projection through that frame's camera. ArUco detections farther than ``ARUCO_GATE_PX`` from the
+truth are dropped on any background but black (a texture can hold a marker-like pattern).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +76,10 @@ IMAGE_SIDE_RANGE = (16, 4096)             # width and height, px
 DEFAULT_REMOVAL_NAME = "net"              # the folder name of an unnamed MODULE:FUNC removal: removed_net/
 OCCLUDER_POOL = 4                         # hidden 3D occluders the scene builds for --occlusion on
 OCCLUSION_SEED_SALT = 99                  # third seed word of a frame's occlusion draws: default_rng([seed, i, 99])
-ARM_PIXEL_LEVEL = 10                      # a pixel of the clean render brighter than this (any channel) is arm
+ARM_PIXEL_LEVEL = 10                      # on black, a pixel of the clean render brighter than this is arm
+SCENE_SEED_SALT = 23                      # third seed word of a frame group's scene draw: [seed, i // every, 23]
+ARUCO_GATE_PX = 6.0                       # off black, an ArUco centre this far from the truth is a false detection
+ON_OFF = ("on", "off")
 ARM_ANCHORS = 8                           # arm pixels drawn as occluder anchors besides the visible keypoints
 _NAME_RE = re.compile(r"^[a-z0-9_]+$")
 
@@ -102,7 +115,14 @@ class DatagenSettings:
     occlusion: str = field(default="off", metadata={
         "help": "on: also write occluded/ (2D overlays or 3D occluder renders) and occluder_masks/ (markers off)"})
     render3d_share: float = field(default=0.4, metadata={"help": "share of occluded frames made with 3D occluders"})
-    background: str = field(default="black", metadata={"help": "black|clutter"})
+    background: str = field(default="black", metadata={
+        "help": "black|clutter|room|skimage:NAME|PATH (room: a new random room every --scene-every frames)"})
+    camera_offset: str = field(default="", metadata={"help": "DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved"})
+    camera_jitter: str = field(default="off", metadata={"help": "on: a random camera pose and fov per scene draw"})
+    light_jitter: str = field(default="off", metadata={
+        "help": "on: 1..4 random lights and shadows per scene draw (always so with --background room)"})
+    material_jitter: str = field(default="off", metadata={"help": "on: a random arm tint and specularity per draw"})
+    scene_every: int = field(default=1, metadata={"help": "frames per random scene draw (room, jitters)"})
     occluder: str = field(default="none", metadata={"help": "none|small|large|moving (static scene occluders)"})
     width: int = 480
     height: int = 480
@@ -167,11 +187,29 @@ class DatagenSettings:
                                "use it with --markers off and --occluder none")
         if not 0 <= self.render3d_share <= 1:
             raise DatagenError(f"--render3d-share must be in [0, 1], got {self.render3d_share}")
-        from common.scene import BACKGROUNDS, OCCLUDERS
-        if self.background not in BACKGROUNDS:
-            raise DatagenError(f"--background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        from common.scene import OCCLUDERS, check_background, parse_camera_offset
+        check_background(self.background)
+        parse_camera_offset(self.camera_offset)
         if self.occluder not in OCCLUDERS:
             raise DatagenError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+        for name in ("camera_jitter", "light_jitter", "material_jitter"):
+            if getattr(self, name) not in ON_OFF:
+                raise DatagenError(f"--{name.replace('_', '-')} {getattr(self, name)!r}: choose on or off")
+        if self.scene_every < 1:
+            raise DatagenError(f"--scene-every must be >= 1 frame, got {self.scene_every}")
+
+    def scene_settings(self, occluder_pool: int = 0) -> Any:
+        """The :class:`common.scene.SceneSettings` this run renders with."""
+        from common.scene import SceneSettings, parse_camera_offset
+        return SceneSettings(profile=self.profile, width=self.width, height=self.height, markers=self.markers == "on",
+                             background=self.background, occluder=self.occluder, occluder_pool=occluder_pool,
+                             seed=self.seed, camera_offset=parse_camera_offset(self.camera_offset),
+                             camera_jitter=self.camera_jitter == "on", light_jitter=self.light_jitter == "on",
+                             material_jitter=self.material_jitter == "on")
+
+    @property
+    def randomized(self) -> bool:
+        return self.background == "room" or "on" in (self.camera_jitter, self.light_jitter, self.material_jitter)
 
     def extra_removals(self) -> list[tuple[str, str]]:
         return [_parse_removal(s.strip()) for s in self.also_removed.split(",") if s.strip()]
@@ -211,8 +249,12 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
     if s.markers == "off":
         return _markerless_frame(scene, s, truth, q, phase, attempt)
     raw = scene.render(markers=True)
-    lab = aruco_labels(detector.detect_corners(raw), len(truth), tight=s.tight_boxes, bb_size=s.bb_size,
-                       mask_scale=s.mask_scale)
+    corners = detector.detect_corners(raw)
+    if s.background != "black":
+        from services.detect.aruco import diagonal_intersection
+        corners = {k: c for k, c in corners.items()
+                   if np.linalg.norm(diagonal_intersection(c) - truth[k]) <= ARUCO_GATE_PX}
+    lab = aruco_labels(corners, len(truth), tight=s.tight_boxes, bb_size=s.bb_size, mask_scale=s.mask_scale)
     scaled = lab.mask_quads
     if s.mask_undetected == "projected" and not lab.visible.all():
         plates = plate_quads(scene, ARUCO_QUAD_SHARE)
@@ -233,6 +275,8 @@ def _markerless_frame(scene: Any, s: DatagenSettings, truth: np.ndarray, q: np.n
     images = {"images": scene.render(occluders=s.occlusion == "off")}
     w, h = s.width, s.height
     visible = (truth[:, 0] >= 0) & (truth[:, 0] <= w - 1) & (truth[:, 1] >= 0) & (truth[:, 1] <= h - 1)
+    if s.background != "black":      # a room never hides a marker (common.room); this says so if one did
+        visible &= ~scene.marker_occluded(background=True)
     xy = truth.copy()
     quads = plate_quads(scene, ARUCO_QUAD_SHARE)
     boxes = np.array([tight_box(qd) for qd in quads]) if s.tight_boxes else square_boxes(xy, s.bb_size)
@@ -251,8 +295,11 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
 
     rng = np.random.default_rng([s.seed, i, OCCLUSION_SEED_SALT])
     clean = f.images["images"]
-    ys, xs = np.nonzero(clean.max(axis=2) > ARM_PIXEL_LEVEL)
-    arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=ARM_ANCHORS)] if len(xs) else np.empty((0, 2))
+    if s.background == "black":
+        ys, xs = np.nonzero(clean.max(axis=2) > ARM_PIXEL_LEVEL)
+        arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=ARM_ANCHORS)] if len(xs) else np.empty((0, 2))
+    else:
+        arm = arm_anchors(scene, rng, ARM_ANCHORS)
     anchors = np.vstack([f.truth[f.visible], arm])
     if rng.random() < s.render3d_share:
         scene.randomize_occluders(rng, anchors)
@@ -264,6 +311,21 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
     f.images["occluder_masks"] = mask.astype(np.uint8) * 255
     f.extra["occlusion"] = kind
     f.extra["occluded_share"] = round(float(mask.mean()), 5)
+
+
+def arm_anchors(scene: Any, rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 2) px on the arm's centre line: projections of random points between consecutive origins of the
+    bodies that carry the arm's visible geoms (on a non-black backdrop bright pixels are not the arm)."""
+    from common.scene import ARM_VISUAL_GROUP
+
+    m = scene.model
+    bodies = sorted({int(b) for b in m.geom_bodyid[m.geom_group == ARM_VISUAL_GROUP] if b > 0})
+    pts = scene.data.xpos[bodies]
+    if len(pts) < 2:
+        return np.empty((0, 2))
+    k = rng.integers(len(pts) - 1, size=n)
+    t = rng.random(n)[:, None]
+    return scene.project(pts[k] * (1 - t) + pts[k + 1] * t)
 
 
 def write_frame(out: Path, i: int, f: FrameOutput) -> None:
@@ -296,7 +358,29 @@ def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:
             "bbox": "tight" if s.tight_boxes else "square", "bb_size": s.bb_size,
             "image_size": [s.width, s.height], "occlusion": s.occlusion,
             "render3d_share": s.render3d_share if s.occlusion == "on" else None,
-            "background": s.background, "occluder": s.occluder}
+            "background": s.background, "occluder": s.occluder, **scene_recipe(s)}
+
+
+def scene_recipe(s: DatagenSettings) -> dict[str, Any]:
+    """The scene options beyond today's (only those in use, so older datasets still resume): the camera
+    offset, the randomisation (parts, group size, ranges, photograph pools) and an image backdrop's hash."""
+    from common.scene import NO_OFFSET, SKIMAGE_PREFIX, background_kind, parse_camera_offset
+
+    out: dict[str, Any] = {}
+    offset = parse_camera_offset(s.camera_offset)
+    if offset != NO_OFFSET:
+        out["camera_offset"] = list(offset)
+    if s.randomized:
+        from common.room import DEFAULT_RANGES
+        from common.textures import HELD_OUT_PHOTOS
+        out["randomize"] = {"room": s.background == "room", "camera": s.camera_jitter == "on",
+                            "lights": s.background == "room" or s.light_jitter == "on",
+                            "material": s.material_jitter == "on", "scene_every": s.scene_every,
+                            "seed_salt": SCENE_SEED_SALT, "ranges": asdict(DEFAULT_RANGES),
+                            "held_out_photos": list(HELD_OUT_PHOTOS)}
+    if background_kind(s.background) == "image" and not s.background.startswith(SKIMAGE_PREFIX):
+        out["background_sha256"] = hashlib.sha256(Path(s.background).read_bytes()).hexdigest()
+    return json.loads(json.dumps(out))      # tuples as lists, as meta.json holds them
 
 
 def _check_resume(out: Path, rec: dict[str, Any]) -> dict[str, Any]:
@@ -341,15 +425,14 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
     """Write every frame not yet on disk; returns (written, skipped, seconds spent on the written ones)."""
     from tqdm import tqdm
 
-    from common.scene import Scene, SceneSettings
+    from common.scene import Scene
     from services.detect.aruco import ArucoBackend
 
     written = skipped = 0
     t_work = 0.0
-    scene = Scene(SceneSettings(profile=s.profile, width=s.width, height=s.height, markers=s.markers == "on",
-                                background=s.background, occluder=s.occluder,
-                                occluder_pool=OCCLUDER_POOL if s.occlusion == "on" else 0, seed=s.seed))
+    scene = Scene(s.scene_settings(OCCLUDER_POOL if s.occlusion == "on" else 0))
     detector = ArucoBackend(len(traversal.profile.markers))
+    drawn: tuple[int, dict[str, Any]] | None = None      # (group, summary) of the draw applied last
     bar = tqdm(total=s.frames, desc=f"datagen {s.profile}", unit="frame", disable=s.quiet, file=sys.stderr)
     try:
         for i in range(s.frames):
@@ -357,8 +440,13 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
                 skipped += 1
             else:
                 t0 = time.perf_counter()
+                if s.randomized and (drawn is None or drawn[0] != i // s.scene_every):
+                    g = i // s.scene_every
+                    drawn = g, scene.randomize(np.random.default_rng([s.seed, g, SCENE_SEED_SALT]))
                 q, phase, attempt = find_state(scene, traversal, i, s.margin_px)
                 frame = render_frame(scene, detector, s, removers, q, phase, attempt)
+                if drawn is not None:
+                    frame.extra["scene"] = {"draw": drawn[0], **drawn[1]}
                 if s.occlusion == "on":
                     occlude_frame(scene, s, frame, i)
                 write_frame(out, i, frame)

@@ -26,8 +26,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "marker_inpainter.pt"
+from common.model_paths import MARKER_INPAINTER, ModelNotFoundError, resolve
+
 FORMAT = "keyservo.marker_inpainter/1"
+TRAIN_HINT = "keyservo train marker-inpainter --data DIR"
 
 
 class MarkerInpaintError(ValueError):
@@ -148,12 +150,21 @@ class MarkerInpainter(nn.Module):
         return self.head(x)
 
 
+def default_weights() -> Path:
+    """The committed marker inpainter: ``marker_inpainter.pt`` from ``$KEYSERVO_MODELS`` or the installed weights
+    (:mod:`common.model_paths`); :class:`MarkerInpaintError` names where it looked when neither has it."""
+    try:
+        return resolve(MARKER_INPAINTER, what="marker-inpainter weights", flag="weights=", train=TRAIN_HINT)
+    except ModelNotFoundError as exc:
+        raise MarkerInpaintError(str(exc)) from None
+
+
 def load_model(path: Path | str | None = None) -> tuple[MarkerInpainter, dict[str, Any]]:
-    """The network in eval mode and the meta dict saved with it (default: the committed weights)."""
-    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    """The network in eval mode and the meta dict saved with it (default: :func:`default_weights`)."""
+    path = Path(path) if path is not None else default_weights()
     if not path.is_file():
-        raise MarkerInpaintError(f"no marker-inpainter weights at {path}; train them with "
-                                 "`keyservo train marker-inpainter --data DIR` or pass a weights path")
+        raise MarkerInpaintError(f"no marker-inpainter weights at {path}; train them with `{TRAIN_HINT}` "
+                                 "or pass a weights path")
     payload = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise MarkerInpaintError(f"{path} is not a {FORMAT} weights file")

@@ -59,26 +59,28 @@ class AblationSettings:
     sequences: int = field(default=5, metadata={"help": "number of occluded sequences N"})
     seed: int = field(default=0, metadata={"help": "trajectory seed S"})
     occluder: str = field(default="mixed", metadata={"help": "mixed (small and large alternating)|small|large|moving"})
-    background: str = field(default="black", metadata={"help": "black|clutter"})
+    background: str = field(default="black", metadata={"help": "black|clutter|room|skimage:NAME|PATH"})
+    camera_offset: str = field(default="", metadata={"help": "DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved"})
     frames: int = field(default=90, metadata={"help": "frames per sequence"})
     rate_hz: float = field(default=10.0, metadata={"help": "frame rate (the filters' dt = 1 / rate)"})
     out: str = field(default="", metadata={"help": "output folder (default runs/ablation-<profile>-<UTC stamp>)"})
-    model: str = field(default="", metadata={"help": "clean detector (default models/<profile>/detector.pt)"})
+    # the defaults are found as `keyservo models` lists them: $KEYSERVO_MODELS, then the installed weights
+    model: str = field(default="", metadata={"help": "clean detector (default <profile>/detector.pt)"})
     occlusion_model: str = field(default="", metadata={
-        "help": "occlusion-trained detector (default models/<profile>/detector_occluded.pt)"})
-    inpainter: str = field(default="", metadata={"help": "occlusion inpainter (default models/occlusion_inpainter.pt)"})
+        "help": "occlusion-trained detector (default <profile>/detector_occluded.pt)"})
+    inpainter: str = field(default="", metadata={"help": "occlusion inpainter (default occlusion_inpainter.pt)"})
     json: bool = field(default=False, metadata={"help": "print the result as JSON"})
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
-        from common.scene import BACKGROUNDS
+        from common.scene import check_background, parse_camera_offset
         if not 1 <= self.sequences <= 1000:
             raise AblationError(f"--sequences must be in 1..1000, got {self.sequences}")
         if self.occluder not in ABLATION_OCCLUDERS:
             raise AblationError(f"--occluder {self.occluder!r}: choose one of {', '.join(ABLATION_OCCLUDERS)}")
-        if self.background not in BACKGROUNDS:
-            raise AblationError(f"--background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        check_background(self.background)
+        parse_camera_offset(self.camera_offset)
         if self.frames < 6:
             raise AblationError(f"--frames must be at least 6, got {self.frames}")
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
@@ -124,15 +126,16 @@ def trajectory(scene: Any, rng: np.random.Generator, frames: int) -> np.ndarray:
 
 def record_sequence(s: AblationSettings, k: int, folder: Path) -> dict[str, Any]:
     """Render sequence ``k`` with and without its occluders into ``occluded.mcap`` and ``clean.mcap``."""
-    from common.scene import Scene, SceneSettings
+    from common.scene import Scene, SceneSettings, parse_camera_offset
 
     folder.mkdir(parents=True, exist_ok=True)
     occluder = s.occluder_of(k)
     meta = {"profile": s.profile, "sequence": str(k), "seed": str(s.seed), "occluder": occluder,
-            "background": s.background, "rate_hz": str(s.rate_hz)}
+            "background": s.background, "camera_offset": s.camera_offset, "rate_hz": str(s.rate_hz)}
     topic = {name: keys.key(keys.DEFAULT_RIG, name) for name in (keys.CAMERA_IMAGE, keys.CAMERA_TRUTH)}
     hidden = []
-    with Scene(SceneSettings(profile=s.profile, markers=False, occluder=occluder, background=s.background)) as scene, \
+    with Scene(SceneSettings(profile=s.profile, markers=False, occluder=occluder, background=s.background,
+                             seed=s.seed, camera_offset=parse_camera_offset(s.camera_offset))) as scene, \
             McapRecorder(folder / "occluded.mcap", metadata={**meta, "view": "occluded"}) as rec_occ, \
             McapRecorder(folder / "clean.mcap", metadata={**meta, "view": "clean"}) as rec_clean:
         qs = trajectory(scene, np.random.default_rng([s.seed, k]), s.frames)
@@ -179,17 +182,21 @@ class Stages:
 
 
 def build_stages(s: AblationSettings) -> Stages:
-    from services.detect.backends import default_model_path
+    from common.model_paths import OCCLUSION_INPAINTER, detector_name, occluded_detector_name, resolve
     from services.detect.stage import DetectSettings, DetectStage
     from services.inpaint.stage import InpaintSettings, InpaintStage
 
-    occ_model = s.occlusion_model or str(default_model_path(s.profile).with_name("detector_occluded.pt"))
-    if not Path(occ_model).is_file():
-        raise AblationError(f"no occlusion-trained detector at {occ_model}; train one with `keyservo train detector "
-                            "--data DIR --variant occluded --out PATH` or pass --occlusion-model PATH")
-    clean = DetectStage(DetectSettings(profile=s.profile, backend="learned", model=s.model))
-    occlusion = DetectStage(DetectSettings(profile=s.profile, backend="learned", model=occ_model))
-    return Stages(clean, occlusion, InpaintStage(InpaintSettings(model=s.inpainter)))
+    # every weights file through common.model_paths (the flag, then $KEYSERVO_MODELS, then the package)
+    model = resolve(detector_name(s.profile), s.model or None, what="detector model", flag="--model",
+                    train="keyservo train detector --data DIR")
+    occ_model = resolve(occluded_detector_name(s.profile), s.occlusion_model or None,
+                        what="occlusion-trained detector", flag="--occlusion-model",
+                        train="keyservo train detector --data DIR --variant occluded --out PATH")
+    inpainter = resolve(OCCLUSION_INPAINTER, s.inpainter or None, what="occlusion inpainter", flag="--inpainter",
+                        train="keyservo train inpainter --data DIR")
+    clean = DetectStage(DetectSettings(profile=s.profile, backend="learned", model=str(model)))
+    occlusion = DetectStage(DetectSettings(profile=s.profile, backend="learned", model=str(occ_model)))
+    return Stages(clean, occlusion, InpaintStage(InpaintSettings(model=str(inpainter), device="cpu")))
 
 
 def _as_track(kp: Keypoints) -> Keypoints:

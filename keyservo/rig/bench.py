@@ -5,25 +5,30 @@ with a random goal so the servo computes real commands. Latency comes from the `
 of each ``servo/command``: stage i costs ``stamp_i − stamp_(i−1)``, end to end is
 ``servo − capture``. The rate ladder then restarts the camera at higher rates; a rate is
 sustained when at least 99 % of its frames reach ``servo/command`` and the camera keeps 95 %
-of the asked rate.
+of the asked rate. ``--secure`` then measures the same chain in secure mode in the same run (every
+stage a mutual-TLS client of a router enforcing the access policy) and reports both end-to-end p50s.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from common import keys
 from common.messages import JointCommand, Keypoints
 from common.metrics import latency_ms
 from common.settings import parse_settings
-from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
+from common.zenoh_session import LocalNetwork, free_port, open_session
+from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import GoalClient
 from keyservo.rig.pipeline import Pipeline
-from keyservo.rig.up import UpSettings, find_goal, start_chain, start_loop
+from keyservo.rig.router import HubRouter
+from keyservo.rig.up import UpSettings, camera_args, find_goal, start_chain, start_loop
 
 
 @dataclass
@@ -32,20 +37,25 @@ class BenchSettings:
     detector: str = "aruco"
     inpaint: str = "off"
     occluder: str = "none"
+    background: str = "black"     # black | clutter | room | skimage:NAME | PATH
+    camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg)
     frames: int = 200
     rate_hz: float = 10.0
     ladder: tuple[float, ...] = (10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0, 120.0)
     ladder_s: float = 5.0
     json: bool = False
+    secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
 
     def __post_init__(self) -> None:
         if self.frames < 10:
             raise ValueError("--frames must be at least 10")
         if self.inpaint not in ("off", "on"):
             raise ValueError("--inpaint: choose off or on")
-        from common.scene import OCCLUDERS
+        from common.scene import OCCLUDERS, check_background, parse_camera_offset
         if self.occluder not in OCCLUDERS:
             raise ValueError(f"--occluder: choose one of {', '.join(OCCLUDERS)}")
+        check_background(self.background)
+        parse_camera_offset(self.camera_offset)
 
 
 class Collector:
@@ -83,12 +93,13 @@ def _wait_frames(col: Collector, n: int, timeout_s: float) -> None:
         time.sleep(0.05)
 
 
-def run_bench(b: BenchSettings) -> dict:
+def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
+    """``secure``: a secure folder; every stage is then a TLS client of a router with its policy."""
     up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
-                    camera_hz=b.rate_hz, seed=0, quiet=True)
-    network = LocalNetwork(hub_port=free_port())
+                    background=b.background, camera_offset=b.camera_offset, camera_hz=b.rate_hz, seed=0, quiet=True)
+    network = LocalNetwork(hub_port=free_port(), secure=secure)
     col = Collector()
-    with open_session(ZenohSettings(listen=(network.hub(),))) as session, Pipeline(network) as pipe:
+    with HubRouter(network), open_session(network.launcher()) as session, Pipeline(network) as pipe:
         session.declare_subscriber(keys.key(up.rig, keys.CAMERA_TRUTH), lambda s: col.on_truth(s.payload.to_bytes()))
         session.declare_subscriber(keys.key(up.rig, keys.SERVO_COMMAND),
                                    lambda s: col.on_command(s.payload.to_bytes()))
@@ -107,7 +118,8 @@ def run_bench(b: BenchSettings) -> dict:
         ordered = [commands[k] for k in sorted(commands)]
         third = max(1, len(ordered) // 3)
         result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "occluder": b.occluder,
-                  "rate_hz": b.rate_hz, "frames": len(frames), "dropped_frames": len(frames - set(commands)),
+                  "background": b.background, "camera_offset": b.camera_offset, "rate_hz": b.rate_hz,
+                  "frames": len(frames), "dropped_frames": len(frames - set(commands)),
                   "latency_ms": latency_ms(ordered),
                   # a growing queue shows as end-to-end latency rising from the first third to the last
                   "end_to_end_first_third_ms": latency_ms(ordered[:third])["end_to_end"]["p50"],
@@ -116,8 +128,7 @@ def run_bench(b: BenchSettings) -> dict:
         for rate in b.ladder:
             pipe.stop("camera")
             network.ports.pop("camera", None)
-            pipe.start("camera", ["--profile", b.profile, "--rate-hz", str(rate), "--occluder", b.occluder,
-                                  "--markers" if up.markers else "--no-markers"])
+            pipe.start("camera", camera_args(up, rate))
             pipe.wait_ready(session)
             time.sleep(1.0)
             col.reset()
@@ -139,6 +150,28 @@ def run_bench(b: BenchSettings) -> dict:
     return result
 
 
+def run_plain_and_secure(b: BenchSettings) -> dict:
+    """The plain run, then the same chain in secure mode (certificates in a temporary folder), in one run:
+    the plain result with ``secure`` (the secure run's) and ``secure_overhead_ms`` (end-to-end p50, secure − plain)."""
+    result = run_bench(b)
+    with tempfile.TemporaryDirectory(prefix="keyservo-secure-") as tmp:
+        secure = run_bench(b, secure=rig_folder(True, tmp, Path(tmp)))
+    result["secure"] = secure
+    result["secure_overhead_ms"] = round(secure["latency_ms"]["end_to_end"]["p50"]
+                                         - result["latency_ms"]["end_to_end"]["p50"], 2)
+    return result
+
+
+def format_secure(r: dict) -> list[str]:
+    s, plain_p50 = r["secure"], r["latency_ms"]["end_to_end"]["p50"]
+    lines = [f"secure (mutual TLS through the policy's router): {s['frames']} frames, {s['dropped_frames']} dropped",
+             f"{'stage':<12}{'p50 ms':>9}{'p95 ms':>9}"]
+    lines += [f"{stage:<12}{v['p50']:>9.2f}{v['p95']:>9.2f}" for stage, v in s["latency_ms"].items()]
+    lines.append(f"end to end p50: plain {plain_p50:.2f} ms, secure {s['latency_ms']['end_to_end']['p50']:.2f} ms, "
+                 f"overhead {r['secure_overhead_ms']:+.2f} ms; secure max sustained frame rate {s['max_fps']:g} Hz")
+    return lines
+
+
 def format_table(r: dict) -> str:
     lines = [f"keyservo bench: {r['profile']} detector={r['detector']} inpaint={r['inpaint']} "
              f"occluder={r['occluder']} at {r['rate_hz']:g} Hz, {r['frames']} frames, {r['dropped_frames']} dropped",
@@ -152,6 +185,8 @@ def format_table(r: dict) -> str:
         lines.append(f"{row['rate_hz']:<12g}{row['camera_fps']:>11.1f}{row['delivered_pct']:>13.1f}"
                      f"  {row['sustained']}")
     lines.append(f"max sustained frame rate: {r['max_fps']:g} Hz")
+    if "secure" in r:
+        lines += format_secure(r)
     return "\n".join(lines)
 
 
@@ -162,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"keyservo bench: error: {exc}", file=sys.stderr)
         return 2
-    result = run_bench(b)
+    result = run_plain_and_secure(b) if b.secure else run_bench(b)
     print(json.dumps(result, indent=2) if b.json else format_table(result))
     return 0
 

@@ -10,7 +10,8 @@ by ``up`` until the servo has it); the servo ignores repeats. Keypoints put dire
 
 ``random`` (sim only): sample a reachable configuration (``common.scene.sample_goal``), render it
 with the run's scene, and take the first sample in which the chain finds every control keypoint.
-The configuration and the true keypoints are kept for scoring only, never published.
+The configuration and the true keypoints are kept for scoring only, never published. A *moving*
+occluder is left out of the goal picture (:func:`goal_shows_occluders`): a goal picture shows the arm.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ import zenoh
 from common import keys
 from common.messages import Frame, Keypoints, MessageError
 from common.profiles import Profile, get_profile
-from common.scene import Scene, SceneSettings, sample_goal
+from common.scene import OCCLUDER_SETS, Scene, SceneSettings, sample_goal
 from common.settings import ArgumentParser
-from common.zenoh_session import add_zenoh_args, open_session, settings_from_args
+from common.zenoh_session import LinkError, add_zenoh_args, open_session, settings_from_args
 
 
 class GoalError(ValueError):
@@ -73,13 +74,30 @@ def image_goal(path: str | Path) -> Goal:
     return Goal(image=read_image(path), seq=new_goal_seq())
 
 
+def goal_shows_occluders(settings: SceneSettings) -> bool:
+    """Whether a rendered goal picture shows the scene's occluder set: a static set yes, a moving one no.
+
+    A static occluder stands where it stood at goal time for the whole run, so the inpainter repaints it
+    the same way in the goal and at the goal pose: what its repaint shifts, it shifts in both, and it
+    cancels in e = p − p*. A moving occluder is somewhere else by the time the arm arrives; its repaint at
+    goal time would be a bias of the goal alone, which no pose of the arm removes (panda-3j5kp, seeds 1-5
+    and 31: the goal's keypoints 1.6-5.0 px from the truth with it at its t = 0 place over the arm,
+    1.2-2.9 px without it). The goal picture then still goes through the inpainter's policy, as the run's
+    frames do. (Each moving set holds only moving occluders, so the whole set is left out.)
+    """
+    return not any(o.period_s > 0 for o in OCCLUDER_SETS[settings.occluder])
+
+
 def random_goals(scene: Scene, seed: int, tries: int = 20) -> Iterator[Goal]:
-    """Up to ``tries`` reachable goals, rendered in ``scene``; the same sequence for the same ``seed``."""
+    """Up to ``tries`` reachable goals, rendered in ``scene`` (without a moving occluder,
+    :func:`goal_shows_occluders`); the same sequence for the same ``seed``."""
     rng = np.random.default_rng(seed)
+    occluders = goal_shows_occluders(scene.settings)
     for _ in range(tries):
         q = sample_goal(scene, rng)
         scene.set_q(q)
-        yield Goal(image=scene.render().copy(), q=q, truth=scene.truth().copy(), seq=new_goal_seq())
+        yield Goal(image=scene.render(occluders=occluders).copy(), q=q, truth=scene.truth().copy(),
+                   seq=new_goal_seq())
 
 
 def missing_control(profile: Profile, kp: Keypoints) -> list[int]:
@@ -158,10 +176,13 @@ def main(argv: list[str] | None = None) -> int:
     src.add_argument("--random", type=int, metavar="SEED", help="render a random reachable goal (sim)")
     parser.add_argument("--profile", default="panda-3j5kp")
     parser.add_argument("--detector", default="aruco", help="with --random: aruco renders the markers")
+    parser.add_argument("--background", default="black", help="with --random: the camera's background")
+    parser.add_argument("--camera-offset", default="", help="with --random: the camera's DX,DY,DZ,ROLL,PITCH,YAW")
+    parser.add_argument("--scene-seed", type=int, default=0, help="with --random: the camera's --scene-seed")
     parser.add_argument("--rig", default=keys.DEFAULT_RIG)
     parser.add_argument("--repeat", type=int, default=3, help="put it at least this many times, 0.5 s apart")
     parser.add_argument("--timeout-s", type=float, default=15.0, help="give up when detect has not answered")
-    add_zenoh_args(parser)
+    add_zenoh_args(parser, secure=True)  # --secure DIR: the goal tool is the operator identity
     args = parser.parse_args(argv)
     try:
         profile = get_profile(args.profile)
@@ -169,17 +190,25 @@ def main(argv: list[str] | None = None) -> int:
         if not args.timeout_s > 0:
             raise ValueError("--timeout-s must be a positive number of seconds")
         image = image_goal(args.image) if args.image else None
-        zsettings = settings_from_args(args)
+        scene_settings = SceneSettings(profile=profile.name, markers=args.detector == "aruco",
+                                       background=args.background, camera_offset=args.camera_offset,
+                                       seed=args.scene_seed)
+        zsettings = settings_from_args(args, identity="operator")
     except ValueError as exc:
         parser.exit(2, f"keyservo goal: error: {exc}\n")
-    with open_session(zsettings) as session:
+    try:
+        session = open_session(zsettings)
+    except LinkError as exc:
+        print(f"keyservo goal: error: {exc}", file=sys.stderr)
+        return 1
+    with session:
         client = GoalClient(session, args.rig)
         time.sleep(0.5)  # let the subscription routes settle
         try:
             if image is not None:
                 goal = resolve_goal(client, profile, [image], args.timeout_s)
             else:
-                with Scene(SceneSettings(profile=profile.name, markers=args.detector == "aruco")) as scene:
+                with Scene(scene_settings) as scene:
                     goal = resolve_goal(client, profile, random_goals(scene, args.random), args.timeout_s)
         except GoalError as exc:
             print(f"keyservo goal: error: {exc}", file=sys.stderr)

@@ -13,6 +13,11 @@ The run ends when the servo has reported ``converged`` for ``converged_hold_s`` 
 ``duration`` runs out. It then stops the services (the recorder last), scores the recording
 into ``summary.json`` and draws ``report/``. Paths on the command line are the caller's: they
 are made absolute before a child gets them, and the children run in the caller's folder.
+
+``--secure`` (or ``--secure-dir DIR``): the whole rig over mutual TLS. A router child on the ``--listen``
+port (as ``tls/``) enforces the secure folder's access policy (``<run dir>/secure`` made by
+``keyservo secure init`` unless DIR is given), every service is its TLS client under its own identity,
+and ``up`` itself joins as ``operator``.
 """
 
 from __future__ import annotations
@@ -33,10 +38,12 @@ import zenoh
 from common import keys
 from common.messages import ServoStatus
 from common.profiles import get_profile
-from common.scene import BACKGROUNDS, OCCLUDERS, Scene, SceneSettings
+from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
+from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
 from keyservo.rig.pipeline import Pipeline
+from keyservo.rig.router import HubRouter
 from services.detect.backends import BACKENDS
 from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
@@ -54,7 +61,8 @@ class UpSettings:
     inpaint: str = "auto"         # off | on | auto (repaint only while the detector is unsure); learned detector
     inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter.pt
     track: str = "ukf"            # ukf | kf | ekf | hold
-    background: str = "black"
+    background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
+    camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose
     occluder: str = "none"
     seed: int = 1
     goal: str = "random"          # "random" or a path to a goal image
@@ -67,6 +75,8 @@ class UpSettings:
     converged_hold_s: float = 1.0
     report: bool = True
     quiet: bool = False
+    secure: bool = False          # mutual TLS: every service a client of a router that enforces the access policy
+    secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -76,8 +86,8 @@ class UpSettings:
             raise ValueError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
         if self.occluder not in OCCLUDERS:
             raise ValueError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
-        if self.background not in BACKGROUNDS:
-            raise ValueError(f"--background {self.background!r}: choose one of {', '.join(BACKGROUNDS)}")
+        check_background(self.background)
+        parse_camera_offset(self.camera_offset)
         if self.inpaint == "on" and self.detector != "learned":
             raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
@@ -106,8 +116,10 @@ class UpSettings:
         return "off" if self.detector != "learned" else self.inpaint
 
     def scene(self) -> SceneSettings:
+        """The run's scene, as the camera renders it: the clutter layout and the room come from ``--seed``."""
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
-                             occluder=self.occluder)
+                             occluder=self.occluder, seed=self.seed,
+                             camera_offset=parse_camera_offset(self.camera_offset))
 
     def goal_scene(self) -> SceneSettings:
         """The scene a random goal is rendered in: the run's, with its occluders only when the inpainter
@@ -143,7 +155,8 @@ def find_goal(client: GoalClient, s: UpSettings, picture: Goal | None = None) ->
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
     meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode, "track": s.track,
-            "background": s.background, "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
+            "background": s.background, "camera_offset": json.dumps(list(parse_camera_offset(s.camera_offset))),
+            "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
             "control": json.dumps(list(profile.control)), "active": json.dumps(list(profile.active)),
             "dt": str(1.0 / s.camera_hz), "converge_px": str(float(s.converge_px)),
             "converged_hold_s": str(float(s.converged_hold_s))}
@@ -181,10 +194,17 @@ def start_loop(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_path:
         pipe.start("recorder", ["--out", _path_arg(str(mcap_path)), "--metadata", json.dumps(meta)])
     pipe.start("servo", [*prof, "--dt", str(1.0 / s.camera_hz), "--converge-px", str(s.converge_px)])
     pipe.wait_ready(session)
-    scene_args = ["--background", s.background, "--occluder", s.occluder,
-                  "--markers" if s.markers else "--no-markers"]
-    pipe.start("camera", [*prof, "--rate-hz", str(s.camera_hz), *scene_args])
+    pipe.start("camera", camera_args(s, s.camera_hz))
     pipe.wait_ready(session)
+
+
+def camera_args(s: UpSettings, rate_hz: float) -> list[str]:
+    """The camera process's arguments: the run's scene (:meth:`UpSettings.scene`) at ``rate_hz``."""
+    background = _path_arg(s.background) if background_kind(s.background) == "image" and \
+        not s.background.startswith("skimage:") else s.background
+    return ["--profile", s.profile, "--rate-hz", str(rate_hz), "--background", background,
+            f"--camera-offset={s.camera_offset}", "--scene-seed", str(s.seed), "--occluder", s.occluder,
+            "--markers" if s.markers else "--no-markers"]
 
 
 class Progress:
@@ -251,14 +271,17 @@ def run_up(s: UpSettings) -> Path:
     (run_dir / "logs").mkdir(exist_ok=True)
     mcap_path = run_dir / "session.mcap"
     picture = image_goal(s.goal) if s.goal != "random" else None  # an unreadable picture fails before any start
-    network = LocalNetwork(hub_port=int(s.listen.rsplit(":", 1)[1]))
+    network = LocalNetwork(hub_port=int(s.listen.rsplit(":", 1)[1]),
+                           secure=rig_folder(s.secure, s.secure_dir, run_dir))
     progress = Progress(s.quiet)
+    router = HubRouter(network, run_dir / "logs", listen=s.listen)  # secure: the policy's router on the hub, first
     try:
-        session = open_session(ZenohSettings(mode="peer", listen=(s.listen,)))
+        session = open_session(network.launcher(s.listen))  # secure: the operator's client of that router
     except Exception as exc:  # zenoh raises ZError for a port in use
+        router.close()
         raise ValueError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
                          "Pick a free endpoint with --listen tcp/127.0.0.1:PORT") from None
-    with session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe:
+    with router, session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe:
         for stream in (*PROGRESS_STREAMS, keys.SERVO_STATUS):
             session.declare_subscriber(keys.key(s.rig, stream),
                                        lambda smp, st=stream: progress.on_sample(st, smp.payload.to_bytes()))

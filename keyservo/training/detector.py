@@ -31,13 +31,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.model_paths import detector_name
 from common.settings import ArgumentParser
 from keyservo.torch_io import save_detector
 from keyservo.torch_threads import torch_threads
 from keyservo.training import card
 from keyservo.training.detector_data import TrainingSet, augment, load_training_set
 from keyservo.training.skeleton import Checkpoint, NumpyRng, Progress, TorchRng, TrainError, count_parameters, run_cli
-from services.detect.backends import default_model_path
 from services.detect.learned import HeatmapModel, ModelConfig, cells_to_frame, count_macs, decode, frame_to_cells
 
 LABELS = ("aruco", "truth")
@@ -72,6 +72,8 @@ class Recipe:
     blur_p: float = 0.3
     blur_sigma: float = 1.0       # σ ∈ [0.3, blur_sigma] input px
     noise: float = 0.02           # noise std ∈ [0, noise]
+    jpeg_p: float = 0.0           # chance of a JPEG round trip
+    jpeg_quality: tuple[int, int] = (30, 90)
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
 
@@ -86,13 +88,15 @@ RECIPES: dict[str, Recipe] = {
     # planar3-sized smoke test: a tiny net at 128 px that learns in seconds on one core
     "smoke": Recipe(input_size=128, widths=(8, 16, 24, 32, 32), blocks=(1, 1, 1, 1), fpn_width=24, head_width=16,
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
+    # randomised scenes (datagen --background room): a camera's own effects on top of the scene's variety
+    "room": Recipe(epochs=10, channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
 }
 
 
 @dataclass(frozen=True)
 class TrainSettings:
     data: str
-    out: str = ""                 # default models/<profile>/detector.pt
+    out: str = ""                 # default models/<profile>/detector.pt under the current folder
     state: str = ""               # default runs/train_detector/<profile>-<out stem>.state.pt
     config: str = "default"
     variant: str = "images"
@@ -235,7 +239,7 @@ def make_plan(settings: TrainSettings) -> Plan:
     profile = ds.profile
     if not settings.out and not profile:
         raise TrainError(f"{settings.data} has no meta.json naming its profile; pass --out PATH for the weights")
-    out = Path(settings.out) if settings.out else default_model_path(profile)
+    out = Path(settings.out) if settings.out else Path("models") / detector_name(profile)
     state = Path(settings.state) if settings.state else \
         Path("runs") / "train_detector" / f"{profile or 'unknown'}-{out.stem}.state.pt"
     config = recipe.model_config(k, ds.image_wh, profile, settings.labels)
@@ -445,7 +449,8 @@ def _card_accuracy(out: Path, ev: dict[str, Any] | None) -> list[str]:
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog=PROG, description="Train the heatmap keypoint detector.")
     p.add_argument("--data", required=True, metavar="DIR", help="a `keyservo datagen` folder")
-    p.add_argument("--out", default="", metavar="PATH", help="weights file (default models/<profile>/detector.pt)")
+    p.add_argument("--out", default="", metavar="PATH",
+                   help="weights file (default models/<profile>/detector.pt in the current folder)")
     p.add_argument("--state", default="", metavar="PATH",
                    help="training state for --resume (default runs/train_detector/<profile>-<out stem>.state.pt)")
     p.add_argument("--config", default="default", choices=sorted(RECIPES))

@@ -24,7 +24,10 @@ Per step, a batch is augmented with labels kept consistent (:func:`augment`):
 * translation by a whole number of input pixels (|d| ≤ ``shift_px``, zero fill: the backdrop is black),
   the labels moved by d·W/S frame px; a keypoint moved off the frame becomes "absent" (no peak);
 * light: I ← clip(g·c·(I − m) + g·m + b), gain g, contrast c about the image mean m, bias b, plus a
-  small per-channel gain; Gaussian blur (σ drawn per image, with probability ``blur_p``); Gaussian noise.
+  per-channel gain (the white balance); Gaussian blur (σ drawn per image, with probability ``blur_p``);
+  Gaussian sensor noise; and, with probability ``jpeg_p``, a JPEG round trip at a quality drawn from
+  ``jpeg_quality`` (block and ringing artefacts of a compressed camera stream). A step that is off
+  (probability 0) draws no random numbers, so older recipes keep their exact random streams.
 """
 
 from __future__ import annotations
@@ -247,6 +250,14 @@ def refill_masks(image: np.ndarray, markers: np.ndarray, p: float, rng: np.rando
     return out
 
 
+def jpeg_round_trip(f: np.ndarray, quality: int) -> np.ndarray:
+    """``f`` (H, W, 3) float in [0, 1] encoded as JPEG at ``quality`` (1-100) and decoded again."""
+    ok, buf = cv2.imencode(".jpg", np.round(f * 255.0).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise TrainError(f"JPEG encoding failed at quality {quality}")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR).astype(np.float32) * (1.0 / 255.0)
+
+
 def shift_image(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
     """``a`` (H, W, ...) moved by (dx, dy) px, zero (False) where it moved in from outside."""
     h, w = a.shape[:2]
@@ -285,5 +296,8 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
         f = (g * c * (f - m) + g * m) * ch + rng.uniform(-recipe.bias, recipe.bias)
         if recipe.noise > 0:
             f += rng.normal(0.0, rng.uniform(0, recipe.noise), size=f.shape).astype(np.float32)
-        out[i] = np.clip(f, 0.0, 1.0)
+        f = np.clip(f, 0.0, 1.0)
+        if recipe.jpeg_p > 0 and rng.random() < recipe.jpeg_p:
+            f = jpeg_round_trip(f, int(rng.integers(recipe.jpeg_quality[0], recipe.jpeg_quality[1] + 1)))
+        out[i] = f
     return out, labels

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 import torch
 
+from common.model_paths import OCCLUSION_INPAINTER
 from keyservo.data.occlusion import OverlaySettings, occlude
 from keyservo.evaluate.image_metrics import psnr_from_mse
 from keyservo.torch_io import save_generator
@@ -59,7 +60,7 @@ from keyservo.training.skeleton import (
 )
 from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig
 
-DEFAULT_WEIGHTS = Path("models/occlusion_inpainter.pt")
+DEFAULT_WEIGHTS = Path("models") / OCCLUSION_INPAINTER   # the training output, under the current folder
 VAL_EVERY = 20
 PROG = "keyservo train inpainter"
 LOOSE = ("steps", "threads", "checkpoint_every")   # config entries that may change between a run and its resumption

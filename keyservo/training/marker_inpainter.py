@@ -35,7 +35,8 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from keyservo.data.marker_net import DEFAULT_WEIGHTS, InpainterConfig, MarkerInpainter
+from common.model_paths import MARKER_INPAINTER
+from keyservo.data.marker_net import InpainterConfig, MarkerInpainter
 from keyservo.data.marker_removal import MarkerRemover
 from keyservo.data.masks import MaskSettings, random_mask
 from keyservo.evaluate.image_metrics import psnr_from_mse
@@ -57,6 +58,7 @@ from keyservo.training.skeleton import (
     warmup_cosine,
 )
 
+DEFAULT_OUT = Path("models") / MARKER_INPAINTER   # the training output, under the current folder
 FOREGROUND_LEVEL = 10        # a pixel whose largest channel exceeds this is arm, not background
 VAL_EVERY = 20               # every 20th image is a validation image
 PROG = "keyservo train marker-inpainter"
@@ -259,7 +261,7 @@ def validate(model: MarkerInpainter, val: ValSet, batch: int) -> dict[str, float
 # --------------------------------------------------------------------------------------------- training
 
 
-def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
+def train(data: Path | str, cfg: TrainConfig, *, out: Path | str = DEFAULT_OUT, seed: int = 0,
           resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True,
           command: str = "", eval_dirs: Sequence[Path | str] = (), stop_after: int | None = None) -> TrainResult:
     """Train, checkpoint every epoch, write the weights and their model card; optionally evaluate.
@@ -430,7 +432,7 @@ def _card_training(meta: dict[str, Any]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the marker inpainter on marker-free images",
-                       "a `keyservo datagen --markers off` folder", Path("models/marker_inpainter.pt"))
+                       "a `keyservo datagen --markers off` folder", DEFAULT_OUT)
     p.add_argument("--epochs", type=int, default=None, help="override the config's epoch count")
     p.add_argument("--config", choices=sorted(CONFIGS), default="default")
     add_resume_args(p)

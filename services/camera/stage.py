@@ -18,7 +18,7 @@ import numpy as np
 from common import keys
 from common.messages import Frame, JointState, Keypoints, MessageError
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
+from common.scene import Scene, SceneSettings, check_background, parse_camera_offset
 from common.service import Service
 
 CAMERA_BACKENDS = ("sim", "video")
@@ -30,10 +30,11 @@ class CameraSettings:
     profile: str = "panda-3j5kp"
     rate_hz: float = 10.0
     markers: bool = True
-    background: str = "black"
+    background: str = "black"  # black | clutter | room | skimage:NAME | PATH (common.scene.check_background)
     light_scale: float = 1.0
+    camera_offset: str = ""   # DX,DY,DZ,ROLL,PITCH,YAW (m, deg) from the profile's camera (common.scene_options)
     occluder: str = "none"    # none | small | large | moving (the moving one follows seq / rate_hz)
-    scene_seed: int = 0       # the clutter background's layout
+    scene_seed: int = 0       # the clutter layout, and the room of --background room
     source: str = ""          # video backend: a file path or a device index such as "0"
     loop: bool = False        # video backend: rewind at the end of a file
 
@@ -45,10 +46,13 @@ class CameraSettings:
         if self.backend == "video" and not self.source:
             raise ValueError("the video backend needs --source FILE_OR_DEVICE_INDEX")
         get_profile(self.profile)
+        check_background(self.background)
+        parse_camera_offset(self.camera_offset)
 
     def scene_settings(self) -> SceneSettings:
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
-                             light_scale=self.light_scale, occluder=self.occluder, seed=self.scene_seed)
+                             light_scale=self.light_scale, occluder=self.occluder, seed=self.scene_seed,
+                             camera_offset=parse_camera_offset(self.camera_offset))
 
 
 class SimCamera:

@@ -8,6 +8,8 @@ from typing import Protocol
 
 import numpy as np
 
+from common.model_paths import detector_name, resolve
+
 
 @dataclass
 class Detection:
@@ -27,12 +29,19 @@ class KeypointBackend(Protocol):
 BACKENDS = ("aruco", "learned")
 
 
-MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+TRAIN_HINT = "keyservo train detector --data DIR"
+
+
+def model_path(profile: str, model: str = "") -> Path:
+    """The detector weights to load: ``model`` when given, else ``<profile>/detector.pt`` from
+    ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
+    :class:`~common.model_paths.ModelNotFoundError` naming where it looked."""
+    return resolve(detector_name(profile), model or None, what="detector model", flag="--model", train=TRAIN_HINT)
 
 
 def default_model_path(profile: str) -> Path:
-    """``models/<profile>/detector.pt``: a profile's committed detector (training writes it, the backend reads it)."""
-    return MODELS_DIR / profile / "detector.pt"
+    """A profile's default detector (``<profile>/detector.pt``, found as :func:`model_path` finds it)."""
+    return model_path(profile)
 
 
 def make_backend(name: str, n_keypoints: int, *, profile: str = "", model: str = "") -> KeypointBackend:
@@ -42,9 +51,5 @@ def make_backend(name: str, n_keypoints: int, *, profile: str = "", model: str =
         return ArucoBackend(n_keypoints)
     if name == "learned":
         from services.detect.learned import LearnedBackend
-        path = Path(model) if model else default_model_path(profile)
-        if not path.is_file():
-            raise ValueError(f"no detector model at {path}; train one with `keyservo train detector` "
-                             "or pass --model PATH")
-        return LearnedBackend(n_keypoints, path)
+        return LearnedBackend(n_keypoints, model_path(profile, model))
     raise ValueError(f"unknown detector backend {name!r}; choose one of {', '.join(BACKENDS)}")

@@ -262,7 +262,7 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
     if n_keypoints is not None and config.n_keypoints != n_keypoints:
         raise ModelError(f"{path} detects {config.n_keypoints} keypoints (profile {config.profile or '?'}) but "
                          f"this rig has {n_keypoints}; pass the model trained for this profile "
-                         f"(models/<profile>/detector.pt) or retrain")
+                         f"(<profile>/detector.pt; `keyservo models` lists them) or retrain")
     model = HeatmapModel(config)
     try:
         model.load_state_dict(ckpt["state_dict"])
@@ -278,19 +278,29 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
 @dataclass(frozen=True)
 class LearnedSettings:
     threshold: float = 0.3     # visible = confidence >= threshold
+    weak_floor: float = 0.1    # detect(weak=True): below threshold, xy is kept (a weak detection) from here up
     fuse: bool = True          # fold each BatchNorm into its convolution (same outputs, faster)
     warmup: int = 2            # frames run at start-up so the first real frame is not slow
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:
             raise ModelError(f"threshold must be in [0, 1], got {self.threshold}")
+        if not 0.0 < self.weak_floor <= 1.0:
+            raise ModelError(f"weak_floor must be in (0, 1], got {self.weak_floor}")
 
 
 class LearnedBackend:
     """:class:`~services.detect.backends.KeypointBackend` for a :class:`HeatmapModel` weights file.
 
     ``detect`` runs the whole chain for one frame at batch 1 (resize, normalise, network, decode);
-    ``xy`` is NaN where a keypoint is not visible (confidence below ``settings.threshold``).
+    ``visible`` is confidence ≥ ``settings.threshold`` and ``xy`` is NaN where a keypoint is not visible;
+    with ``weak=True`` a keypoint below the threshold keeps its peak in ``xy`` when its confidence is ≥
+    ``settings.weak_floor`` (a *weak* detection: still not visible; only the tracker's weak-detection
+    rules use it, ``services.track.filters``). Ask for them only where a faint peak means something:
+    on a frame the inpainter repainted (the arm restored, the keypoint partly seen), not on a raw frame
+    whose occluder hides the keypoint (there the faint peak is a guess on the occluder: on the ablation's
+    occluded frames, with the other keypoints all found, 11 % of them are more than 20 px off, up to
+    120 px; on the repainted frames 2 %, up to 44 px).
 
     It leaves torch's (process-wide) thread count to the process's entry point: the detect service
     sets one thread (``services.detect.__main__``). One thread is the right count there: the model
@@ -324,9 +334,9 @@ class LearnedBackend:
         xy = cells_to_frame(cells[0].double().numpy(), self.config, (w, h))
         return xy, np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32)
 
-    def detect(self, image_bgr: np.ndarray) -> Detection:
+    def detect(self, image_bgr: np.ndarray, *, weak: bool = False) -> Detection:
         xy, conf = self.predict(image_bgr)
         visible = conf >= self.settings.threshold
-        xy[~visible] = np.nan
+        xy[~visible & ((conf < self.settings.weak_floor) | (not weak))] = np.nan
         return Detection(xy=xy, visible=visible, confidence=conf)
 

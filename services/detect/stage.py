@@ -150,7 +150,13 @@ class DetectStage:
         self.goals = GoalSelector(settings.goal_wait_s)
 
     def _keypoints(self, frame: Frame, kind: str) -> Keypoints:
-        det = self.backend.detect(frame.image)
+        """The backend's keypoints of ``frame``. On a frame the inpainter repainted, a learned backend also
+        sends its weak peaks (not visible, with a position and a low confidence) for track to carry a fading
+        keypoint on; on raw frames a weak peak may sit on the occluder, so none is sent."""
+        if self.settings.backend == "learned" and frame.source.endswith("+inpainted"):
+            det = self.backend.detect(frame.image, weak=True)
+        else:
+            det = self.backend.detect(frame.image)
         h, w = frame.image.shape[:2]
         out = Keypoints(seq=frame.seq, stamps=dict(frame.stamps), kind=kind, xy=det.xy, visible=det.visible,
                         confidence=det.confidence, image_size=(w, h))

@@ -22,23 +22,59 @@ import numpy as np
 import torch
 
 from common.fuse import fuse_batchnorm
+from common.model_paths import OCCLUSION_INPAINTER, resolve
 from services.inpaint.attention_unet import load_generator
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_INPAINTER = REPO_ROOT / "models" / "occlusion_inpainter.pt"
+DEVICES = ("auto", "cpu", "cuda")
+TRAIN_HINT = "keyservo train inpainter --data DIR"
+
+
+def inpainter_path(weights: Path | str | None = None) -> Path:
+    """The occlusion inpainter to load: ``weights`` when given, else ``occlusion_inpainter.pt`` from
+    ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
+    :class:`~common.model_paths.ModelNotFoundError` naming where it looked."""
+    return resolve(OCCLUSION_INPAINTER, weights or None, what="occlusion inpainter", flag="--model", train=TRAIN_HINT)
+
+
+def default_inpainter() -> Path:
+    """The default occlusion inpainter, found as :func:`inpainter_path` finds it."""
+    return inpainter_path()
+
+
+def __getattr__(name: str) -> Path:
+    # DEFAULT_INPAINTER, the old module constant, keeps working; it is searched for when read
+    if name == "DEFAULT_INPAINTER":
+        return default_inpainter()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → ``cuda`` when this torch sees a CUDA device, else ``cpu``; ``cuda`` (or ``cuda:N``) needs one.
+
+    A CPU-only torch build (the pinned default wheel) has no CUDA device: a GPU host needs a CUDA build of torch.
+    """
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cpu":
+        return device
+    if device == "cuda" or device.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
+                             "--device cpu or auto, or install a CUDA build of torch on this GPU host")
+        return device
+    raise ValueError(f"--device {device!r}: choose one of {', '.join(DEVICES)} (or cuda:N)")
 
 
 @dataclass(frozen=True)
 class InpainterSettings:
     change_level: float = 24.0   # τ: grey levels of change that count as repainted
     dilate_px: int = 2           # r, at the network's resolution
-    device: str = "cpu"          # or "cuda" on a GPU host with a CUDA build of torch
+    device: str = "cpu"          # auto, cpu or cuda[:N]; stored resolved (auto → cuda when torch sees one)
 
     def __post_init__(self) -> None:
         if not (self.change_level >= 0 and self.dilate_px >= 0):
             raise ValueError("need change_level >= 0 and dilate_px >= 0")
-        if self.device != "cpu" and not (self.device.startswith("cuda") and torch.cuda.is_available()):
-            raise ValueError(f"--device {self.device!r}: this torch has no CUDA device; use cpu")
+        object.__setattr__(self, "device", resolve_device(self.device))
 
 
 class OcclusionInpainter:
@@ -46,7 +82,8 @@ class OcclusionInpainter:
 
     def __init__(self, weights: Path | str | None = None, settings: InpainterSettings | None = None) -> None:
         self.settings = settings = settings or InpainterSettings()
-        model, self.meta = load_generator(weights or DEFAULT_INPAINTER)
+        self.weights = inpainter_path(weights)
+        model, self.meta = load_generator(self.weights)
         self.size = model.config.input_size
         self._net = fuse_batchnorm(model).to(settings.device)
         self.changed_share = 0.0

@@ -1,7 +1,8 @@
 """The inpaint service: ``camera/image`` → ``inpaint/image``, occluders repainted out of the arm.
 
 Backends: ``net`` (default) runs the mask-free occlusion inpainter
-(:class:`services.inpaint.inpainter.OcclusionInpainter`, ``models/occlusion_inpainter.pt``);
+(:class:`services.inpaint.inpainter.OcclusionInpainter`; ``--model`` or the default ``occlusion_inpainter.pt``,
+found by :mod:`common.model_paths`);
 ``copy`` forwards the frame unchanged (the topology and its latency without the network).
 
 Policies (``keyservo up --inpaint on`` runs ``always``, ``--inpaint auto`` runs ``auto``):
@@ -21,7 +22,7 @@ reading's lowest confidence is below ``auto_confidence``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,12 +37,13 @@ INPAINT_POLICIES = ("always", "auto")
 @dataclass
 class InpaintSettings:
     backend: str = "net"
-    model: str = ""                # weights; default models/occlusion_inpainter.pt
+    model: str = ""                # weights; default occlusion_inpainter.pt ($KEYSERVO_MODELS, then the package)
     policy: str = "always"         # always, or auto: only while the detector is unsure
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
     threads: int = 1
-    device: str = "cpu"            # cuda on a GPU host (with a CUDA build of torch)
+    device: str = field(default="auto", metadata={   # torch's device for the network
+        "help": "auto (cuda when this torch sees a GPU, else cpu), cpu, or cuda[:N] (needs a CUDA build of torch)"})
 
     def __post_init__(self) -> None:
         if self.backend not in INPAINT_BACKENDS:
@@ -50,6 +52,8 @@ class InpaintSettings:
             raise ValueError(f"--policy {self.policy!r}: choose one of {', '.join(INPAINT_POLICIES)}")
         if not 0.0 <= self.auto_confidence <= 1.0 or self.auto_hold_s < 0:
             raise ValueError("--auto-confidence must be in [0, 1] and --auto-hold-s >= 0")
+        if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
+            raise ValueError(f"--device {self.device!r}: choose auto, cpu or cuda (cuda:N)")
 
 
 class AutoGate:

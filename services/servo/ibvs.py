@@ -39,6 +39,14 @@ the servo never reads joint angles, only its own commands and the tracked featur
   there. This catches an estimate gone wrong where the window cannot fix it: close to the goal the
   commands are too small to adapt on, and a Ĵ with Ĵ⁺J not positive definite then creeps away from
   the goal instead of towards it (seen with 1 px noise on the out-of-plane joint).
+* Unreachable goal (not in the paper): at most ``max_reexcite`` re-excitations per goal. The stall
+  that would start one more means that a fresh Ĵ did not help either: the goal is one the loop
+  cannot reach (features biased between goal and run, an arm that does not move, a goal outside the
+  workspace). The servo then *holds*: phase "hold", q̇ = 0 from then on, and :attr:`AdaptiveIBVS.reason`
+  says why. The hold lasts until :meth:`AdaptiveIBVS.set_goal` (a new goal re-arms the budget and the
+  loop) or :meth:`AdaptiveIBVS.reset`; it is never left on its own, so near such a goal the arm gets
+  at most ``max_reexcite`` excitation kicks, never a periodic one. The budget is per goal: converging
+  and leaving "converged" again does not refill it.
 
 With a perfect Ĵ and the one-frame delay the error obeys e_{k+1} = (1 − λΔt) e_k; with one extra frame
 of latency e_{k+1} = e_k − λΔt e_{k−1}, which stays free of oscillation for λΔt ≤ ¼. The default
@@ -58,7 +66,7 @@ import numpy as np
 
 from common.checks import InvalidTimestep, check_timestep, finite_number  # noqa: F401 (one of its errors)
 
-PHASES = ("excite", "servo", "converged")
+PHASES = ("excite", "servo", "converged", "hold")
 
 
 class ServoError(ValueError):
@@ -120,7 +128,8 @@ class ServoSettings:
     ``rearm_factor`` leave "converged" above rearm_factor·converge_px; ``min_excitation`` the update
     needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_steps``/``stall_px``
     re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_steps steps (0: never);
-    ``seed`` the excitation's signs.
+    ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase "hold") until a
+    new goal; ``seed`` the excitation's signs.
     """
 
     gain: float = 2.0
@@ -136,6 +145,7 @@ class ServoSettings:
     min_excitation: float = 0.25
     stall_steps: int = 20
     stall_px: float = 5.0
+    max_reexcite: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -166,6 +176,9 @@ class ServoSettings:
             raise InvalidThreshold(f"rearm_factor {self.rearm_factor!r} must be >= 1")
         if not (_int(self.stall_steps) and self.stall_steps >= 0):
             raise InvalidThreshold(f"stall_steps {self.stall_steps!r} must be an int >= 0 (0 disables re-excitation)")
+        if not (_int(self.max_reexcite) and self.max_reexcite >= 0):
+            raise InvalidThreshold(f"max_reexcite {self.max_reexcite!r} must be an int >= 0 (re-excitations per goal "
+                                   "before the servo holds; 0 holds at the first stall); try 2")
         if not (finite_number(self.stall_px) and self.stall_px >= self.converge_px):
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
@@ -176,7 +189,8 @@ class ServoSettings:
 class ServoStep:
     """One control step: command ``qdot`` (N,) rad/s, ``phase``, ``error`` e = p − p* (2K,),
     ``error_px`` = ‖e‖, ``cond`` = κ(Ĵ) (inf before Ĵ exists), ``updated`` whether Ĵ was adapted,
-    ``saturated`` whether q̇ was scaled down to q̇_max."""
+    ``saturated`` whether q̇ was scaled down to q̇_max, ``reason`` why the servo holds (phase "hold"
+    only, else empty)."""
 
     qdot: np.ndarray
     phase: str
@@ -185,6 +199,7 @@ class ServoStep:
     cond: float
     updated: bool = False
     saturated: bool = False
+    reason: str = ""
 
 
 def damped_pinv(j: np.ndarray, mu: float) -> np.ndarray:
@@ -259,6 +274,8 @@ class AdaptiveIBVS:
         self._exciting = True
         self._best_err = np.inf
         self._since_best = 0
+        self._reexcites = 0
+        self._hold_reason = ""
         self._excite_i = 0
         self._excite_dq: list[np.ndarray] = []
         self._excite_dp: list[np.ndarray] = []
@@ -280,16 +297,29 @@ class AdaptiveIBVS:
 
     @property
     def phase(self) -> str:
+        if self._hold_reason:
+            return "hold"
         if self._exciting:
             return "excite"
         return "converged" if self._converged else "servo"
 
+    @property
+    def reason(self) -> str:
+        """Why the servo holds at an unreachable goal (phase "hold"); empty otherwise."""
+        return self._hold_reason
+
+    @property
+    def reexcitations(self) -> int:
+        """Re-excitations started for the current goal (at most ``max_reexcite``)."""
+        return self._reexcites
+
     def set_goal(self, p_star: np.ndarray) -> None:
-        """Set p* (2K,) and re-arm: leave "converged". Ĵ and its data are kept (an unfinished
-        excitation continues)."""
+        """Set p* (2K,) and re-arm: leave "converged" and "hold", and refill the re-excitation budget.
+        Ĵ and its data are kept (an unfinished excitation continues)."""
         self._goal = self._features(p_star, "p_star")
         self._converged = False
         self._best_err, self._since_best = np.inf, 0
+        self._reexcites, self._hold_reason = 0, ""
 
     def hold(self) -> np.ndarray:
         """Zero command; Ĵ, phase and goal kept. The next step starts a fresh data pair."""
@@ -317,7 +347,7 @@ class AdaptiveIBVS:
         updated = saturated = False
         if self._exciting and self._excite_i >= s.excite_steps:
             self._fit_initial()
-        if not self._exciting:
+        if not self._exciting and not self._hold_reason:   # a hold is left only by set_goal or reset
             updated = self._adapt() if new_pair else False
             if self._converged and err > s.rearm_factor * s.converge_px:
                 self._converged = False
@@ -325,8 +355,17 @@ class AdaptiveIBVS:
             elif not self._converged and err <= s.converge_px:
                 self._converged = True
             if not self._converged and self._stalled(err):
-                self._exciting, self._excite_i = True, 0   # Ĵ is kept until the new fit replaces it
-        if self._exciting:
+                if self._reexcites < s.max_reexcite:
+                    self._reexcites += 1
+                    self._exciting, self._excite_i = True, 0   # Ĵ is kept until the new fit replaces it
+                else:
+                    self._hold_reason = (
+                        f"goal not reached: ‖e‖ = {err:.2f} px has not fallen below 0.9× its best "
+                        f"({self._best_err:.2f} px) for {s.stall_steps} steps after {self._reexcites} "
+                        f"re-excitation(s) (max_reexcite = {s.max_reexcite}); holding until a new goal")
+        if self._hold_reason:
+            qdot = np.zeros(self.n_joints)
+        elif self._exciting:
             qdot = self._pattern[self._excite_i].copy()
             self._excite_i += 1
         else:
@@ -337,8 +376,8 @@ class AdaptiveIBVS:
                 qdot = saturate(raw, s.qdot_max)
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
-        return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e,
-                         error_px=err, cond=self.cond, updated=updated, saturated=saturated)
+        return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e, error_px=err, cond=self.cond,
+                         updated=updated, saturated=saturated, reason=self._hold_reason)
 
     def _fit_initial(self) -> None:
         """Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ over the excitation pairs (needs ΔQ of full column rank)."""

@@ -11,6 +11,11 @@ reports phase ``hold``, with the reason on ``servo/status``, when
 * a control keypoint is not visible (the tracker lost it past its coast bound).
 
 It resumes by itself on the first frame where none of these holds (Ĵ kept, a fresh data pair).
+
+One more hold comes from the control law itself (:mod:`services.servo.ibvs`, "Unreachable goal"): after
+``max_reexcite`` re-excitations for one goal, a further stall holds the arm still, phase ``hold`` with the
+reason on ``servo/status``, until a *different* goal arrives on ``servo/goal`` (a repeat of the same goal
+does not re-arm it). That hold is logged once, as a warning.
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ class ServoStage:
         self._last_seq = 0
         self._measured_at = np.full(len(self.profile.control), -np.inf)  # monotonic s of each control kp
         self._holding = False
+        self._ibvs_reason = ""   # the control law's own hold (an unreachable goal), as last logged
         self._last_error_px = 0.0
 
     def on_goal(self, service: Service, kp: Keypoints) -> None:
@@ -107,13 +113,16 @@ class ServoStage:
             service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
         step = self.ibvs.step(p)
+        if step.reason and step.reason != self._ibvs_reason:
+            service.log.warning("hold: %s", step.reason)
+        self._ibvs_reason = step.reason
         self._last_error_px = step.error_px
         cmd = JointCommand(seq=kp.seq, stamps=dict(kp.stamps), names=list(self.profile.active), qdot=step.qdot)
         cmd.stamp("servo")
         service.publish(keys.SERVO_COMMAND, cmd)
         service.publish(keys.SERVO_STATUS, ServoStatus(
             seq=kp.seq, stamps=dict(cmd.stamps), phase=step.phase, error_px=step.error_px, cond=step.cond,
-            jhat=self.ibvs.jhat, dq=step.qdot, feature_error=step.error))
+            jhat=self.ibvs.jhat, dq=step.qdot, feature_error=step.error, reason=step.reason))
 
     def _hold(self, service: Service, seq: int, stamps: dict[str, int], why: str) -> None:
         if not self._holding:

@@ -54,13 +54,52 @@ The estimate is the last accepted detection. With x̂ₖ₋₁ the previous esti
 
 On acceptance the velocity is the measured one of (1): (zₖ − z_prev)/Δt against the previous frame's
 detection when that confirms zₖ, else (zₖ − x̂ₖ₋₁)/(n·Δt); it is 0 while held. The lock-out escape (2)
-applies unchanged; there is no substitute (3): a held keypoint does not move.
+applies unchanged; there is no substitute (3): a held keypoint does not move. Weak detections (4, 5)
+apply as in the Kalman modes, with velocity 0: a carried keypoint is held at its weak detection.
 
 A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
 first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
 
-**Bounded coast** (never report a guess as a keypoint). A keypoint whose last accepted measurement is
-more than ``max_coast_s`` old (n·Δt > max_coast_s, n frames since it), or whose coasting estimate lies
+**Weak detections** (hysteresis: a confident detection starts and confirms a track, a weak one may
+only carry one on; not in the paper). A detection the detector flags *not* visible, yet sends with a
+finite position and c ≥ max(``weak_confidence``, ``min_confidence``), is *weak*: the detector's peak
+below its own visibility threshold (``services.detect.learned`` sends those only when asked, for
+frames the inpainter repainted; ``min_confidence`` stays the floor of anything the tracker uses, and a
+detection flagged visible but below it is missing, not weak). A weak detection never enters rules 1-2
+(it is never gated, never confirms, never re-acquires a lost keypoint, never re-initialises a
+filter), and is used in two cases only:
+
+4. **Carry.** A keypoint being tracked (seen, not lost) with no accepted detection this frame, whose
+   weak detection z_w lies within ``gate_px`` of its prediction x̂⁻ (the prediction gate alone: the
+   gate does not grow with the gap), is updated with z = [z_w, v_nb], the substitute of (3) with the
+   weak position in place of the predicted one. It is reported with status ``KP_PREDICTED`` (the
+   servo never counts it as measured), and it counts as perception for the coast bound below: the
+   detector still sees the keypoint, faintly, where the track says it is. A weak detection farther
+   from x̂⁻ is ignored (the keypoint is substituted as if missing).
+5. **Start** (only with ``weak_start``; off by default). A keypoint never seen, in a frame where every
+   other keypoint is measured, is initialised at its weak detection (s = [x, y, 0, 0, 0, 0], P = P₀,
+   status ``KP_PREDICTED``), and its first confident detection then initialises the filter as a first
+   detection does (no gate against the weak start, so it never locks a real detection out). It is off
+   because nothing checks a start: with the other keypoints all found, 2 % of the weak peaks on the
+   ablation's repainted frames are more than 20 px off (up to 44 px; 11 %, up to 120 px, on raw
+   occluded frames), and a start that far off would be servoed on and would jump when the keypoint
+   is found. So a keypoint hidden from a stream's first frame, and not restored by the inpainter, is
+   reported from its first confident detection on (seed 3 of the ablation: 14 frames, 99.38 %
+   detection; with ``weak_start`` 100 %, at 18 px, a failure either way).
+
+Measured (``keyservo ablation --profile panda-3j5kp --sequences 5``, inpaint+ukf against the clean
+twin, the detector sending weak peaks for the repainted frames): the carry (4) takes seeds 5, 6 and
+11 from 98.31 / 99.60 / 98.40 % detection to 100 % (occlusions longer than ``max_coast_s`` that the
+inpainter restores only faintly) and lowers the failure rate (seed 0: 1.02 → 0.67 %, seed 5: 5.11 →
+2.98 %, seed 11: 4.04 → 2.40 %), the mean staying within ±0.1 px. The peaks below 0.3 are no
+measurement on their own (8 px off in median on repainted frames), hence the prediction gate; within
+it they beat the prediction they replace. On raw occluded frames (no inpainter) the carry let tracks
+be dragged along faint peaks on the occluder (reported estimates more than 20 px off: 28 → 40 on seed
+0): there the detector sends no weak peaks.
+
+**Bounded coast** (never report a guess as a keypoint). A keypoint whose last accepted measurement
+(a detection accepted by rule 1 or 2, or a weak one taken by rule 4 or 5) is more than ``max_coast_s``
+old (n·Δt > max_coast_s, n frames since it), or whose coasting estimate lies
 outside the image (x ∉ [0, W), y ∉ [0, H), when the detections say the image size), is *lost*: it is
 reported not visible with NaN position (status ``KP_MISSING``, or ``KP_GATED`` when a detection was
 rejected), and its filter stops predicting. The gate (1, 2) still guards its re-acquisition: after the gap
@@ -120,7 +159,10 @@ class TrackSettings:
 
     ``min_confidence`` in [0, 1]: a detection less confident than this is treated as missing (every
     mode). ``max_coast_s``: the longest a keypoint is predicted without a measurement before it is
-    reported missing (the bounded coast). ``p0`` … ``kappa`` are unused by ``hold``.
+    reported missing (the bounded coast). ``weak``/``weak_confidence``: whether to use weak detections
+    (flagged not visible, finite, c ≥ max(weak_confidence, min_confidence)) to carry a track (rule 4);
+    ``weak_start``: also to start a keypoint never seen (rule 5; off: a start is unchecked).
+    ``p0`` … ``kappa`` are unused by ``hold``.
     """
 
     filter: str = "ukf"
@@ -135,6 +177,9 @@ class TrackSettings:
     reacquire_frames: int = 5
     min_confidence: float = 0.0
     max_coast_s: float = 1.0
+    weak: bool = True
+    weak_confidence: float = 0.1
+    weak_start: bool = False
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
@@ -152,6 +197,10 @@ class TrackSettings:
         if not (finite_number(self.min_confidence) and 0.0 <= float(self.min_confidence) <= 1.0):
             raise InvalidGate(f"min_confidence {self.min_confidence!r} must be a number in [0, 1]")
         self.min_confidence = float(self.min_confidence)
+        if not (finite_number(self.weak_confidence) and 0.0 < float(self.weak_confidence) <= 1.0):
+            raise InvalidGate(f"weak_confidence {self.weak_confidence!r} must be a number in (0, 1] (the least "
+                              "confidence of a weak detection); try 0.1, or weak=False to use none")
+        self.weak_confidence = float(self.weak_confidence)
         for name, n in (("p0", DIM_X), ("q", DIM_X), ("r", DIM_Z)):
             val = tuple(getattr(self, name))
             if len(val) != n or not all(positive_number(v) for v in val):
@@ -328,6 +377,8 @@ class KeypointTracker:
         self._last_raw = np.full((k, 2), np.nan)      # previous frame's detection (NaN if none)
         self._gated_run = np.zeros(k, int)            # consecutive self-consistent gated detections
         self._lost = np.zeros(k, bool)                # seen, but past the coast bound (reported missing)
+        self._coast = np.zeros(k, int)                # frames since the last accepted measurement, weak included
+        self._weak_start = np.zeros(k, bool)          # started by a weak detection (rule 5), no confident one yet
 
     def update(self, xy: np.ndarray, visible: np.ndarray, confidence: np.ndarray | None = None,
                image_wh: tuple[int, int] | None = None) -> TrackResult:
@@ -340,18 +391,24 @@ class KeypointTracker:
             raise InvalidMeasurement(f"xy {xy.shape} / visible {visible.shape}: expected ({self.n}, 2) / "
                                      f"({self.n},); build the tracker with the stream's keypoint count")
         s = self.settings
-        visible = visible.astype(bool) & np.isfinite(xy).all(axis=1)
+        finite = np.isfinite(xy).all(axis=1)
+        visible = visible.astype(bool) & finite
+        weak = np.zeros(self.n, bool)                 # rules 4-5: below the bar, yet a peak the detector sent
         if confidence is not None:
             conf = np.asarray(confidence, float)
             if conf.shape != (self.n,):
                 raise InvalidMeasurement(f"confidence {conf.shape}: expected ({self.n},)")
-            visible &= np.nan_to_num(conf, nan=0.0) >= s.min_confidence
+            c = np.nan_to_num(conf, nan=0.0)
+            if s.weak:
+                weak = finite & ~visible & (c >= max(s.weak_confidence, s.min_confidence))
+            visible &= c >= s.min_confidence
         k = self.n
         status = np.full(k, KP_MISSING, np.uint8)
         prior = np.full((k, DIM_X), np.nan)
         for i in np.flatnonzero(self._seen & ~self._lost):
             prior[i] = self._filters[i].predict()
         self._age[self._seen] += 1
+        self._coast[self._seen] += 1
 
         accepted = np.zeros(k, bool)   # accepted and updated with a real measurement this frame
         v_meas = np.full((k, 2), np.nan)  # their finite-difference velocities
@@ -360,7 +417,7 @@ class KeypointTracker:
                 self._gated_run[i] = 0
                 continue
             z = xy[i]
-            if not self._seen[i]:
+            if not self._seen[i] or self._weak_start[i]:   # a first detection (after a weak start: rule 5)
                 self._filters[i].init(z)
                 self._seen[i] = True
                 self._accept(i, z)
@@ -389,7 +446,8 @@ class KeypointTracker:
             else:
                 status[i] = KP_GATED
 
-        substitute = self._seen & ~self._lost & (status != KP_MEASURED)
+        carried = self._take_weak(xy, weak, status, prior, accepted, v_meas)
+        substitute = self._seen & ~self._lost & (status != KP_MEASURED) & ~carried
         for i in np.flatnonzero(substitute):
             if self._filters[i].substitutes:
                 v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas)
@@ -409,21 +467,50 @@ class KeypointTracker:
             out_xy[i], out_v[i] = st[:2], st[2:4]
         return TrackResult(xy=out_xy, velocity=out_v, status=status, visible=shown)
 
+    def _take_weak(self, xy: np.ndarray, weak: np.ndarray, status: np.ndarray, prior: np.ndarray,
+                   accepted: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
+        """Rules 4 (carry) and 5 (start) for the weak detections; (K,) bool of the keypoints they updated."""
+        s = self.settings
+        took = np.zeros(self.n, bool)
+        all_others = self.n >= 2 and int(np.sum(status == KP_MEASURED)) >= self.n - 1
+        for i in np.flatnonzero(weak & (status != KP_MEASURED)):
+            z = xy[i]
+            if not self._seen[i]:
+                if s.weak_start and all_others:
+                    self._filters[i].init(z)
+                    self._seen[i] = self._weak_start[i] = True
+                    self._last_acc[i] = z
+                    self._coast[i] = 0
+                    took[i] = True
+                    status[i] = KP_PREDICTED
+                continue
+            if self._lost[i] or np.linalg.norm(z - prior[i, :2]) > s.gate_px:
+                continue
+            v_nb = self._neighbour_velocity(prior[i, :2], accepted, v_meas) if self._filters[i].substitutes \
+                else np.zeros(2)
+            self._filters[i].update(np.concatenate([z, prior[i, 2:4] if v_nb is None else v_nb]))
+            self._coast[i] = 0
+            took[i] = True
+            if status[i] == KP_MISSING:
+                status[i] = KP_PREDICTED
+        return took
+
     def _lose_coasting(self, status: np.ndarray, image_wh: tuple[int, int] | None) -> None:
         """Mark lost every unmeasured keypoint past the coast bound or off the image (predicted → missing)."""
         s = self.settings
         for i in np.flatnonzero(self._seen & (status != KP_MEASURED)):
             x, y = self._filters[i].x[:2]
             off_image = image_wh is not None and not (0.0 <= x < image_wh[0] and 0.0 <= y < image_wh[1])
-            if self._lost[i] or self._age[i] * s.dt > s.max_coast_s or off_image:
+            if self._lost[i] or self._coast[i] * s.dt > s.max_coast_s or off_image:
                 self._lost[i] = True
                 if status[i] == KP_PREDICTED:
                     status[i] = KP_MISSING
 
     def _accept(self, i: int, z: np.ndarray) -> None:
         self._lost[i] = False
+        self._weak_start[i] = False
         self._last_acc[i] = z
-        self._age[i] = 0
+        self._age[i] = self._coast[i] = 0
         self._gated_run[i] = 0
 
     def _neighbour_velocity(self, at: np.ndarray, accepted: np.ndarray, v_meas: np.ndarray) -> np.ndarray | None:

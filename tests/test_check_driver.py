@@ -1,0 +1,86 @@
+"""``keyservo check driver`` against real driver processes: robot_sim passes on every profile; a driver
+without a watchdog and one that accepts NaN each fail with their own row; bad arguments get one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from common.profiles import get_profile
+from keyservo.deploy.driver_check import Row, format_table
+from keyservo.rig.pipeline import child_env
+
+PROFILES = ("planar3", "panda-2j3kp", "panda-3j5kp", "panda-4j6kp")
+
+
+def _check(hub: str, *args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "keyservo.cli", "check", "driver", "--connect", hub, *args],
+                          env=child_env(), capture_output=True, text=True, timeout=timeout_s)
+
+
+def _run_against(rig_net, module: str | None, profile: str) -> tuple[subprocess.CompletedProcess, dict]:
+    session, pipe, network = rig_net
+    pipe.start("robot_sim", ["--profile", profile], module=module)
+    pipe.wait_ready(session)
+    out = _check(network.hub(), "--profile", profile, "--json")
+    pipe.check_alive()
+    assert out.stdout.strip(), f"no output (rc {out.returncode}): {out.stderr[-2000:]}"
+    return out, json.loads(out.stdout)
+
+
+def _failed(report: dict) -> dict[str, str]:
+    return {r["check"]: r["measured"] for r in report["rows"] if not r["passed"]}
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_robot_sim_passes_on_every_profile(rig_net, profile: str) -> None:
+    out, report = _run_against(rig_net, None, profile)
+    assert out.returncode == 0 and report["passed"] and not _failed(report), _failed(report)
+    checks = [r["check"] for r in report["rows"]]
+    for want in ("robot/state rate", "robot/state joint names", "clip above the limit", "watchdog",
+                 "refuse NaN", "refuse inf", "refuse unknown joint", "refuse wrong length",
+                 *(f"follow {j}" for j in get_profile(profile).active)):
+        assert want in checks, f"no row {want!r} in {checks}"
+
+
+def test_a_driver_without_a_watchdog_fails_the_watchdog_rows(rig_net) -> None:
+    out, report = _run_against(rig_net, "tests.drivers.no_watchdog", "planar3")
+    failed = _failed(report)
+    assert out.returncode == 1 and not report["passed"]
+    assert set(failed) == {"watchdog", "watchdog, refused commands after"}, failed
+    assert failed["watchdog"].startswith("still "), failed
+
+
+def test_a_driver_that_accepts_nan_fails_the_nan_row(rig_net) -> None:
+    out, report = _run_against(rig_net, "tests.drivers.accepts_nan", "panda-3j5kp")
+    failed = _failed(report)
+    assert out.returncode == 1 and not report["passed"]
+    assert set(failed) == {"refuse NaN"}, failed
+    assert failed["refuse NaN"].startswith("moved "), failed
+
+
+def test_the_table_has_one_row_per_check_and_names_what_failed() -> None:
+    rows = [Row("watchdog", False, "still 0.150 rad/s 0.60 s after the last command", "zero within 0.3 s"),
+            Row("follow planar_joint1", True, "+0.100→+0.100 rad/s", "same sign")]
+    lines = format_table(rows, "title").splitlines()
+    assert lines[0] == "title" and lines[1].split()[:3] == ["check", "result", "measured"]
+    assert lines[2].split()[:2] == ["watchdog", "FAIL"] and "still 0.150 rad/s" in lines[2]
+    assert lines[3].split()[:3] == ["follow", "planar_joint1", "PASS"]
+    assert lines[-1] == "FAIL: 1 of 2 checks failed (watchdog)"
+    assert format_table(rows[1:], "t").splitlines()[-1] == "PASS: all 1 checks"
+
+
+def test_no_driver_and_bad_arguments_get_one_line(rig_net) -> None:
+    _, _, network = rig_net
+    out = _check(network.hub(), "--profile", "planar3", "--wait-s", "1")
+    assert out.returncode == 1 and "no robot/state" in out.stderr and out.stderr.count("\n") == 1, out.stderr
+    for args, says in ((["--profile", "nope"], "nope"), (["--speed", "-1"], "--speed"), (["--bogus"], "--bogus"),
+                       (["--move-s", "0.1"], "--move-s")):
+        out = _check(network.hub(), *args)
+        assert out.returncode == 2 and says in out.stderr and out.stderr.count("\n") == 1, (args, out.stderr)
+    out = subprocess.run([sys.executable, "-m", "keyservo.cli", "check"], env=child_env(), capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 2 and "driver" in out.stderr and out.stderr.count("\n") == 1, out.stderr

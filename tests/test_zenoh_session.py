@@ -1,0 +1,84 @@
+"""common.zenoh_session in secure mode: what the settings accept, and the zenoh config they make."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+from common.tls import LinkError, SecureFolder, check_identity, split_endpoint
+from common.zenoh_session import LocalNetwork, ZenohSettings, add_zenoh_args, make_config, settings_from_args
+from keyservo.deploy import certs, secure
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory) -> SecureFolder:
+    return secure.init(tmp_path_factory.mktemp("z") / "sec")
+
+
+def _parse(*argv: str) -> ZenohSettings:
+    parser = argparse.ArgumentParser()
+    add_zenoh_args(parser, secure=True)
+    return settings_from_args(parser.parse_args(list(argv)), identity="servo")
+
+
+def test_secure_settings_are_a_tls_client_by_default_and_round_trip(folder) -> None:
+    zs = _parse("--secure", str(folder.root), "--connect", "tls/127.0.0.1:7447")
+    assert (zs.mode, zs.identity, zs.secure) == ("client", "servo", str(folder.root))
+    assert _parse(*zs.to_args()) == zs
+    assert _parse("--connect", "tcp/127.0.0.1:7447").mode == "peer"
+
+
+@pytest.mark.parametrize("extra, says", [
+    (["--connect", "tcp/127.0.0.1:7447"], "tls/127.0.0.1:7447"),
+    (["--mode", "peer"], "--mode peer"),
+])
+def test_secure_settings_refuse_plain_endpoints_and_peers(folder, extra, says) -> None:
+    with pytest.raises(ValueError, match=says):
+        _parse("--secure", str(folder.root), *extra)
+
+
+def test_a_missing_secure_folder_says_how_to_make_one(tmp_path) -> None:
+    with pytest.raises(ValueError, match="keyservo secure init"):
+        ZenohSettings(mode="client", secure=str(tmp_path / "nope"))
+
+
+def test_config_holds_mutual_tls_and_for_a_router_the_policy(folder) -> None:
+    client = make_config(ZenohSettings(mode="client", connect=("tls/127.0.0.1:7447",), secure=str(folder.root),
+                                       identity="camera"))
+    tls = json.loads(client.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] and tls["connect_certificate"].endswith("camera.crt")
+    assert tls["root_ca_certificate"].endswith("ca.crt")
+    router = make_config(LocalNetwork(hub_port=7447, secure=str(folder.root)).router("tcp/0.0.0.0:7447"))
+    assert json.loads(router.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(router.get_json("transport/link/tls"))["listen_certificate"].endswith("router.crt")
+    assert json.loads(router.get_json("access_control"))["default_permission"] == "deny"
+
+
+def test_a_local_secure_network_makes_every_service_a_client_under_its_own_name(folder) -> None:
+    net = LocalNetwork(hub_port=7999, secure=str(folder.root))
+    zs = net.for_service("track")
+    assert (zs.mode, zs.connect, zs.identity) == ("client", ("tls/127.0.0.1:7999",), "track")
+    assert net.launcher().identity == "operator"
+
+
+def test_check_identity_names_the_fault(folder, tmp_path) -> None:
+    check_identity(folder, "servo")
+    mixed = SecureFolder(tmp_path)
+    mixed.ca.write_bytes(folder.ca.read_bytes())
+    mixed.cert("servo").write_bytes(folder.cert("camera").read_bytes())   # the camera's pair under servo's name
+    mixed.key("servo").write_bytes(folder.key("camera").read_bytes())
+    with pytest.raises(LinkError, match="is for 'camera', not 'servo'"):
+        check_identity(mixed, "servo")
+    mixed.key("servo").write_bytes(folder.key("servo").read_bytes())
+    with pytest.raises(LinkError, match="is not the private key"):
+        check_identity(mixed, "servo")
+    certs.write_pair(tmp_path, "servo", certs.issue(certs.make_ca("another CA"), "servo"))
+    with pytest.raises(LinkError, match="wrong CA"):
+        check_identity(mixed, "servo")
+
+
+def test_split_endpoint() -> None:
+    assert split_endpoint("tls/127.0.0.1:7447") == ("tls", "127.0.0.1", 7447)
+    assert split_endpoint("tls/[::1]:7447#iface=lo") == ("tls", "::1", 7447)
