@@ -67,6 +67,8 @@ def test_the_servo_holds_and_the_arm_stays_when_every_detection_is_lost(rig_net)
     q = _states_after(tap, holds[0][0] + 300_000_000)   # the watchdog's 0.25 s stop, plus margin
     assert len(q) > 20
     moved = float(np.abs(np.diff(q, axis=0)).sum())
+    print(f"blind: first hold {(holds[0][0] - switched_ns) / 1e9:.2f} s after the switch; moved {moved:.2e} rad "
+          f"over {len(q)} states; reason: {blind[-1]!r}")
     assert moved < 0.01, f"the arm moved {moved:.4f} rad in total while the servo held"
 
     tracked = [Keypoints.decode(p) for t, p in tap.get(keys.TRACK_KEYPOINTS) if t >= switched_ns]
