@@ -57,6 +57,7 @@ def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net):
     pipe.start("track", ["--profile", "planar3"])
     pipe.wait_ready(session)
     tap = Tap(session, keys.DEFAULT_RIG, [keys.TRACK_KEYPOINTS])
+    time.sleep(0.5)  # let the new subscriptions propagate, so the first replayed frame is not lost in routing
     sent = replay(session, run_dir / "session.mcap", rate=1.0, pattern="camera/image")
     assert sent > 20
     time.sleep(1.0)

@@ -49,6 +49,7 @@ from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
 
 INPAINT_MODES = ("off", "on", "auto")
+HOLD_MARGIN_S = 0.05    # the recorder receives the same statuses a few ms apart from the launcher
 PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.INPAINT_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOINTS,
                     keys.SERVO_COMMAND)
 
@@ -215,7 +216,8 @@ class Progress:
         self.counts: Counter[str] = Counter()
         self.lock = threading.Lock()
         self.phase, self.error_px = "idle", float("nan")
-        self.converged_since: float | None = None
+        self.converged_since: float | None = None   # receive time of the first status of the converged stretch
+        self.converged_last = 0.0                    # and of its newest
         self._last_counts: Counter[str] = Counter()
         self._last_t = time.monotonic()
         self.tty = sys.stderr.isatty()
@@ -231,7 +233,8 @@ class Progress:
             with self.lock:
                 self.phase, self.error_px = st.phase, st.error_px
                 if st.phase == "converged":
-                    self.converged_since = self.converged_since or time.monotonic()
+                    self.converged_last = time.monotonic()
+                    self.converged_since = self.converged_since or self.converged_last
                 else:
                     self.converged_since = None
 
@@ -241,8 +244,13 @@ class Progress:
             return self.counts[keys.SERVO_STATUS] > 0
 
     def converged_for(self) -> float:
+        """The span of the current converged stretch between its first and newest status (s).
+
+        The score judges a recording by the same span between recorded statuses
+        (:func:`keyservo.evaluate.score.summarize`), so a run stopped on it is scored converged.
+        """
         with self.lock:
-            return 0.0 if self.converged_since is None else time.monotonic() - self.converged_since
+            return 0.0 if self.converged_since is None else self.converged_last - self.converged_since
 
     def line(self, elapsed: float) -> str:
         now = time.monotonic()
@@ -302,7 +310,7 @@ def run_up(s: UpSettings) -> Path:
                 if now >= next_show:
                     progress.show(elapsed)
                     next_show = now + (0.5 if progress.tty else 2.0)
-                if progress.converged_for() >= s.converged_hold_s:
+                if progress.converged_for() >= s.converged_hold_s + HOLD_MARGIN_S:
                     break
                 time.sleep(0.05)
         except KeyboardInterrupt:  # Ctrl-C ends the run early; it is still scored
