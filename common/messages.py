@@ -178,7 +178,8 @@ KP_STATUS_NAMES = ("measured", "predicted", "gated", "missing")
 class Keypoints(Message):
     """K image points in OpenCV pixel convention.
 
-    ``xy`` (K, 2) float64 px; ``visible`` (K,) bool; ``confidence`` (K,) float32 in [0, 1];
+    ``xy`` (K, 2) float64 px (a keypoint not visible is NaN, or on detect's inpainted frames may carry the
+    detector's weak peak); ``visible`` (K,) bool; ``confidence`` (K,) float32 in [0, 1];
     ``status`` (K,) uint8, one of measured/predicted/gated/missing (track sets it; detect uses
     measured or missing). ``kind`` says what the points are: detect, track, truth or goal.
     ``jacobian`` (2K, N), optional: in sim the camera's truth carries the true composite image

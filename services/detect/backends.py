@@ -13,7 +13,11 @@ from common.model_paths import detector_name, resolve
 
 @dataclass
 class Detection:
-    """K keypoints: ``xy`` (K, 2) px (NaN where not visible), ``visible`` (K,), ``confidence`` (K,)."""
+    """K keypoints: ``xy`` (K, 2) px, ``visible`` (K,), ``confidence`` (K,).
+
+    ``xy`` is NaN where not visible, except for a learned backend's *weak* peaks (``detect(…, weak=True)``):
+    not visible, but with the peak's position and its low confidence, for track to carry a fading keypoint on.
+    """
 
     xy: np.ndarray
     visible: np.ndarray
