@@ -26,7 +26,6 @@ import numpy as np  # noqa: E402
 
 from common import keys  # noqa: E402
 from common.messages import JointState, MessageError, ServoStatus  # noqa: E402
-from common.profiles import get_profile  # noqa: E402
 from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session  # noqa: E402
 from keyservo.evaluate.score import summarize  # noqa: E402
@@ -39,7 +38,10 @@ GOAL_SEED = 1
 START_S = 90.0          # every service alive
 GOAL_S = 60.0           # `keyservo goal` answered and exited
 CONVERGE_S = 90.0       # servo/status says converged
-JOINT_TOL_RAD = 0.03    # the arm at the goal's configuration (only a simulator can tell)
+# final_truth_error_px at the end: the servo stops at ‖e‖ ≤ converge_px (2 px) against the goal as the detector saw
+# it, and the detector's own error on the goal picture and on the last frame (0.48 px mean a keypoint, about 1 px
+# as a norm over the 5 control keypoints, each) adds to what the truth shows: 2 + 2 × 1 px.
+TRUTH_TOL_PX = 4.0
 
 
 def readme_commands(text: str) -> list[str]:
@@ -88,6 +90,17 @@ def _start(line: str, endpoint: str, cwd: Path, n: int) -> Command:
     with open(log, "wb") as out:
         proc = subprocess.Popen(argv, cwd=cwd, stdout=out, stderr=subprocess.STDOUT, env=child_env())
     return Command(line, argv, proc, log)
+
+
+def _truth_error(q: np.ndarray, q_goal: np.ndarray) -> float:
+    """‖p_true(q) − p_true(q_goal)‖ over the control keypoints (px): summary.json's final_truth_error_px, which
+    only a simulator can tell (the recording of README commands carries no goal truth)."""
+    with Scene(SceneSettings(profile="panda-3j5kp", markers=False)) as scene:
+        ctrl = list(scene.profile.control)
+        scene.set_q(np.asarray(q_goal, float))
+        goal = scene.truth()[ctrl].copy()
+        scene.set_q(np.asarray(q, float))
+        return float(np.linalg.norm(scene.truth()[ctrl] - goal))
 
 
 def _render_goal(path: Path) -> np.ndarray:
@@ -205,9 +218,9 @@ def test_the_readme_commands_converge_as_written(tmp_path: Path) -> None:
         f"not converged {CONVERGE_S:g} s after the goal: last phase {last.phase}, ‖e‖ {last.error_px:.1f} px"
         f"{', reason ' + last.reason if last.reason else ''}; phases seen {sorted(set(phases))}")
     assert final is not None, "no robot/state at all"
-    active = list(get_profile("panda-3j5kp").active_index)
-    q_err = np.abs(final.q[active] - q_goal[active])
-    assert q_err.max() <= JOINT_TOL_RAD, f"converged in the image but {q_err.max():.3f} rad from the goal's joints"
+    truth_err = _truth_error(final.q, q_goal)
+    print(f"README commands: final truth error {truth_err:.2f} px")
+    assert truth_err <= TRUTH_TOL_PX, f"converged in the image but {truth_err:.2f} px from the goal's true keypoints"
     summary = summarize(tmp_path / "run.mcap")
     assert summary["converged"], f"run.mcap scores as not converged: final_error_px {summary['final_error_px']}"
     assert summary["frames"] > 0 and os.path.getsize(tmp_path / "run.mcap") > 0
