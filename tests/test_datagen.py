@@ -468,3 +468,39 @@ def test_bad_scene_settings_give_one_line_errors(argv, words, capsys, tmp_path):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert words in err and err.count("\n") == 1
+
+
+def test_a_scene_that_admits_no_state_is_redrawn_and_recorded(tmp_path, monkeypatch):
+    """Fault injection: frame 1's first draw has no valid state (as a far-jittered camera can); it is redrawn."""
+    from keyservo.data import traversal
+
+    real = traversal.find_state
+    failed = []
+
+    def find_state(scene, trav, i, margin_px):
+        if i == 1 and not failed:
+            failed.append(i)
+            raise DatagenError(f"frame {i}: no state (injected)")
+        return real(scene, trav, i, margin_px)
+
+    monkeypatch.setattr(datagen, "find_state", find_state)
+    out = tmp_path / "dg"
+    kw = dict(frames=3, markers="off", width=160, height=160, background="room")
+    run_datagen(_settings(out, **kw))
+    scenes = {k: lab["scene"] for k, lab in _labels(out).items()}
+    assert scenes["000001.json"]["redraw"] == 1 and "redraw" not in scenes["000000.json"]
+    before = _png_bytes(out)
+    (out / "images" / "000001.png").unlink()
+    (out / "labels" / "000001.json").unlink()
+    failed.clear()
+    run_datagen(_settings(out, **kw))                       # the resumed frame takes the same redraw
+    assert _png_bytes(out) == before
+
+
+def test_a_frame_fails_after_every_redraw_with_the_frame_named(tmp_path, monkeypatch):
+    def find_state(scene, trav, i, margin_px):
+        raise DatagenError(f"frame {i}: no state (injected)")
+
+    monkeypatch.setattr(datagen, "find_state", find_state)
+    with pytest.raises(DatagenError, match="frame 0"):
+        run_datagen(_settings(tmp_path / "dg", frames=1, markers="off", width=160, height=160, background="room"))

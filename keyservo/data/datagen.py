@@ -18,6 +18,9 @@ Folder layout and label format: :mod:`common.dataset` and the README.
 ``--material-jitter on`` draw a new random scene (:mod:`common.room`) for every group of
 ``--scene-every`` frames: frame ``i`` is rendered in the draw of ``default_rng([seed, i // scene_every,
 SCENE_SEED_SALT])``, applied in place before its state is found, so a resumed run writes the same frames.
+A draw whose camera admits no valid state for the frame (every plate inside the image, no contact) is
+redrawn from ``[seed, i // scene_every, SCENE_SEED_SALT, r]``, r = 1..SCENE_REDRAWS - 1, and the group
+keeps the redraw (the label's ``"scene"`` records ``"redraw": r``).
 The raw render, its clean twin and the occluded render of a frame share that scene and camera; the
 label records the draw (``"scene"``: camera pose and fov, lights, textures, distractors) and the truth
 is the projection through that frame's camera. ArUco detections farther than ``ARUCO_GATE_PX`` from the
@@ -78,6 +81,7 @@ OCCLUDER_POOL = 4                         # hidden 3D occluders the scene builds
 OCCLUSION_SEED_SALT = 99                  # third seed word of a frame's occlusion draws: default_rng([seed, i, 99])
 ARM_PIXEL_LEVEL = 10                      # on black, a pixel of the clean render brighter than this is arm
 SCENE_SEED_SALT = 23                      # third seed word of a frame group's scene draw: [seed, i // every, 23]
+SCENE_REDRAWS = 5                         # scene draws tried for a frame before its state search gives up
 ARUCO_GATE_PX = 6.0                       # off black, an ArUco centre this far from the truth is a false detection
 ON_OFF = ("on", "off")
 ARM_ANCHORS = 8                           # arm pixels drawn as occluder anchors besides the visible keypoints
@@ -420,6 +424,32 @@ def _write_meta(out: Path, meta: dict[str, Any]) -> None:
     atomic_write_bytes(out / META_FILE, (json.dumps(meta, indent=1) + "\n").encode())
 
 
+def draw_scene(scene: Any, seed: int, group: int, redraw: int) -> dict[str, Any]:
+    """Apply the random scene of frame group ``group`` (try ``redraw``) to ``scene``; returns its summary."""
+    words = [seed, group, SCENE_SEED_SALT] + ([redraw] if redraw else [])
+    summary = scene.randomize(np.random.default_rng(words))
+    return {**summary, "redraw": redraw} if redraw else summary
+
+
+def place_arm(scene: Any, traversal: Traversal, s: DatagenSettings, i: int,
+              drawn: tuple[int, dict[str, Any]] | None
+              ) -> tuple[np.ndarray, int, int, tuple[int, dict[str, Any]] | None]:
+    """(q, phase, attempt, drawn) of frame ``i``: its first valid state, redrawing the scene where none is.
+
+    A randomised camera can leave no valid state (a plate outside the image in every candidate); the
+    group's scene is then redrawn up to ``SCENE_REDRAWS - 1`` times before the frame fails.
+    """
+    redraws = SCENE_REDRAWS if drawn is not None else 1
+    for r in range(redraws):
+        try:
+            return (*find_state(scene, traversal, i, s.margin_px), drawn)
+        except DatagenError:
+            if r == redraws - 1:
+                raise
+            drawn = drawn[0], draw_scene(scene, s.seed, drawn[0], r + 1)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remover], out: Path,
               folders: list[str]) -> tuple[int, int, float]:
     """Write every frame not yet on disk; returns (written, skipped, seconds spent on the written ones)."""
@@ -440,10 +470,10 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
                 skipped += 1
             else:
                 t0 = time.perf_counter()
-                if s.randomized and (drawn is None or drawn[0] != i // s.scene_every):
-                    g = i // s.scene_every
-                    drawn = g, scene.randomize(np.random.default_rng([s.seed, g, SCENE_SEED_SALT]))
-                q, phase, attempt = find_state(scene, traversal, i, s.margin_px)
+                g = i // s.scene_every
+                if s.randomized and (drawn is None or drawn[0] != g):
+                    drawn = g, draw_scene(scene, s.seed, g, 0)
+                q, phase, attempt, drawn = place_arm(scene, traversal, s, i, drawn)
                 frame = render_frame(scene, detector, s, removers, q, phase, attempt)
                 if drawn is not None:
                     frame.extra["scene"] = {"draw": drawn[0], **drawn[1]}
