@@ -6,7 +6,10 @@ store the newest payload of a key (a payload replaced before it was read is coun
 all decoding and processing run on one thread in :meth:`Service.run`, so stage code needs no
 locks. A payload that does not decode is counted as bad and warned about at a limited rate; it
 never stops the service. The counters answer Zenoh queries on ``keyservo/<rig>/stats/<name>``
-as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly. With ``--secure DIR`` a service
+as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly. A service started by a launcher that
+names itself in ``$KEYSERVO_PARENT_PID`` (:class:`keyservo.rig.pipeline.Pipeline` does) dies with it:
+Linux sends it SIGTERM when the launcher is gone, however it died (``prctl(PR_SET_PDEATHSIG)``), so a
+killed ``up`` leaves no services behind and the recorder still closes its file. With ``--secure DIR`` a service
 presents the certificate named after itself (``DIR/<name>.crt``), so the router grants it its own
 keys only.
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -78,6 +82,34 @@ class ServiceOptions:
     log_level: str = "INFO"
 
 
+PARENT_PID_ENV = "KEYSERVO_PARENT_PID"
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_launcher() -> bool:
+    """Ask Linux for SIGTERM when the launcher ``$KEYSERVO_PARENT_PID`` exits; False if it already has.
+
+    The signal follows the thread that started this process, so a launcher starts its services from its
+    main thread. It does nothing (True) without the variable, off Linux, or when the launcher is alive
+    but not this process's parent (something ran in between, a shell say).
+    """
+    want = os.environ.get(PARENT_PID_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return True
+    if os.getppid() != int(want):
+        try:
+            os.kill(int(want), 0)
+        except ProcessLookupError:
+            return False                     # the launcher died before this process got this far
+        except PermissionError:
+            pass
+        return True
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    return os.getppid() == int(want)         # it died between the two looks: nobody would signal
+
+
 def add_service_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rig", default=keys.DEFAULT_RIG, help="rig name in keyservo/<rig>/... (default sim0)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -118,6 +150,9 @@ class Service:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop())
+            if not die_with_launcher():
+                self.log.warning("the launcher (pid %s) is gone: stopping", os.environ.get(PARENT_PID_ENV))
+                self.stop()
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -18,7 +18,7 @@ COMMANDS = {
     "record": "record a rig's streams to MCAP",
     "replay": "republish an MCAP recording with its timing",
     "score": "compute summary.json from a recording",
-    "report": "plots for a run directory",
+    "report": "plots, the annotated video (run.mp4) and an offline page (index.html) for a run",
     "goal": "publish goal keypoints detected in an image",
     "bench": "latency per stage and the sustained frame rate",
     "datagen": "render a labelled keypoint dataset (markers on, removed, clean twins)",
@@ -28,11 +28,13 @@ COMMANDS = {
     "models": "which weight files are found, and from where",
     "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
     "check": "check driver: the conformance check a real arm driver must pass",
+    "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
             "inpainter": "keyservo.training.inpainter"}
 EVALUATORS = {"detector": "keyservo.evaluate.detector"}
+EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove"}
 
 
 def _sub(verb: str, table: dict[str, str]):
@@ -62,6 +64,9 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:                   # Ctrl-C or SIGTERM before the loop ran: nothing to score
+        print(f"\n{prog}: interrupted while starting; the services are stopped", file=sys.stderr)
+        return 130
     summary = json.loads((run_dir / "summary.json").read_text())
     print(f"converged={summary['converged']} final_error_px={summary['final_error_px']} "
           f"final_truth_error_px={summary.get('final_truth_error_px')} frames={summary['frames']}")
@@ -124,6 +129,7 @@ HANDLERS = {
     "models": _module_main("keyservo.deploy.models"),
     "secure": _module_main("keyservo.deploy.secure"),
     "check": _module_main("keyservo.deploy.check"),
+    "export": _sub("export", EXPORTERS),
 }
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.service import PARENT_PID_ENV
 from common.zenoh_session import LocalNetwork
 
 # The folder the running packages (common, services, keyservo) were imported from: a checkout, or
@@ -72,7 +73,8 @@ class Pipeline:
                *self.network.for_service(name).to_args(), *args]
         log_path = (self.log_dir or Path(os.devnull).parent) / f"{name}.log"
         log = open(log_path, "wb") if self.log_dir else subprocess.DEVNULL
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env())  # the caller's folder
+        env = {**child_env(), PARENT_PID_ENV: str(os.getpid())}   # it dies with this launcher (common.service)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)  # the caller's folder
         child = ServiceProcess(name, proc, log_path)
         self.children.append(child)
         return child
