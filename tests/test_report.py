@@ -3,6 +3,7 @@ sparse or broken logs are handled."""
 
 from __future__ import annotations
 
+import html
 import json
 import struct
 from pathlib import Path
@@ -14,7 +15,7 @@ from matplotlib.figure import Figure
 
 from common import messages as msg
 from common.mcap_io import McapRecorder
-from keyservo.evaluate.report import main, make_report
+from keyservo.evaluate.report import main, make_report, summary_rows
 from keyservo.evaluate.score import load_run, summarize_log
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -75,9 +76,10 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
-def _check_outputs(paths: list[Path], run_dir: Path) -> None:
+def _check_outputs(paths: list[Path], run_dir: Path, video: bool = True) -> None:
     names = [p.name for p in paths]
-    assert names == [*FIGURES, "summary.md"]
+    assert names == [*FIGURES, "summary.md", *(("run.mp4", "poster.jpg") if video else ()), "index.html"]
+    assert all(p.parent == run_dir / "report" and p.stat().st_size > 0 for p in paths)
     for name in FIGURES:
         data = (run_dir / "report" / name).read_bytes()
         assert _png_size(data) == SIZES[name], name
@@ -210,7 +212,8 @@ def test_report_on_a_log_with_no_messages(tmp_path, saved_figures):
     run_dir = tmp_path / "empty"
     run_dir.mkdir()
     McapRecorder(run_dir / "session.mcap", metadata={"profile": "planar3"}).close()
-    _check_outputs(make_report(run_dir), run_dir)
+    _check_outputs(make_report(run_dir), run_dir, video=False)
+    assert "No video: " in (run_dir / "report" / "index.html").read_text()
     for name in FIGURES:
         assert not _lines(saved_figures[name]), name
     texts = [t.get_text() for t in saved_figures["error_norm.png"].axes[0].texts]
@@ -233,4 +236,30 @@ def test_cli_prints_written_paths(tmp_path, capsys):
     run_dir = tmp_path / "run"
     _write_run(run_dir, n=8)
     assert main([str(run_dir)]) == 0
-    assert capsys.readouterr().out.split() == [str(run_dir / "report" / n) for n in (*FIGURES, "summary.md")]
+    assert capsys.readouterr().out.split() == [str(run_dir / "report" / n) for n in (
+        *FIGURES, "summary.md", "run.mp4", "poster.jpg", "index.html")]
+
+
+def test_cli_no_video_and_a_recording_file(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    _write_run(run_dir, n=8)
+    assert main([str(run_dir), "--no-video"]) == 0
+    assert capsys.readouterr().out.split() == [str(run_dir / "report" / n) for n in (
+        *FIGURES, "summary.md", "index.html")]
+    assert "No video: not made (--no-video)" in (run_dir / "report" / "index.html").read_text()
+    rec = tmp_path / "rig" / "run.mcap"                   # `keyservo record run.mcap`: a file, not a run directory
+    rec.parent.mkdir()
+    (run_dir / "session.mcap").rename(rec)
+    assert main([str(rec), "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "run.mp4").stat().st_size > 0 and (tmp_path / "out" / "index.html").is_file()
+    assert main([str(rec), "--no-video"]) == 0 and (rec.parent / "report" / "index.html").is_file()
+
+
+def test_page_and_markdown_show_the_same_rows(tmp_path):
+    run_dir = tmp_path / "run"
+    _write_run(run_dir, n=8)
+    make_report(run_dir)
+    page = (run_dir / "report" / "index.html").read_text()
+    rows = summary_rows(summarize_log(load_run(run_dir / "session.mcap")))
+    assert rows and all(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" in page for k, v in rows)
+    assert '<video id="run-video" src="run.mp4" poster="poster.jpg"' in page

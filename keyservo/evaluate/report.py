@@ -1,13 +1,17 @@
-"""``keyservo report RUN_DIR``: figures and a summary table for a recorded run.
+"""``keyservo report RUN_DIR|RUN.mcap [--no-video] [--out DIR]``: figures, a video and a page for a recorded run.
 
-Reads ``RUN_DIR/session.mcap`` and writes ``RUN_DIR/report/``:
+Reads ``RUN_DIR/session.mcap`` (or any recording, e.g. one made by ``keyservo record`` on a real rig) and writes
+``RUN_DIR/report/`` (for a file: ``report/`` beside it, or ``--out``):
 
 * ``error_norm.png``: ‖e(t)‖ = servo/status error_px over time, log y, the convergence threshold
   (metadata converge_px) as a line, servo phases shaded;
 * ``keypoint_trajectories.png``: the track keypoints' image paths over the first camera frame, with start
   (first track message) and goal (last servo/goal) markers;
 * ``feature_errors.png``: each coordinate of e = p − p* (servo/status feature_error) over time;
-* ``summary.md``: the summary (``RUN_DIR/summary.json`` when present, else scored from the log) as a table.
+* ``summary.md``: the summary (``RUN_DIR/summary.json`` when present, else scored from the log) as a table;
+* ``run.mp4`` and ``poster.jpg``: the annotated video (:mod:`keyservo.evaluate.video`), unless ``--no-video``
+  or the recording has no camera frames;
+* ``index.html``: the video, the plots and the summary on one offline page (:mod:`keyservo.evaluate.html_report`).
 
 Figures are drawn with matplotlib's Agg canvas (no display, no pyplot state).
 """
@@ -19,6 +23,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -26,7 +31,9 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from keyservo.evaluate.html_report import PageFigure, write_html
 from keyservo.evaluate.score import REPORTED_STATUS, RunLog, ScoreError, load_run, summarize_log
+from keyservo.evaluate.video import VideoError, VideoResult, VideoSettings, write_video
 
 PHASE_COLORS = {"idle": "#dddddd", "excite": "#ffd59e", "servo": "#c6dbef", "converged": "#c7e9c0",
                 "hold": "#fcbba1"}
@@ -167,34 +174,78 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
     return rows
 
 
-def summary_markdown(summary: dict[str, Any]) -> str:
-    """The summary as a two-column markdown table."""
+def summary_rows(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    """(dotted field, shown value) of each summary field: ``–`` for nothing, JSON for lists and maps."""
     def cell(v: Any) -> str:
         if v is None:
             return "–"
         if isinstance(v, (list, dict)):
-            return json.dumps(v).replace("|", "\\|") if v else "–"
+            return json.dumps(v) if v else "–"
         return str(v)
 
+    return [(k, cell(v)) for k, v in _flatten(summary)]
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    """The summary as a two-column markdown table."""
     lines = [f"# Run summary: {summary.get('profile') or 'run'}", "", "| field | value |", "|---|---|"]
-    lines += [f"| {k} | {cell(v)} |" for k, v in _flatten(summary)]
+    lines += ["| {} | {} |".format(k, v.replace("|", "\\|")) for k, v in summary_rows(summary)]
     return "\n".join(lines) + "\n"
 
 
-def make_report(run_dir: str | Path) -> list[Path]:
-    """Write ``run_dir/report/`` (three PNGs and summary.md) from ``run_dir/session.mcap``."""
-    run = Path(run_dir)
+FIGURE_CAPTIONS = MappingProxyType({
+    "error_norm.png": "Feature error norm ‖e‖ over time (log scale), servo phases shaded",
+    "keypoint_trajectories.png": "Tracked keypoint paths over the first camera frame",
+    "feature_errors.png": "Each coordinate of e = p − p* over time"})
+
+
+def _headline(summary: dict[str, Any]) -> list[tuple[str, str, bool | None]]:
+    def num(v: Any, unit: str) -> str:
+        return "–" if not isinstance(v, (int, float)) else f"{v:g} {unit}".strip()
+
+    conv = summary.get("converged")
+    return [("converged", "–" if conv is None else ("yes" if conv else "no"), None if conv is None else bool(conv)),
+            ("final ‖e‖", num(summary.get("final_error_px"), "px"), None),
+            ("final truth error", num(summary.get("final_truth_error_px"), "px"), None),
+            ("detector", str(summary.get("detector") or "–"), None),
+            ("inpaint", str(summary.get("inpaint") or "–"), None),
+            ("frames", num(summary.get("frames"), ""), None)]
+
+
+def write_index(out: Path, summary: dict[str, Any], figures: Sequence[Path], video: VideoResult | None,
+                why_no_video: str) -> Path:
+    """``out/index.html``: the video, the figures and the summary table on one offline page."""
+    return write_html(out / "index.html", title=f"keyservo run: {summary.get('profile') or 'run'}",
+                      headline=_headline(summary), rows=summary_rows(summary),
+                      figures=[PageFigure(f, FIGURE_CAPTIONS.get(f.name, f.stem)) for f in figures],
+                      video=video, why_no_video=why_no_video)
+
+
+def _locate(run: Path, out: str | Path | None) -> tuple[Path, Path, Path | None]:
+    """(recording, report folder, summary.json or None) of a run directory or a recording file."""
+    if run.is_file():
+        return run, Path(out) if out is not None else run.parent / "report", None
     session = run / "session.mcap"
     if not session.is_file():
         raise ReportError(f"{session} not found; pass a run directory written by `keyservo up` "
-                          "(runs/<stamp>-<profile>)")
+                          "(runs/<stamp>-<profile>) or the path of a .mcap recording")
+    return session, Path(out) if out is not None else run / "report", run / "summary.json"
+
+
+def make_report(run_dir: str | Path, *, video: bool = True, out: str | Path | None = None,
+                video_settings: VideoSettings | None = None) -> list[Path]:
+    """Write the report (three PNGs, summary.md, run.mp4 + poster.jpg, index.html); return the paths written.
+
+    ``run_dir``: a run directory holding session.mcap, or a recording file; ``out``: the report folder
+    (default ``report/`` in the run directory, or beside the file).
+    """
+    session, out_dir, sj = _locate(Path(run_dir), out)
     try:
         log = load_run(session)
     except ScoreError as exc:
         raise ReportError(str(exc)) from None
     summary: dict[str, Any] | None = None
-    sj = run / "summary.json"
-    if sj.is_file():
+    if sj is not None and sj.is_file():
         try:
             loaded = json.loads(sj.read_text())
             summary = loaded if isinstance(loaded, dict) else None
@@ -202,27 +253,41 @@ def make_report(run_dir: str | Path) -> list[Path]:
             summary = None
     if summary is None:
         summary = summarize_log(log)
-    out = run / "report"
-    out.mkdir(parents=True, exist_ok=True)
-    written = [plot_error_norm(log, out / "error_norm.png"),
-               plot_trajectories(log, out / "keypoint_trajectories.png"),
-               plot_feature_errors(log, out / "feature_errors.png")]
-    md = out / "summary.md"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = [plot_error_norm(log, out_dir / "error_norm.png"),
+               plot_trajectories(log, out_dir / "keypoint_trajectories.png"),
+               plot_feature_errors(log, out_dir / "feature_errors.png")]
+    md = out_dir / "summary.md"
     md.write_text(summary_markdown(summary))
-    written.append(md)
+    written = [*figures, md]
+    result, why_not = None, "not made (--no-video)"
+    if video:
+        try:
+            result = write_video(session, out_dir / "run.mp4", video_settings or VideoSettings(),
+                                 poster_path=out_dir / "poster.jpg")
+        except VideoError as exc:
+            why_not = str(exc)
+    if result is not None:
+        written += [result.path] + ([result.poster] if result.poster is not None else [])
+    written.append(write_index(out_dir, summary, figures, result, why_not))
     return written
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry: ``argv`` is what follows ``keyservo report``."""
-    ap = argparse.ArgumentParser(prog="keyservo report", description="Draw a recorded run's report.")
-    ap.add_argument("run_dir", help="a run directory holding session.mcap")
+    ap = argparse.ArgumentParser(prog="keyservo report", description="Draw a recorded run's report: plots, "
+                                 "summary, annotated video (run.mp4) and an offline page (index.html).")
+    ap.add_argument("run_dir", help="a run directory holding session.mcap, or a .mcap recording")
+    ap.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
+                    help="write report/run.mp4, the annotated video (default: on; --no-video skips it)")
+    ap.add_argument("--out", default=None, help="the report folder (default: RUN_DIR/report, or report/ "
+                    "beside a .mcap file)")
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
     try:
-        paths = make_report(args.run_dir)
+        paths = make_report(args.run_dir, video=args.video, out=args.out)
     except ReportError as exc:
         print(f"keyservo report: {exc}", file=sys.stderr)
         return 2
