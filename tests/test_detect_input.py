@@ -108,6 +108,12 @@ def test_aruco_on_inpainted_frames_is_refused_with_the_reason():
     assert DetectSettings(backend="aruco", input="camera").input == "camera"
 
 
+def test_detect_settings_take_a_runtime_and_name_the_choices_for_a_bad_one():
+    assert DetectSettings(backend="learned", runtime="openvino").runtime == "openvino"
+    with pytest.raises(ValueError, match=r"--runtime 'cuda': choose one of torch, onnx, openvino, openvino-bf16$"):
+        DetectSettings(runtime="cuda")
+
+
 @pytest.mark.parametrize("wait_s", [0.0, -1.0, float("nan")])
 def test_detect_settings_reject_a_non_positive_goal_wait(wait_s):
     with pytest.raises(ValueError, match="--goal-wait-s"):

@@ -1,4 +1,8 @@
-"""services.inpaint: the stage's settings, the auto gate, the copy and net backends, and the run-time composite."""
+"""services.inpaint: the stage's settings, the auto gate, the copy and net backends, and the run-time composite.
+
+The tiny random generators here run in torch; the other inference runtimes are tests/test_runtime.py's (on the
+committed weights).
+"""
 
 from __future__ import annotations
 
@@ -36,7 +40,7 @@ def identity_weights(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def inpainter(weights):
-    return OcclusionInpainter(weights, InpainterSettings())
+    return OcclusionInpainter(weights, InpainterSettings(runtime="torch"))
 
 
 def _frame(h: int = 48, w: int = 64, seq: int = 7) -> Frame:
@@ -59,6 +63,7 @@ def _texture(h: int, w: int) -> np.ndarray:
     (dict(auto_confidence=1.5), "--auto-confidence"),
     (dict(auto_confidence=-0.1), "--auto-confidence"),
     (dict(auto_hold_s=-1.0), "--auto-hold-s"),
+    (dict(runtime="tpu"), "--runtime 'tpu': choose one of torch, onnx, openvino"),
 ])
 def test_inpaint_settings_are_validated(kwargs, words):
     with pytest.raises(ValueError, match=words):
@@ -101,7 +106,7 @@ def test_copy_backend_forwards_the_frame_and_stamps_it():
 
 
 def test_net_backend_always_repaints(weights):
-    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="always"))
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), runtime="torch", policy="always"))
     for h, w in ((48, 64), (120, 90)):
         f = _frame(h, w)
         out = stage.process(f, now=0.0)
@@ -111,7 +116,7 @@ def test_net_backend_always_repaints(weights):
 
 
 def test_net_backend_auto_passes_sure_frames_and_repaints_unsure_ones(weights):
-    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), runtime="torch", policy="auto"))
     f = _frame()
     out = stage.process(f)
     assert out.source == "sim" and out.image is f.image
@@ -127,14 +132,14 @@ def _goal_reading(seq: int, confidence) -> Keypoints:
 
 
 def test_always_repaints_a_goal_frame_at_once(weights):
-    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="always"))
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), runtime="torch", policy="always"))
     goal = _frame(seq=1_800_000_000_000)
     out = stage.on_goal_image(goal)
     assert out is not None and out.seq == goal.seq and out.source == "sim+inpainted" and "inpaint" in out.stamps
 
 
 def test_auto_repaints_a_goal_frame_only_when_detect_is_unsure_of_it(weights):
-    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), runtime="torch", policy="auto"))
     goal = _frame(seq=100)
     assert stage.on_goal_image(goal) is None                        # waits for detect's reading of it
     assert stage.on_goal_reading(_goal_reading(99, [1.0, 1.0, 1.0])) is None   # another goal frame's reading
@@ -147,7 +152,7 @@ def test_auto_repaints_a_goal_frame_only_when_detect_is_unsure_of_it(weights):
 
 
 def test_goal_frames_leave_the_live_gate_alone(weights):
-    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), policy="auto"))
+    stage = InpaintStage(InpaintSettings(backend="net", model=str(weights), runtime="torch", policy="auto"))
     stage.on_goal_image(_frame(seq=5))
     assert stage.on_goal_reading(_goal_reading(5, [0.0, 0.0, 0.0])).source == "sim+inpainted"
     assert stage.process(_frame()).source == "sim"                   # an unsure goal does not open the live gate
@@ -208,7 +213,7 @@ def test_composite_keeps_every_pixel_the_network_reproduced(inpainter, h, w, mon
 
 
 def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):
-    inp = OcclusionInpainter(identity_weights, InpainterSettings())
+    inp = OcclusionInpainter(identity_weights, InpainterSettings(runtime="torch"))
     for h, w in ((480, 480), (240, 320)):
         img = _texture(h, w)
         out = inp(img)

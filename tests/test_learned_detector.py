@@ -1,4 +1,8 @@
-"""The learned backend: coordinate maps, sub-pixel decoding, weights files and the batch-1 detect path."""
+"""The learned backend: coordinate maps, sub-pixel decoding, weights files and the batch-1 detect path.
+
+The tiny random models here run in torch; the other inference runtimes are tests/test_runtime.py's (on the
+committed weights).
+"""
 
 import numpy as np
 import pytest
@@ -69,12 +73,12 @@ def test_weights_file_round_trip_and_detect_contract(tmp_path):
     for a, b in zip(model.state_dict().values(), loaded.state_dict().values()):
         torch.testing.assert_close(a.float(), b.float(), atol=2e-3, rtol=1e-3)   # float16 storage
     img = np.random.default_rng(0).integers(0, 255, (80, 96, 3), dtype=np.uint8)
-    eager = LearnedBackend(3, path, LearnedSettings(threshold=0.0, fuse=False, warmup=0)).detect(img)
-    det = LearnedBackend(3, path, LearnedSettings(threshold=0.0)).detect(img)
+    eager = LearnedBackend(3, path, LearnedSettings(threshold=0.0, fuse=False, warmup=0, runtime="torch")).detect(img)
+    det = LearnedBackend(3, path, LearnedSettings(threshold=0.0, runtime="torch")).detect(img)
     assert det.xy.shape == (3, 2) and det.visible.shape == (3,) and det.confidence.dtype == np.float32
     assert ((det.confidence >= 0) & (det.confidence <= 1)).all() and det.visible.all()
     np.testing.assert_allclose(det.xy, eager.xy, atol=1e-2)        # BatchNorm folding keeps the outputs
-    none = LearnedBackend(3, path, LearnedSettings(threshold=1.0)).detect(img)
+    none = LearnedBackend(3, path, LearnedSettings(threshold=1.0, runtime="torch")).detect(img)
     assert not none.visible.any() and np.isnan(none.xy).all()      # visible = confidence >= threshold
 
 
@@ -99,6 +103,7 @@ def test_bad_weights_files_raise_model_errors_that_say_what_to_do(tmp_path):
 
 
 def test_rejects_images_that_are_not_bgr_uint8(tmp_path):
-    backend = LearnedBackend(3, save_detector(tmp_path / "m.pt", _detector()), LearnedSettings(warmup=0))
+    path = save_detector(tmp_path / "m.pt", _detector())
+    backend = LearnedBackend(3, path, LearnedSettings(warmup=0, runtime="torch"))
     with pytest.raises(ValueError, match="uint8 BGR"):
         backend.detect(np.zeros((80, 96), np.uint8))

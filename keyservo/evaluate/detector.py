@@ -5,7 +5,8 @@ random reachable configurations from :func:`common.scene.sample_goal` with
 ``np.random.default_rng(seed)`` (every marker centre inside the image, facing the camera, not
 occluded, no contact). Each frame is scored against ``scene.truth()`` with
 :func:`common.metrics.keypoint_metrics` over all K keypoints (every one is expected);
-``ms_p50`` is the median wall time of ``detect()`` (resize, network and decoding, batch 1).
+``ms_p50`` is the median wall time of ``detect()`` (resize, network and decoding, batch 1), with the
+network run by ``--runtime`` (the detect service's default; ``runtime`` in the result is what ran).
 The default seed (``EVAL_SEED``) is one that training data does not use; it also draws the scene
 (the clutter layout, the room), so an evaluated scene is never a training one.
 
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime
 from common.metrics import keypoint_metrics
 from common.profiles import get_profile
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
@@ -77,12 +79,15 @@ class EvalSettings:
     camera_offset: str = field(default="", metadata={"help": "DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved"})
     suite: str = field(default="", metadata={"help": "shift: every standard condition, one row each"})
     threshold: float = field(default=0.3, metadata={"help": "visible = confidence >= threshold"})
-    threads: int = field(default=1, metadata={"help": "torch threads (the detect backend's default)"})
+    threads: int = field(default=1, metadata={"help": "torch and runtime threads (the detect backend's default)"})
+    runtime: str = field(default=DETECTOR_RUNTIME, metadata={
+        "help": f"{'|'.join(RUNTIMES)}: what runs the network (the detect service's default; torch: eager)"})
 
     def __post_init__(self) -> None:
         from common.scene import OCCLUDERS, check_background, parse_camera_offset
 
         get_profile(self.profile)
+        check_runtime(self.runtime)
         if self.frames < 1:
             raise ValueError(f"--frames must be at least 1, got {self.frames}")
         check_background(self.background)
@@ -152,7 +157,8 @@ def evaluate_suite(settings: EvalSettings, conditions: Sequence[Condition] = SHI
             r = _evaluate(one, False, backend, path)
             rows.append({"condition": c.name, "background": c.background, "light_scale": c.light_scale,
                          "camera_offset": c.camera_offset, "occluder": c.occluder, **{k: r[k] for k in ROW_KEYS}})
-    return {"profile": settings.profile, "model": str(path), "frames": settings.frames, "seed": settings.seed,
+    return {"profile": settings.profile, "model": str(path), "runtime": backend.runtime, "frames": settings.frames,
+            "seed": settings.seed,
             "suite": settings.suite or "custom", "rows": rows}
 
 
@@ -162,7 +168,9 @@ def _backend(settings: EvalSettings) -> tuple[Any, Path]:
 
     k = len(get_profile(settings.profile).markers)
     path = Path(settings.model) if settings.model else default_model_path(settings.profile)
-    return LearnedBackend(k, path, LearnedSettings(threshold=settings.threshold)), path
+    backend = LearnedBackend(k, path, LearnedSettings(threshold=settings.threshold, runtime=settings.runtime,
+                                                      threads=settings.threads))
+    return backend, path
 
 
 def _evaluate(settings: EvalSettings, return_arrays: bool, backend: Any, path: Path) -> dict[str, Any]:
@@ -178,7 +186,8 @@ def _evaluate(settings: EvalSettings, return_arrays: bool, backend: Any, path: P
         truths.append(truth)
     pred, rep, tru, msa = np.array(preds), np.array(reps), np.array(truths), np.array(ms)
     out = score_predictions(pred, rep, tru, msa)
-    out.update(profile=settings.profile, model=str(path), frames=settings.frames, seed=settings.seed,
+    out.update(profile=settings.profile, model=str(path), runtime=backend.runtime, frames=settings.frames,
+               seed=settings.seed,
                background=settings.background, occluder=settings.occluder, light_scale=settings.light_scale,
                camera_offset=settings.camera_offset)
     err = np.linalg.norm(pred - tru, axis=-1)
@@ -221,7 +230,8 @@ def format_suite(r: dict[str, Any]) -> str:
     """The suite as a Markdown table, one row per condition."""
     def f(x: float | None, spec: str = ".2f") -> str:
         return "-" if x is None else format(x, spec)
-    lines = [f"{r['profile']}: {r['frames']} frames per condition (seed {r['seed']}), {r['model']}", "",
+    lines = [f"{r['profile']}: {r['frames']} frames per condition (seed {r['seed']}), {r['model']} "
+             f"({r.get('runtime', 'torch')})", "",
              "| condition | within 5 px % | within 10 px % | mean px | rmse px | detection % | failure % |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for row in r["rows"]:
@@ -241,7 +251,7 @@ def format_result(r: dict[str, Any]) -> str:
             f"  within 5 px {f(r['within5_pct'])} %  within 10 px {f(r['within10_pct'])} %  "
             f"mean {f(r['mean_px'], '.3f')} px  rmse {f(r['rmse_px'], '.3f')} px  max {f(r['max_px'])} px\n"
             f"  detection {f(r['detection_pct'])} %  failure {f(r['failure_pct'])} %  detect p50 "
-            f"{f(r['ms_p50'], '.1f')} ms\n  per keypoint mean px: {per}")
+            f"{f(r['ms_p50'], '.1f')} ms ({r.get('runtime', 'torch')})\n  per keypoint mean px: {per}")
 
 
 if __name__ == "__main__":

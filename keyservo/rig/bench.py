@@ -7,6 +7,11 @@ of each ``servo/command``: stage i costs ``stamp_i − stamp_(i−1)``, end to e
 sustained when at least 99 % of its frames reach ``servo/command`` and the camera keeps 95 %
 of the asked rate. ``--secure`` then measures the same chain in secure mode in the same run (every
 stage a mutual-TLS client of a router enforcing the access policy) and reports both end-to-end p50s.
+
+``--runtime`` runs the detect and inpaint networks with that inference runtime (default: each service's
+own default, :mod:`common.inference`). ``--sweep`` benches the chain once per runtime in
+:data:`SWEEP_RUNTIMES` (eager torch first: the baseline in the same run) and, with the learned detector,
+with the inpainter off and on, each over the ladder 10, 20, 30 Hz, and prints one table.
 """
 
 from __future__ import annotations
@@ -16,10 +21,11 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from common import keys
+from common.inference import check_runtime
 from common.messages import JointCommand, Keypoints
 from common.metrics import latency_ms
 from common.settings import parse_settings
@@ -45,10 +51,14 @@ class BenchSettings:
     ladder_s: float = 5.0
     json: bool = False
     secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
+    runtime: str = ""             # torch, onnx, openvino, openvino-bf16 for detect and inpaint; "": each default
+    sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
 
     def __post_init__(self) -> None:
         if self.frames < 10:
             raise ValueError("--frames must be at least 10")
+        if self.runtime:
+            check_runtime(self.runtime)
         if self.inpaint not in ("off", "on"):
             raise ValueError("--inpaint: choose off or on")
         from common.scene import OCCLUDERS, check_background, parse_camera_offset
@@ -58,6 +68,11 @@ class BenchSettings:
         parse_camera_offset(self.camera_offset)
 
 
+SWEEP_RUNTIMES = ("torch", "")          # eager torch (the baseline), then each service's default
+SWEEP_LADDER = (10.0, 20.0, 30.0)
+
+
+@dataclass
 class Collector:
     """Counts camera frames and keeps the stamps of every servo command, by seq."""
 
@@ -96,10 +111,12 @@ def _wait_frames(col: Collector, n: int, timeout_s: float) -> None:
 def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
     """``secure``: a secure folder; every stage is then a TLS client of a router with its policy."""
     up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
-                    background=b.background, camera_offset=b.camera_offset, camera_hz=b.rate_hz, seed=0, quiet=True)
+                    background=b.background, camera_offset=b.camera_offset, camera_hz=b.rate_hz, seed=0, quiet=True,
+                    runtime=b.runtime)
     network = LocalNetwork(hub_port=free_port(), secure=secure)
     col = Collector()
-    with HubRouter(network), open_session(network.launcher()) as session, Pipeline(network) as pipe:
+    with HubRouter(network), open_session(network.launcher()) as session, \
+            Pipeline(network) as pipe:
         session.declare_subscriber(keys.key(up.rig, keys.CAMERA_TRUTH), lambda s: col.on_truth(s.payload.to_bytes()))
         session.declare_subscriber(keys.key(up.rig, keys.SERVO_COMMAND),
                                    lambda s: col.on_command(s.payload.to_bytes()))
@@ -117,7 +134,8 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
         frames, commands = col.snapshot()
         ordered = [commands[k] for k in sorted(commands)]
         third = max(1, len(ordered) // 3)
-        result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "occluder": b.occluder,
+        result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "runtime": b.runtime or "default",
+                  "occluder": b.occluder,
                   "background": b.background, "camera_offset": b.camera_offset, "rate_hz": b.rate_hz,
                   "frames": len(frames), "dropped_frames": len(frames - set(commands)),
                   "latency_ms": latency_ms(ordered),
@@ -172,9 +190,36 @@ def format_secure(r: dict) -> list[str]:
     return lines
 
 
+def run_sweep(b: BenchSettings) -> dict:
+    """:func:`run_bench` per runtime of :data:`SWEEP_RUNTIMES` and (learned detector) inpaint off and on."""
+    inpaints = ("off", "on") if b.detector == "learned" else ("off",)
+    runs = [run_bench(replace(b, runtime=rt, inpaint=ip, ladder=SWEEP_LADDER, sweep=False))
+            for ip in inpaints for rt in SWEEP_RUNTIMES]
+    return {"profile": b.profile, "detector": b.detector, "runs": runs}
+
+
+def format_sweep(r: dict) -> str:
+    """One row per run: per-stage p50/p95, end to end, and the share of frames delivered at each rate."""
+    stages = list(dict.fromkeys(s for run in r["runs"] for s in run["latency_ms"]))
+    rates = [f"{x:g} Hz %" for x in SWEEP_LADDER]
+    lines = [f"keyservo bench --sweep: {r['profile']} detector={r['detector']} (p50/p95 ms; delivered % per rate)",
+             "| runtime | inpaint | " + " | ".join(stages) + " | " + " | ".join(rates) + " |",
+             "|---|---|" + "---:|" * (len(stages) + len(rates))]
+    for run in r["runs"]:
+        lat = run["latency_ms"]
+        cells = [f"{lat[s]['p50']:.1f}/{lat[s]['p95']:.1f}" if s in lat else "-" for s in stages]
+        delivered = {row["rate_hz"]: row["delivered_pct"] for row in run["ladder"]}
+        cells += [f"{delivered[x]:.1f}" if x in delivered else "-" for x in SWEEP_LADDER]
+        lines.append(f"| {run['runtime']} | {run['inpaint']} | " + " | ".join(cells) + " |")
+    lines.append("runtime 'default': each service's own (the detector's and the inpainter's, common.inference); "
+                 "a '-' rate was not reached (the ladder stops at the first rate not sustained)")
+    return "\n".join(lines)
+
+
 def format_table(r: dict) -> str:
     lines = [f"keyservo bench: {r['profile']} detector={r['detector']} inpaint={r['inpaint']} "
-             f"occluder={r['occluder']} at {r['rate_hz']:g} Hz, {r['frames']} frames, {r['dropped_frames']} dropped",
+             f"runtime={r.get('runtime', 'default')} occluder={r['occluder']} at {r['rate_hz']:g} Hz, "
+             f"{r['frames']} frames, {r['dropped_frames']} dropped",
              f"{'stage':<12}{'p50 ms':>9}{'p95 ms':>9}"]
     for stage, v in r["latency_ms"].items():
         lines.append(f"{stage:<12}{v['p50']:>9.2f}{v['p95']:>9.2f}")
@@ -197,6 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"keyservo bench: error: {exc}", file=sys.stderr)
         return 2
+    if b.sweep:
+        result = run_sweep(b)
+        print(json.dumps(result, indent=2) if b.json else format_sweep(result))
+        return 0
     result = run_plain_and_secure(b) if b.secure else run_bench(b)
     print(json.dumps(result, indent=2) if b.json else format_table(result))
     return 0

@@ -3,7 +3,8 @@
 Pipeline for one BGR frame of W x H pixels (OpenCV convention: pixel centres at integers):
 
 1. resize to S x S with ``cv2.INTER_AREA`` (S = ``input_size``), scale to [0, 1], normalise per channel;
-2. :class:`HeatmapModel` gives, at output stride r (h = w = S / r cells), K heatmap logits and 2K offsets;
+2. :class:`HeatmapModel` gives, at output stride r (h = w = S / r cells), K heatmap logits and 2K offsets
+   (step 1's scaling and step 2 run as :class:`DetectorGraph`, in an inference runtime);
 3. decode each keypoint at its heatmap peak with the offsets (sub-pixel), map back to the frame.
 
 Coordinates. An image coordinate x (px) and the continuous cell coordinate c of the output grid
@@ -29,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from common.fuse import fuse_batchnorm
+from common.inference import DETECTOR_RUNTIME, ExportCache, Net, Tolerance, check_runtime, compile_net, file_sha256
 from services.detect.backends import Detection
 
 CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"   # the weights file; written by keyservo.torch_io.save_detector
@@ -237,6 +239,25 @@ def resize_input(image_bgr: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(image_bgr, (size, size), interpolation=cv2.INTER_AREA)
 
 
+class DetectorGraph(nn.Module):
+    """What an inference runtime runs: (1, S, S, 3) uint8 BGR → logits (1, K, h, w) and offsets (1, 2K, h, w).
+
+    The network with its input normalisation, ``(x − 255·mean) / (255·std)`` per channel, and the HWC → CHW
+    permute folded in, so that the caller hands over the resized frame as it is (no float copy in numpy).
+    """
+
+    def __init__(self, net: nn.Module, config: ModelConfig) -> None:
+        super().__init__()
+        self.net = net
+        self.register_buffer("mean", torch.tensor(config.mean, dtype=torch.float32).view(1, 3, 1, 1) * 255.0)
+        self.register_buffer("inv_std", 1.0 / (torch.tensor(config.std, dtype=torch.float32).view(1, 3, 1, 1)
+                                               * 255.0))
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = image.permute(0, 3, 1, 2).float()
+        return self.net((x - self.mean) * self.inv_std)
+
+
 # --------------------------------------------------------------------------------------------- files
 
 
@@ -275,18 +296,25 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
 # --------------------------------------------------------------------------------------------- backend
 
 
+START_CHECK = Tolerance(f32=1e-3, bf16=0.5)   # logits and offsets (cells) against torch, on a noise image
+
+
 @dataclass(frozen=True)
 class LearnedSettings:
     threshold: float = 0.3     # visible = confidence >= threshold
     weak_floor: float = 0.1    # detect(weak=True): below threshold, xy is kept (a weak detection) from here up
     fuse: bool = True          # fold each BatchNorm into its convolution (same outputs, faster)
     warmup: int = 2            # frames run at start-up so the first real frame is not slow
+    runtime: str = DETECTOR_RUNTIME  # common.inference.RUNTIMES; the fastest that keeps the accuracy (torch: fallback)
+    threads: int = 1           # the runtime's threads (torch's own count is the process's: its entry point sets it)
+    cache_dir: str = ""        # exported graphs; default common.inference.ExportCache's folder
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold <= 1.0:
             raise ModelError(f"threshold must be in [0, 1], got {self.threshold}")
         if not 0.0 < self.weak_floor <= 1.0:
             raise ModelError(f"weak_floor must be in (0, 1], got {self.weak_floor}")
+        check_runtime(self.runtime)
 
 
 class LearnedBackend:
@@ -302,9 +330,12 @@ class LearnedBackend:
     occluded frames, with the other keypoints all found, 11 % of them are more than 20 px off, up to
     120 px; on the repainted frames 2 %, up to 44 px).
 
-    It leaves torch's (process-wide) thread count to the process's entry point: the detect service
-    sets one thread (``services.detect.__main__``). One thread is the right count there: the model
-    needs ~12 ms a frame on one core, and with two threads OpenMP's barriers stall for whole
+    The network runs in ``settings.runtime`` (:mod:`common.inference`: ONNX Runtime by default, about
+    twice eager torch's speed on this CPU at the same accuracy; torch when the runtime cannot start, with a
+    warning; :attr:`runtime` says which) as :class:`DetectorGraph`; decoding stays in torch (a few small ops).
+    The runtime gets ``settings.threads`` threads; torch's (process-wide) count is left to the process's
+    entry point: the detect service sets one thread (``services.detect.__main__``). One thread is the right
+    count there: the model needs ~12 ms a frame on one core, and with two threads OpenMP's barriers stall for whole
     scheduler slices whenever another process holds the second core (measured: 0.5-0.7 s a frame on
     this 2-core machine under load, against 12-17 ms with one).
     """
@@ -314,23 +345,32 @@ class LearnedBackend:
         self.n_keypoints = n_keypoints
         self.model = load_model(model_path, n_keypoints)
         self.config = cfg = self.model.config
-        self._net = fuse_batchnorm(self.model) if settings.fuse else self.model
-        self._mean = torch.tensor(cfg.mean, dtype=torch.float32).view(1, 3, 1, 1) * 255.0
-        self._inv_std = 1.0 / (torch.tensor(cfg.std, dtype=torch.float32).view(1, 3, 1, 1) * 255.0)
+        graph = DetectorGraph(fuse_batchnorm(self.model) if settings.fuse else self.model, cfg).eval()
+        s = cfg.input_size
+        example = np.random.default_rng(0).integers(0, 256, (1, s, s, 3), dtype=np.uint8)
+        self._net = compile_net(graph, [example], settings.runtime, threads=settings.threads,
+                                weights_sha256=file_sha256(model_path), tag=f"DetectorGraph/1 fuse={settings.fuse}",
+                                cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
+                                what=f"detector {Path(model_path).name}")
+        self.runtime = self._net.runtime   # what runs: settings.runtime, or torch after a fallback
         blank = np.zeros((cfg.image_size[1], cfg.image_size[0], 3), np.uint8)
         for _ in range(settings.warmup):
             self.detect(blank)
+
+    @property
+    def net(self) -> Net:
+        """The compiled network: (1, S, S, 3) uint8 → logits, offsets (what benchmarks time on its own)."""
+        return self._net
 
     def predict(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One frame → xy (K, 2) frame px and confidence (K,) float32, for every keypoint (no threshold)."""
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"detect needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
         h, w = image_bgr.shape[:2]
-        small = resize_input(image_bgr, self.config.input_size)
+        small = np.ascontiguousarray(resize_input(image_bgr, self.config.input_size))[None]
+        logits, offsets = self._net(small)
         with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).unsqueeze(0)
-            logits, offsets = self._net((x.float() - self._mean) * self._inv_std)
-            cells, conf = decode(logits, offsets)
+            cells, conf = decode(torch.from_numpy(logits), torch.from_numpy(offsets))
         xy = cells_to_frame(cells[0].double().numpy(), self.config, (w, h))
         return xy, np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32)
 

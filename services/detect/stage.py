@@ -24,13 +24,14 @@ say why; the servo refuses such a goal.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from common import keys
+from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
-from services.detect.backends import BACKENDS, make_backend
+from services.detect.backends import BACKENDS, make_backend, model_path
 
 INPUTS = ("camera", "inpaint")
 
@@ -44,6 +45,8 @@ class DetectSettings:
     fallback_s: float = 0.5  # inpaint input: use camera/image after this long without inpaint/image
     goal_wait_s: float = 2.0  # inpaint input: answer a goal frame from goal/image after this long without inpaint/goal
     threads: int = 1          # torch threads of the process (learned backends); its start-up sets them
+    runtime: str = field(default=DETECTOR_RUNTIME, metadata={   # the learned detector's inference runtime
+        "help": f"{'|'.join(RUNTIMES)}: what runs the learned detector's network (torch: the fallback)"})
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -60,6 +63,7 @@ class DetectSettings:
             raise ValueError("--goal-wait-s must be a positive number of seconds")
         if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 1:
             raise ValueError(f"--threads {self.threads!r}: use a positive integer (1 on a shared 2-core host)")
+        check_runtime(self.runtime)
 
 
 class InputSelector:
@@ -145,7 +149,13 @@ class DetectStage:
         self.settings = settings
         self.profile = get_profile(settings.profile)
         n = len(self.profile.markers)
-        self.backend = make_backend(settings.backend, n, profile=settings.profile, model=settings.model)
+        if settings.backend == "learned":
+            from services.detect.learned import LearnedBackend, LearnedSettings
+
+            self.backend = LearnedBackend(n, model_path(settings.profile, settings.model),
+                                          LearnedSettings(runtime=settings.runtime, threads=settings.threads))
+        else:
+            self.backend = make_backend(settings.backend, n, profile=settings.profile, model=settings.model)
         self.selector = InputSelector(settings.fallback_s)
         self.goals = GoalSelector(settings.goal_wait_s)
 
@@ -182,6 +192,9 @@ class DetectStage:
         service.publish(keys.SERVO_GOAL, kp)
 
     def run(self, service: Service) -> None:
+        if self.settings.backend == "learned":
+            service.log.info("learned detector: runtime %s (asked: %s), %d thread(s)", self.backend.runtime,
+                             self.settings.runtime, self.settings.threads)
         if self.settings.input == "camera":
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))

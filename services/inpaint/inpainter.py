@@ -10,18 +10,25 @@ reproduced them, so the unoccluded arm keeps its full resolution::
 
 with τ = ``change_level`` grey levels and r = ``dilate_px``. ``changed_share`` is the mean of m:
 how much of the frame the network repainted.
+
+G runs, with its input and output scaling, as :class:`GeneratorGraph` in ``InpainterSettings.runtime``
+(:mod:`common.inference`; OpenVINO f32 by default on a CPU, torch on a CUDA device or when the runtime
+cannot start); the mask and the composite are OpenCV calls on uint8 images.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
+from torch import nn
 
 from common.fuse import fuse_batchnorm
+from common.inference import INPAINTER_RUNTIME, ExportCache, Tolerance, check_runtime, compile_net, file_sha256
 from common.model_paths import OCCLUSION_INPAINTER, resolve
 from services.inpaint.attention_unet import load_generator
 
@@ -65,15 +72,39 @@ def resolve_device(device: str) -> str:
     raise ValueError(f"--device {device!r}: choose one of {', '.join(DEVICES)} (or cuda:N)")
 
 
+class GeneratorGraph(nn.Module):
+    """What an inference runtime runs: (1, S, S, 3) uint8 BGR → (1, S, S, 3) float32 grey levels in [0, 255].
+
+    G with its input scaling (x / 127.5 − 1), the HWC ↔ CHW permutes and the output scaling
+    ((y + 1) · 127.5 + 0.5, clipped) folded in; the caller truncates to uint8 (that is, rounds).
+    """
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.permute(0, 3, 1, 2).float() / 127.5 - 1.0
+        y = self.net(x).permute(0, 2, 3, 1)
+        return ((y + 1.0) * 127.5 + 0.5).clamp(0.0, 255.0)
+
+
+START_CHECK = Tolerance(f32=0.5, bf16=64.0)   # grey levels against torch, on a noise image
+
+
 @dataclass(frozen=True)
 class InpainterSettings:
     change_level: float = 24.0   # τ: grey levels of change that count as repainted
     dilate_px: int = 2           # r, at the network's resolution
     device: str = "cpu"          # auto, cpu or cuda[:N]; stored resolved (auto → cuda when torch sees one)
+    runtime: str = INPAINTER_RUNTIME  # common.inference.RUNTIMES (CPU); a CUDA device always runs torch
+    threads: int = 1             # the runtime's threads (torch's own count is the process's: its entry point sets it)
+    cache_dir: str = ""          # exported graphs; default common.inference.ExportCache's folder
 
     def __post_init__(self) -> None:
         if not (self.change_level >= 0 and self.dilate_px >= 0):
             raise ValueError("need change_level >= 0 and dilate_px >= 0")
+        check_runtime(self.runtime)
         object.__setattr__(self, "device", resolve_device(self.device))
 
 
@@ -84,18 +115,34 @@ class OcclusionInpainter:
         self.settings = settings = settings or InpainterSettings()
         self.weights = inpainter_path(weights)
         model, self.meta = load_generator(self.weights)
-        self.size = model.config.input_size
-        self._net = fuse_batchnorm(model).to(settings.device)
+        self.size = s = model.config.input_size
+        graph = GeneratorGraph(fuse_batchnorm(model)).eval()
+        if settings.device != "cpu":
+            self._net, self.runtime = graph.to(settings.device), "torch"
+        else:
+            example = np.random.default_rng(0).integers(0, 256, (1, s, s, 3), dtype=np.uint8)
+            self._net = compile_net(graph, [example], settings.runtime, threads=settings.threads,
+                                    weights_sha256=file_sha256(self.weights), tag="GeneratorGraph/1",
+                                    cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
+                                    what=f"inpainter {self.weights.name}")
+            self.runtime = self._net.runtime   # what runs: settings.runtime, or torch after a fallback
         self.changed_share = 0.0
         self(np.zeros((self.size, self.size, 3), np.uint8))   # warm-up: the first real frame is not slow
 
+    @property
+    def net(self) -> Any:
+        """The compiled network (a :class:`~common.inference.Net`; a torch module on a CUDA device)."""
+        return self._net
+
     def generate(self, small_bgr: np.ndarray) -> np.ndarray:
         """G on an S x S uint8 BGR image → S x S uint8 BGR."""
-        with torch.inference_mode():
-            x = torch.from_numpy(np.ascontiguousarray(small_bgr)).permute(2, 0, 1)[None]
-            x = x.to(self.settings.device).float() / 127.5 - 1.0
-            y = self._net(x)[0].permute(1, 2, 0).cpu().numpy()
-        return np.clip((y + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
+        x = np.ascontiguousarray(small_bgr)[None]
+        if self.settings.device != "cpu":
+            with torch.inference_mode():
+                y = self._net(torch.from_numpy(x).to(self.settings.device))[0].cpu().numpy()
+        else:
+            y = self._net(x)[0][0]
+        return y.astype(np.uint8)
 
     def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
@@ -104,8 +151,10 @@ class OcclusionInpainter:
         s = self.settings
         small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
         gen = self.generate(small)
-        change = np.abs(gen.astype(np.int16) - small).mean(axis=2)
-        mask = (change > s.change_level).astype(np.uint8)
+        # mean over channels |G(x) − x| > τ, as the channel sum > 3τ (integers: no float pass over the image)
+        diff = cv2.absdiff(gen, small)
+        change = diff[..., 0].astype(np.uint16) + diff[..., 1] + diff[..., 2]   # 7x faster than .sum(axis=2)
+        mask = (change > 3.0 * s.change_level).astype(np.uint8)
         if s.dilate_px:
             k = 2 * s.dilate_px + 1
             mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
@@ -113,14 +162,16 @@ class OcclusionInpainter:
         self.changed_share = float(soft.mean())
         if self.changed_share == 0.0:
             return image_bgr
-        # blend only inside the box around the repainted pixels (the rest of M is 0)
-        ys, xs = np.nonzero(soft)
+        # blend only inside the box around the repainted pixels (the rest of M is 0): the mask's box grown by
+        # the blur's radius (2), where its positive 5x5 kernel makes soft non-zero, mapped to the frame
+        bx, by, bw, bh = cv2.boundingRect(mask)
         sx, sy = w / self.size, h / self.size
-        x0, x1 = max(int(xs.min() * sx) - 2, 0), min(int((xs.max() + 1) * sx) + 2, w)
-        y0, y1 = max(int(ys.min() * sy) - 2, 0), min(int((ys.max() + 1) * sy) + 2, h)
-        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1, None]
+        x0, x1 = max(int(max(bx - 2, 0) * sx) - 2, 0), min(int(min(bx + bw + 2, self.size) * sx) + 2, w)
+        y0, y1 = max(int(max(by - 2, 0) * sy) - 2, 0), min(int(min(by + bh + 2, self.size) * sy) + 2, h)
+        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
         up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
         out = image_bgr.copy()
-        roi = out[y0:y1, x0:x1].astype(np.float32)
-        out[y0:y1, x0:x1] = (roi + (up - roi) * big + 0.5).astype(np.uint8)
+        # I·(1 − M) + up·M in one pass, rounded (within 1 grey level of float blending; exact where M is 0)
+        out[y0:y1, x0:x1] = cv2.blendLinear(np.ascontiguousarray(out[y0:y1, x0:x1]), np.ascontiguousarray(up),
+                                            1.0 - big, np.ascontiguousarray(big))
         return out

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common import keys
+from common.inference import INPAINTER_RUNTIME, RUNTIMES, check_runtime
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
 
@@ -44,6 +45,8 @@ class InpaintSettings:
     threads: int = 1
     device: str = field(default="auto", metadata={   # torch's device for the network
         "help": "auto (cuda when this torch sees a GPU, else cpu), cpu, or cuda[:N] (needs a CUDA build of torch)"})
+    runtime: str = field(default=INPAINTER_RUNTIME, metadata={   # the network's inference runtime on the CPU
+        "help": f"{'|'.join(RUNTIMES)}: what runs the network on the CPU (torch: the fallback; a GPU runs torch)"})
 
     def __post_init__(self) -> None:
         if self.backend not in INPAINT_BACKENDS:
@@ -54,6 +57,7 @@ class InpaintSettings:
             raise ValueError("--auto-confidence must be in [0, 1] and --auto-hold-s >= 0")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
             raise ValueError(f"--device {self.device!r}: choose auto, cpu or cuda (cuda:N)")
+        check_runtime(self.runtime)
 
 
 class AutoGate:
@@ -81,8 +85,8 @@ class InpaintStage:
         if settings.backend == "net":
             from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
 
-            self._inpainter = OcclusionInpainter(settings.model or None,
-                                                 InpainterSettings(device=settings.device))
+            self._inpainter = OcclusionInpainter(settings.model or None, InpainterSettings(
+                device=settings.device, runtime=settings.runtime, threads=settings.threads))
 
     def inpaint(self, image: np.ndarray) -> np.ndarray:
         return image if self._inpainter is None else self._inpainter(image)
@@ -126,6 +130,11 @@ class InpaintStage:
         return self._version(frame, gate.active(now=0.0))
 
     def run(self, service: Service) -> None:
+        if self._inpainter is not None:
+            service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s)",
+                             self._inpainter.runtime, self.settings.runtime, self._inpainter.settings.device,
+                             self.settings.threads)
+
         def publish_goal(out: Frame | None) -> None:
             if out is not None:
                 service.publish(keys.INPAINT_GOAL, out)
