@@ -17,11 +17,13 @@ from services.servo.ibvs import (
     InvalidShape,
     InvalidThreshold,
     InvalidTimestep,
+    InvalidTiming,
     InvalidVelocityLimit,
     InvalidWindow,
     ServoSettings,
     damped_pinv,
     excitation_pattern,
+    integrate_commands,
     jacobian_update,
     saturate,
 )
@@ -432,7 +434,96 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"max_reexcite": 1.5}, InvalidThreshold),
     ({"seed": -1}, InvalidSeed),
     ({"seed": 1.5}, InvalidSeed),
+    ({"timing": "wall"}, InvalidTiming),
+    ({"delay_s": 0.5}, InvalidTiming),            # above max_delay_s
+    ({"max_delay_s": -0.1}, InvalidTiming),
+    ({"delay_step_s": 0.0}, InvalidTiming),
+    ({"max_interval_s": 0.0}, InvalidTiming),
+    ({"offset_window": 0}, InvalidTiming),
 ])
 def test_bad_settings_raise(kwargs: dict, error: type[Exception]) -> None:
     with pytest.raises(error):
         ServoSettings(**kwargs)
+
+
+# --- stamp timing
+
+
+def test_integrate_commands_is_the_integral_of_the_piecewise_constant_history() -> None:
+    times = np.array([1.0, 2.0, 2.5])
+    values = np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(integrate_commands(times, values, 0.0, 1.5), [0.5, 0.0])   # zero before 1.0
+    np.testing.assert_allclose(integrate_commands(times, values, 1.5, 3.0), [0.5 - 0.5, 1.0])
+    np.testing.assert_allclose(integrate_commands(times, values, 3.0, 2.0), [0.0, 0.0])
+
+
+def timed_loop(j_true: np.ndarray, settings: ServoSettings, *, drop_every: int = 0, jitter: float = 0.0,
+               offset: float = 0.2, pipeline: float = 0.02, latency: float = 0.04, steps: int = 200,
+               seed: int = 0, until_fit: bool = False) -> tuple[AdaptiveIBVS, list[str], np.ndarray]:
+    """A linear plant p = p0 + J q; frames captured every 0.1·(1 ± jitter) s (camera clock), every
+    ``drop_every``-th one lost; the servo (its clock ``offset`` s ahead) steps ``pipeline`` s after each
+    capture, and its command moves the arm ``latency`` s after it is sent. Exact, noise free. Returns the
+    servo, its phases and the features seen."""
+    rng = np.random.default_rng(seed)
+    n = j_true.shape[1]
+    ctrl = AdaptiveIBVS(n, j_true.shape[0], settings)
+    p0 = np.full(j_true.shape[0], 100.0)
+    ctrl.set_goal(p0 + j_true @ np.linspace(0.1, -0.1, n))
+    arm_t, arm_v = [], []          # the arm's velocity history, true time
+    t, phases, seen = 1.7e9, [], []
+    for k in range(steps):
+        t += 0.1 * (1 + rng.uniform(-jitter, jitter)) if jitter else 0.1
+        if drop_every and k % drop_every == drop_every - 1:
+            continue
+        q = integrate_commands(np.array(arm_t), np.array(arm_v).reshape(-1, n), 1.7e9, t) if arm_t else np.zeros(n)
+        seen.append(p0 + j_true @ q)
+        out = ctrl.step(seen[-1], t_capture=t, t_now=t + pipeline + offset)
+        phases.append(out.phase)
+        arm_t.append(t + pipeline + latency)
+        arm_v.append(out.qdot)
+        if out.phase == "converged" or (until_fit and out.phase != "excite"):
+            break
+    return ctrl, phases, np.array(seen)
+
+
+@pytest.mark.parametrize("drop_every, jitter", [(0, 0.0), (3, 0.0), (0, 0.3), (3, 0.3)])
+def test_stamp_timing_identifies_the_plant_and_the_loop_delay_through_drops_jitter_and_offset(
+        drop_every: int, jitter: float) -> None:
+    """Noise free and linear: the excitation's fit is exact and L̂ = pipeline + latency (60 ms), whatever the
+    frame drops, the jitter and the 200 ms clock offset; the loop then converges."""
+    j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
+    first, _, _ = timed_loop(j_true, ServoSettings(stall_steps=0), drop_every=drop_every, jitter=jitter,
+                             until_fit=True)
+    np.testing.assert_allclose(first.jhat, j_true, rtol=1e-6, atol=1e-6)
+    assert first.delay_s == pytest.approx(0.06, abs=1e-9) and first.stamp_fallbacks == 0
+    ctrl, phases, _ = timed_loop(j_true, ServoSettings(stall_steps=0), drop_every=drop_every, jitter=jitter)
+    assert phases[-1] == "converged", phases[-10:]
+
+
+def test_the_dt_rule_misreads_the_plant_when_frames_drop() -> None:
+    """The same dropped frames under ``timing="dt"``: Δq = q̇·dt for a pair that spans two frame periods."""
+    j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
+    ctrl, _, _ = timed_loop(j_true, ServoSettings(timing="dt", stall_steps=0), drop_every=3, until_fit=True)
+    assert np.linalg.norm(ctrl.jhat - j_true) / np.linalg.norm(j_true) > 0.2
+
+
+def test_a_bad_capture_stamp_is_timed_by_the_receive_time_and_counted() -> None:
+    ctrl = AdaptiveIBVS(2, 4, ServoSettings(excite_steps=4))
+    ctrl.set_goal(np.zeros(4))
+    for k, stamp in enumerate([1.0, 1.1, None, 1.1, 1.4, float("nan"), 1.6]):   # missing, repeated, NaN
+        ctrl.step(np.full(4, 10.0 + k), t_capture=stamp, t_now=5.0 + 0.1 * k + 0.02)
+    assert ctrl.stamp_fallbacks == 3
+    assert ctrl.kappa == pytest.approx(4.02 - ctrl.delay_s)
+
+
+def test_delay_compensation_removes_the_overshoot_of_a_slow_arm() -> None:
+    """250 ms of command latency (L = 270 ms, 2.7 frames): with the Smith predictor the loop converges with
+    no overshoot; acting on the stale error instead overshoots."""
+    j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
+    overshoot = {}
+    for predict in (True, False):
+        ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_steps=0, predict_delay=predict),
+                                        latency=0.25, steps=150)
+        assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and phases[-1] == "converged"
+        overshoot[predict] = overshoot_pct(seen[phases.index("servo"):], ctrl._goal)
+    assert overshoot[True] <= 0.5 < overshoot[False], overshoot

@@ -87,7 +87,8 @@ def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_ta
     good; a new goal re-arms it."""
     _, service, tap = servo_and_tap
     settings = ServoServiceSettings(profile="planar3", excite_steps=12, stall_steps=10, max_reexcite=1)
-    stage = ServoStage(settings)
+    clock = {"ns": 1_700_000_000_000_000_000}     # the servo's clock: 20 ms after each frame's capture
+    stage = ServoStage(settings, clock=lambda: clock["ns"])
     j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
                   [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
                   [60.0, 40.0, 20.0]])   # (2K, N): the base point does not move, so a sideways shift is unreachable
@@ -107,7 +108,9 @@ def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_ta
     n = 200
     for seq in range(1, n + 1):
         xy = HOME + (j @ q).reshape(-1, 2)
-        stage.on_track(service, Keypoints(seq=seq, stamps={"capture": time.time_ns()}, kind="track", xy=xy,
+        capture = 1_700_000_000_000_000_000 + round(seq * settings.dt * 1e9)
+        clock["ns"] = capture + 20_000_000
+        stage.on_track(service, Keypoints(seq=seq, stamps={"capture": capture}, kind="track", xy=xy,
                                           visible=np.ones(len(HOME), bool), status=measured.astype(np.uint8)))
         q = q + settings.dt * commands[-1].qdot
     st = _statuses(tap, n)
@@ -125,3 +128,24 @@ def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_ta
     assert stage.ibvs.phase == "hold"
     stage.on_goal(service, Keypoints(seq=3, kind="goal", xy=reach))
     assert stage.ibvs.phase != "hold" and stage.ibvs.reason == ""
+
+
+def test_commands_carry_the_servo_clock_and_a_bad_capture_stamp_is_counted(servo_and_tap) -> None:
+    """The servo stamps its commands with its own clock; frames without a capture stamp are timed by their
+    receive time, counted and warned about, and the loop keeps commanding."""
+    _, service, tap = servo_and_tap
+    clock = {"ns": 5_000_000_000}
+    stage = ServoStage(ServoServiceSettings(profile="planar3"), clock=lambda: clock["ns"])
+    stage.on_goal(service, Keypoints(seq=1, kind="goal", xy=HOME + [30.0, 0.0]))
+    measured = np.full(len(HOME), KP_MEASURED).astype(np.uint8)
+    for seq in range(1, 6):
+        clock["ns"] = 5_000_000_000 + seq * 100_000_000 + 20_000_000
+        stamps = {} if seq == 4 else {"capture": 3_000_000_000 + seq * 100_000_000}  # another host's clock
+        stage.on_track(service, Keypoints(seq=seq, stamps=stamps, kind="track", xy=HOME + 0.1 * seq,
+                                          visible=np.ones(len(HOME), bool), status=measured))
+    assert stage.ibvs.stamp_fallbacks == 1
+    cmds = [JointCommand.decode(p) for _, p in tap.get(keys.SERVO_COMMAND)] if tap.wait_for(
+        keys.SERVO_COMMAND, 5, timeout_s=10) else []
+    assert [c.stamps["servo"] for c in cmds[-5:]] == [5_000_000_000 + s * 100_000_000 + 20_000_000
+                                                      for s in range(1, 6)]
+    assert stage.ibvs.kappa == pytest.approx(2.02, abs=1e-6)   # m = 2.02 s of offset + pipeline, L̂ = 0

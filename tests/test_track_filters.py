@@ -17,6 +17,7 @@ from services.track.filters import (
     InvalidTimestep,
     KeypointTracker,
     TrackSettings,
+    frame_interval,
     transition,
     transition_matrix,
 )
@@ -525,3 +526,50 @@ def test_a_weak_detection_never_confirms_a_gated_one(kind: str) -> None:
     tr.update(*_frame(jump, [0.9, 0.9, WEAK]))                      # weak there: ignored (off the prediction)
     res = tr.update(*_frame(jump, [0.9, 0.9, 0.9]))                  # confident, unconfirmed by a confident one
     assert res.status[2] == KP_GATED
+
+
+# --- time from the stamps
+
+
+def test_frame_interval_uses_the_stamps_and_falls_back_to_the_seq_step() -> None:
+    assert frame_interval(0, 130_000_000, 1, DT, 4.0) == (pytest.approx(0.13), True)
+    assert frame_interval(0, 200_000_000, 2, DT, 4.0) == (pytest.approx(0.2), True)     # a frame missed
+    assert frame_interval(None, 100_000_000, 1, DT, 4.0) == (pytest.approx(0.1), False)  # no stamp
+    assert frame_interval(0, 0, 3, DT, 4.0) == (pytest.approx(0.3), False)               # not after the last
+    assert frame_interval(0, 5_000_000_000, 1, DT, 4.0) == (pytest.approx(0.1), False)   # 50 frame periods
+    with pytest.raises(InvalidGate):
+        TrackSettings(stamp_tolerance=1.0)
+
+
+@pytest.mark.parametrize("kind", KALMAN_FILTERS)
+def test_dropped_and_jittered_frames_are_predicted_over_the_measured_interval(kind: str) -> None:
+    """A keypoint at 60 px/s, every third frame lost and the period jittered ±30 %: predicting over the
+    capture interval keeps position and velocity on track; the fixed dt reads every gap as one frame."""
+    rng = np.random.default_rng(5)
+    v = np.array([60.0, -30.0])
+    errs = {}
+    for stamps in (True, False):
+        tr = KeypointTracker(1, TrackSettings(filter=kind))
+        t, last, pos_err, vel_err = 0.0, 0.0, [], []
+        for k in range(60):
+            t += DT * rng.uniform(0.7, 1.3)
+            if k % 3 == 2:
+                continue
+            true = np.array([100.0, 300.0]) + v * t
+            res = tr.update((true + _noise(rng, (2,)))[None], np.ones(1, bool), dt=(t - last) if stamps else None)
+            last = t
+            if k >= 20:
+                pos_err.append(np.linalg.norm(res.xy[0] - true))
+                vel_err.append(np.linalg.norm(res.velocity[0] - v))
+        errs[stamps] = (np.mean(pos_err), np.mean(vel_err))
+    assert errs[True][0] < 0.5 and errs[True][1] < 8.0, errs
+    assert errs[False][1] > 2 * errs[True][1], errs
+
+
+def test_the_coast_bound_counts_seconds_not_frames() -> None:
+    """Frames arriving at half the configured rate: a keypoint is lost after max_coast_s, i.e. 5 frames."""
+    tr = KeypointTracker(1, TrackSettings(max_coast_s=1.0))
+    for k in range(5):
+        tr.update(np.array([[100.0 + 5 * k, 50.0]]), np.ones(1, bool), dt=0.2)
+    statuses = [int(tr.update(np.full((1, 2), np.nan), np.zeros(1, bool), dt=0.2).status[0]) for _ in range(8)]
+    assert statuses == [KP_PREDICTED] * 5 + [KP_MISSING] * 3

@@ -5,13 +5,41 @@ the servo never reads joint angles, only its own commands and the tracked featur
 
 * Feature error: e = p − p*, p the flattened tracked keypoints (2K,), p* the goal.
 * Composite Jacobian Ĵ (2K × N, px/rad) with ṗ ≈ Ĵ q̇.
-* Data pairs: Δq_k = q̇_k·Δt (the command issued at step k) and Δp_k = p_{k+1} − p_k (the command
-  reaches the image one frame later, so the pair completes at step k+1).
+* Data pairs Δp_k = p_k − p_{k−1} and Δq_k, the joint motion between the two frames' capture
+  instants. With ``timing = "dt"`` (or a step without times) Δq_k = q̇_{k−1}·Δt: the command issued
+  at the previous step, for the configured Δt (one frame of delay). With ``timing = "stamps"`` (the
+  default when the stage passes times) Δq_k is the integral of the commands actually in force, below.
+* Stamp timing. Three clocks: the camera's (capture stamps c_k), the servo's (its receive time r_k
+  of frame k and the send time s_j of each command q̇_j) and the arm's. No difference of two clocks
+  is ever taken as a duration: frame intervals come from c alone, command intervals from s alone,
+  and one constant κ maps the camera clock onto the servo's send clock::
+
+      u(σ) = q̇_j for s_j ≤ σ < s_{j+1}   (zero before the first command; a hold sends zero)
+      Δq_k = ∫ u(σ) dσ over [c_{k−1} + κ, c_k + κ]
+      κ = m − L,   m = min over the last ``offset_window`` frames of (r_k − c_k)
+
+  κ is the latest send time a frame can show: a command sent at s moves the arm at s + d (servo
+  clock), and frame k, captured at c_k + θ on the servo clock (θ the clock offset), shows the
+  commands with s ≤ c_k + θ − d. m = θ + ℓ_min (ℓ_min the fastest capture→servo pipeline) carries the
+  offset whatever it is, and L = ℓ_min + d is the loop's own delay: from a command sent to the first
+  frame that shows it, less the wait for that frame (the arm's lag folded in as a delay). L is fitted
+  at the end of every excitation: for each L on a grid of ``delay_step_s`` in [0, ``max_delay_s``],
+  Ĵ(L) = argmin ‖ΔQ(L) Ĵᵀ − ΔP‖ over all excitation pairs, and L̂ = argmin of that residual (the
+  pairs at a sign change pin it down). Before the first fit L = ``delay_s``. A dropped frame merely
+  lengthens [c_{k−1}, c_k]; jitter moves its ends; a clock offset moves m and leaves κ's meaning
+  intact. A capture stamp that is missing, not after the previous one, or more than
+  ``max_interval_s`` after it is replaced by r_k − m (the frame as if captured with the fastest
+  pipeline) and counted in :attr:`AdaptiveIBVS.stamp_fallbacks`; without a receive time the pair
+  falls back to q̇·Δt.
+* Delay compensation (``predict_delay``, stamp timing only): the command takes over from the ones in
+  flight at s = r_k, and frame k shows the arm at c_k + κ, so the control law acts on the predicted
+  error ê_k = e_k + Ĵ ∫ u(σ) dσ over [c_k + κ, r_k] (a Smith predictor) instead of e_k.
 * Initial Ĵ: an excitation of ``excite_steps`` frames, each joint in turn driven at
   ±``excite_amplitude`` in blocks of m = ⌊excite_steps / 2N⌋ frames (+m then −m, so the arm returns to
   where it started; which sign comes first is drawn per joint from ``seed``), then
   Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ by least squares over the *steady* excitation pairs, those whose command
-  equals the one before it. A steady pair is exact even when the loop has up to one more frame of
+  equals the one before it (stamp timing: whose interval, extended back by Δt, sees one command;
+  after the delay fit). A steady pair is exact even when the loop has up to one more frame of
   latency than assumed (the image then still shows part of the previous command); the pairs at a
   sign change are not, and with m = 2 they would shrink Ĵ by up to 4× under a full extra frame of
   latency. (All pairs are used if the steady ones do not span the N joints.) Each joint swings by at
@@ -48,7 +76,8 @@ the servo never reads joint angles, only its own commands and the tracked featur
   at most ``max_reexcite`` excitation kicks, never a periodic one. The budget is per goal: converging
   and leaving "converged" again does not refill it.
 
-With a perfect Ĵ and the one-frame delay the error obeys e_{k+1} = (1 − λΔt) e_k; with one extra frame
+With a perfect Ĵ and the one-frame delay (or stamp timing with delay compensation, whatever the delay)
+the error obeys e_{k+1} = (1 − λΔt) e_k; with one extra frame
 of latency e_{k+1} = e_k − λΔt e_{k−1}, which stays free of oscillation for λΔt ≤ ¼. The default
 λ = 2 s⁻¹ at Δt = 0.1 s (λΔt = 0.2) keeps overshoot small under both, and under Jacobian errors of
 tens of percent. On the test plant (3-link arm through a pinhole camera, 40-200 px moves, ±0.3 px
@@ -67,6 +96,7 @@ import numpy as np
 from common.checks import InvalidTimestep, check_timestep, finite_number  # noqa: F401 (one of its errors)
 
 PHASES = ("excite", "servo", "converged", "hold")
+TIMINGS = ("stamps", "dt")
 
 
 class ServoError(ValueError):
@@ -109,6 +139,10 @@ class InvalidShape(ServoError):
     """A feature vector or the problem size does not match."""
 
 
+class InvalidTiming(ServoError):
+    """A timing setting is out of range."""
+
+
 class GoalNotSet(ServoError):
     """``step`` was called before ``set_goal``."""
 
@@ -130,6 +164,12 @@ class ServoSettings:
     re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_steps steps (0: never);
     ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase "hold") until a
     new goal; ``seed`` the excitation's signs.
+
+    Timing (module docstring, "Stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
+    interval, when :meth:`AdaptiveIBVS.step` gets times) or "dt" (Δq = q̇·dt always); ``delay_s`` the
+    loop delay L assumed before the first fit; ``max_delay_s``/``delay_step_s`` the fit's grid;
+    ``max_interval_s`` the longest plausible capture interval; ``offset_window`` frames over which
+    m = min(r − c); ``predict_delay`` act on the delay-compensated error.
     """
 
     gain: float = 2.0
@@ -147,6 +187,13 @@ class ServoSettings:
     stall_px: float = 5.0
     max_reexcite: int = 2
     seed: int = 0
+    timing: str = "stamps"
+    delay_s: float = 0.0
+    max_delay_s: float = 0.3
+    delay_step_s: float = 0.005
+    max_interval_s: float = 1.0
+    offset_window: int = 50
+    predict_delay: bool = True
 
     def __post_init__(self) -> None:
         if not (finite_number(self.gain) and self.gain > 0):
@@ -183,6 +230,20 @@ class ServoSettings:
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
             raise InvalidSeed(f"seed {self.seed!r} must be a non-negative int")
+        if self.timing not in TIMINGS:
+            raise InvalidTiming(f"timing {self.timing!r}: use one of {', '.join(TIMINGS)}")
+        if not (finite_number(self.max_delay_s) and 0 <= self.max_delay_s <= 5.0):
+            raise InvalidTiming(f"max_delay_s {self.max_delay_s!r} must be in [0, 5] s; try 0.3")
+        if not (finite_number(self.delay_s) and 0 <= self.delay_s <= self.max_delay_s):
+            raise InvalidTiming(f"delay_s {self.delay_s!r} must be in [0, max_delay_s = {self.max_delay_s}] s")
+        if not (finite_number(self.delay_step_s) and 0 < self.delay_step_s
+                and self.max_delay_s / self.delay_step_s <= 1000):
+            raise InvalidTiming(f"delay_step_s {self.delay_step_s!r} must be > 0 and at least max_delay_s / 1000; "
+                                "try 0.005")
+        if not (finite_number(self.max_interval_s) and self.max_interval_s > 0):
+            raise InvalidTiming(f"max_interval_s {self.max_interval_s!r} must be a positive number of seconds")
+        if not (_int(self.offset_window) and self.offset_window >= 1):
+            raise InvalidTiming(f"offset_window {self.offset_window!r} must be a positive int (frames); try 50")
 
 
 @dataclass
@@ -230,6 +291,15 @@ def jacobian_update(j: np.ndarray, dq: np.ndarray, dp: np.ndarray, gamma: float,
     return j - (gamma / lam) * (resid.T @ dq)
 
 
+def integrate_commands(times: np.ndarray, values: np.ndarray, a: float, b: float) -> np.ndarray:
+    """∫ u(σ) dσ over [a, b] for the piecewise-constant u(σ) = values[j] on [times[j], times[j+1]) (the
+    last one held on; zero before times[0]). ``times`` (M,) ascending, ``values`` (M, N); zero if b ≤ a."""
+    if len(times) == 0 or b <= a:
+        return np.zeros(values.shape[1] if values.ndim == 2 else 0)
+    ends = np.append(times[1:], np.inf)
+    return (np.clip(ends, a, b) - np.clip(times, a, b)) @ values
+
+
 def excitation_pattern(n_joints: int, steps: int, amplitude: float, seed: int) -> np.ndarray:
     """(steps, N) joint velocities: joint j in turn at ±amplitude for m frames then ∓ for m frames.
 
@@ -265,6 +335,7 @@ class AdaptiveIBVS:
         self.n_joints, self.n_features = int(n_joints), int(n_features)
         self._pattern = excitation_pattern(self.n_joints, self.settings.excite_steps,
                                            self.settings.excite_amplitude, self.settings.seed)
+        self._history = max(256, 4 * (self.settings.excite_steps + self.settings.window))
         self.reset()
 
     def reset(self) -> None:
@@ -287,6 +358,13 @@ class AdaptiveIBVS:
         self._q_prev: np.ndarray | None = None
         self._q_prev2: np.ndarray | None = None
         self._converged = False
+        self._excite_span: list[tuple[float, float]] = []   # (c_{k−1}, c_k) of timed pairs, NaN if untimed
+        self._c_prev: float | None = None                     # capture time of the previous frame (camera clock)
+        self._cmd_t: deque[float] = deque(maxlen=self._history)      # send times s_j (servo clock)
+        self._cmd_v: deque[np.ndarray] = deque(maxlen=self._history)
+        self._lat: deque[float] = deque(maxlen=self.settings.offset_window)   # r_k − c_k
+        self._delay = float(self.settings.delay_s)
+        self.stamp_fallbacks = 0
 
     @property
     def cond(self) -> float:
@@ -309,6 +387,17 @@ class AdaptiveIBVS:
         return self._hold_reason
 
     @property
+    def delay_s(self) -> float:
+        """L̂ (s): the loop delay of the last fit (``delay_s`` before one)."""
+        return self._delay
+
+    @property
+    def kappa(self) -> float | None:
+        """κ = m − L̂ (s): a frame captured at camera time c shows the commands sent up to c + κ (servo
+        clock); None before a timed frame."""
+        return min(self._lat) - self._delay if self._lat else None
+
+    @property
     def reexcitations(self) -> int:
         """Re-excitations started for the current goal (at most ``max_reexcite``)."""
         return self._reexcites
@@ -321,20 +410,65 @@ class AdaptiveIBVS:
         self._best_err, self._since_best = np.inf, 0
         self._reexcites, self._hold_reason = 0, ""
 
-    def hold(self) -> np.ndarray:
-        """Zero command; Ĵ, phase and goal kept. The next step starts a fresh data pair."""
+    def hold(self, t_now: float | None = None) -> np.ndarray:
+        """Zero command, sent at servo time ``t_now`` (s) if given; Ĵ, phase and goal kept. The next step
+        starts a fresh data pair."""
         self._p_prev = self._q_prev = self._q_prev2 = None
-        return np.zeros(self.n_joints)
+        self._c_prev = None
+        zero = np.zeros(self.n_joints)
+        if t_now is not None:
+            self._record(t_now, zero)
+        return zero
 
-    def step(self, p: np.ndarray) -> ServoStep:
-        """One control step from the current features p (2K,)."""
+    def _record(self, t: float, qdot: np.ndarray) -> None:
+        """Add a sent command to u(σ); a repeat of the command in force is not stored."""
+        if self._cmd_t and t < self._cmd_t[-1]:
+            t = self._cmd_t[-1]                     # the servo's clock never runs back inside u(σ)
+        if self._cmd_v and np.array_equal(self._cmd_v[-1], qdot):
+            return
+        self._cmd_t.append(float(t))
+        self._cmd_v.append(np.array(qdot, float))
+
+    def _integral(self, a: float, b: float) -> np.ndarray:
+        """∫ u(σ) dσ over [a, b] (servo clock)."""
+        if not self._cmd_t:
+            return np.zeros(self.n_joints)
+        return integrate_commands(np.array(self._cmd_t), np.array(self._cmd_v), a, b)
+
+    def _capture_time(self, t_capture: float | None, t_now: float | None) -> float | None:
+        """Frame time c_k on the camera clock for a timed pair, or None (the q̇·Δt rule)."""
+        if self.settings.timing != "stamps" or t_now is None:
+            return None
+        ok = t_capture is not None and bool(np.isfinite(t_capture)) and (
+            self._c_prev is None or 0.0 < t_capture - self._c_prev <= self.settings.max_interval_s)
+        if ok:
+            self._lat.append(float(t_now - t_capture))
+            return float(t_capture)
+        self.stamp_fallbacks += 1
+        if not self._lat:
+            return None
+        c = float(t_now) - min(self._lat)            # captured as if through the fastest pipeline
+        return c if self._c_prev is None or c > self._c_prev else None
+
+    def step(self, p: np.ndarray, t_capture: float | None = None, t_now: float | None = None) -> ServoStep:
+        """One control step from the current features p (2K,), captured at ``t_capture`` (s, camera
+        clock) and stepped at ``t_now`` (s, servo clock: when the command is sent). Without times, or
+        with ``timing = "dt"``, the pair uses Δq = q̇·dt."""
         if self._goal is None:
             raise GoalNotSet("call set_goal(p_star) before step(p)")
         p = self._features(p, "p")
         s = self.settings
+        c = self._capture_time(t_capture, t_now)
         new_pair = self._p_prev is not None and self._q_prev is not None
         if new_pair:
-            dq, dp = self._q_prev * s.dt, p - self._p_prev
+            dp = p - self._p_prev
+            timed = c is not None and self._c_prev is not None
+            if timed:
+                kappa = min(self._lat) - self._delay
+                dq = self._integral(self._c_prev + kappa, c + kappa)
+                span = (self._c_prev, c)
+            else:
+                dq, span = self._q_prev * s.dt, (np.nan, np.nan)
             self._win_dq.append(dq)
             self._win_dp.append(dp)
             if self._exciting:
@@ -342,6 +476,8 @@ class AdaptiveIBVS:
                 self._excite_dq.append(dq)
                 self._excite_dp.append(dp)
                 self._excite_steady.append(steady)
+                self._excite_span.append(span)
+        self._c_prev = c
         e = p - self._goal
         err = float(np.linalg.norm(e))
         updated = saturated = False
@@ -372,18 +508,59 @@ class AdaptiveIBVS:
             if self._converged:
                 qdot = np.zeros(self.n_joints)
             else:
-                raw = -s.gain * (damped_pinv(self.jhat, s.damping) @ e)
+                e_ctrl = e
+                if s.predict_delay and c is not None and t_now is not None:
+                    kappa = min(self._lat) - self._delay
+                    e_ctrl = e + self.jhat @ self._integral(c + kappa, float(t_now))   # ê_k: motion in flight
+                raw = -s.gain * (damped_pinv(self.jhat, s.damping) @ e_ctrl)
                 qdot = saturate(raw, s.qdot_max)
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
+        if s.timing == "stamps" and t_now is not None:
+            self._record(float(t_now), qdot)
         return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e, error_px=err, cond=self.cond,
                          updated=updated, saturated=saturated, reason=self._hold_reason)
 
+    def _fit_delay(self, dq: np.ndarray, dp: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """L̂ = argmin_L min_Ĵ ‖ΔQ(L) Ĵᵀ − ΔP‖ over the timed excitation pairs (untimed pairs keep their
+        q̇·Δt); returns (ΔQ(L̂), steady mask at L̂), or None when no pair is timed."""
+        s = self.settings
+        span = np.array(self._excite_span, float).reshape(-1, 2)
+        timed = np.isfinite(span).all(axis=1)
+        if not timed.any() or not self._lat or not self._cmd_t:
+            return None
+        times, values = np.array(self._cmd_t), np.array(self._cmd_v)
+        m = min(self._lat)
+        best: tuple[float, float, np.ndarray] | None = None
+        for delay in np.arange(0.0, s.max_delay_s + 0.5 * s.delay_step_s, s.delay_step_s):
+            cand = dq.copy()
+            cand[timed] = [integrate_commands(times, values, a + m - delay, b + m - delay) for a, b in span[timed]]
+            if np.linalg.matrix_rank(cand) < self.n_joints:
+                continue
+            sol = np.linalg.lstsq(cand, dp, rcond=None)[0]
+            res = float(np.linalg.norm(cand @ sol - dp))
+            if best is None or res < best[0] - 1e-12:
+                best = (res, float(delay), cand)
+        if best is None:
+            return None
+        self._delay, dq = best[1], best[2]
+        steady = np.array(self._excite_steady, bool)
+        kappa = m - self._delay
+        for i in np.flatnonzero(timed):   # one command in force over [a − Δt, b]: no change sent in it
+            a, b = span[i] + kappa
+            steady[i] = not bool(np.any((times > a - s.dt) & (times <= b)))
+        return dq, steady
+
     def _fit_initial(self) -> None:
-        """Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ over the excitation pairs (needs ΔQ of full column rank)."""
+        """Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ over the excitation pairs (needs ΔQ of full column rank); with stamp
+        timing the loop delay L̂ is fitted first."""
         dq = np.array(self._excite_dq).reshape(-1, self.n_joints)
         dp = np.array(self._excite_dp).reshape(-1, self.n_features)
         steady = np.array(self._excite_steady, bool)
+        if len(dq):
+            fitted = self._fit_delay(dq, dp)
+            if fitted is not None:
+                dq, steady = fitted
         if steady.any() and np.linalg.matrix_rank(dq[steady]) == self.n_joints:
             dq, dp = dq[steady], dp[steady]
         elif len(dq) == 0 or np.linalg.matrix_rank(dq) < self.n_joints:
@@ -393,7 +570,7 @@ class AdaptiveIBVS:
         self._has_jhat = True
         self._exciting = False
         self._best_err, self._since_best = np.inf, 0
-        self._excite_dq, self._excite_dp, self._excite_steady = [], [], []
+        self._excite_dq, self._excite_dp, self._excite_steady, self._excite_span = [], [], [], []
         self._win_dq.clear()  # the window restarts with servo pairs: the excitation's sign changes
         self._win_dp.clear()  # are already weighed out of the fit above
 

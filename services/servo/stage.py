@@ -12,6 +12,14 @@ reports phase ``hold``, with the reason on ``servo/status``, when
 
 It resumes by itself on the first frame where none of these holds (Ĵ kept, a fresh data pair).
 
+Timing (:mod:`services.servo.ibvs`, "Stamp timing"): each step gets the frame's ``capture`` stamp (camera
+clock) and the servo's own clock at receipt, which is also the command's send time; every command, holds
+included, is recorded on that clock. Frame intervals are taken from the capture stamps only, command
+intervals from the servo's clock only, and the two are matched by κ = min(receive − capture) − L̂, so an
+offset between the hosts' clocks cancels. A bad or missing capture stamp is replaced by the receive time
+less that minimum, counted, and warned about at a limited rate. ``clock`` (ns) is injectable for tests
+of a skewed host.
+
 One more hold comes from the control law itself (:mod:`services.servo.ibvs`, "Unreachable goal"): after
 ``max_reexcite`` re-excitations for one goal, a further stall holds the arm still, phase ``hold`` with the
 reason on ``servo/status``, until a *different* goal arrives on ``servo/goal`` (a repeat of the same goal
@@ -22,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,8 +75,10 @@ def control_features(profile: Profile, kp: Keypoints) -> np.ndarray:
 
 
 class ServoStage:
-    def __init__(self, settings: ServoServiceSettings) -> None:
+    def __init__(self, settings: ServoServiceSettings, clock: Callable[[], int] = time.time_ns) -> None:
         self.settings = settings
+        self._clock = clock                # the servo host's wall clock, ns
+        self._fallbacks_seen = 0
         self.profile = get_profile(settings.profile)
         n_features = 2 * len(self.profile.control)
         self.ibvs = AdaptiveIBVS(len(self.profile.active), n_features, settings)
@@ -92,6 +103,7 @@ class ServoStage:
     def on_track(self, service: Service, kp: Keypoints) -> None:
         if kp.kind != "track":
             raise MessageError(f"servo takes track keypoints, got kind {kp.kind!r}")
+        t_recv = self._clock()
         now = self._last_track_t = time.monotonic()
         self._last_seq = kp.seq
         if len(kp.status) == len(self.profile.markers):
@@ -112,13 +124,18 @@ class ServoStage:
         if self._holding:
             service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
-        step = self.ibvs.step(p)
+        capture = kp.stamps.get("capture")
+        step = self.ibvs.step(p, t_capture=None if capture is None else capture / 1e9, t_now=t_recv / 1e9)
+        if self.ibvs.stamp_fallbacks > self._fallbacks_seen:
+            self._fallbacks_seen = self.ibvs.stamp_fallbacks
+            service.limited.warn("stamps", f"frame {kp.seq}: capture stamp missing or out of order; timed by its "
+                                           f"receive time ({self._fallbacks_seen} so far)")
         if step.reason and step.reason != self._ibvs_reason:
             service.log.warning("hold: %s", step.reason)
         self._ibvs_reason = step.reason
         self._last_error_px = step.error_px
         cmd = JointCommand(seq=kp.seq, stamps=dict(kp.stamps), names=list(self.profile.active), qdot=step.qdot)
-        cmd.stamp("servo")
+        cmd.stamp("servo", self._clock())
         service.publish(keys.SERVO_COMMAND, cmd)
         service.publish(keys.SERVO_STATUS, ServoStatus(
             seq=kp.seq, stamps=dict(cmd.stamps), phase=step.phase, error_px=step.error_px, cond=step.cond,
@@ -128,9 +145,10 @@ class ServoStage:
         if not self._holding:
             service.log.warning("hold: %s", why)
         self._holding = True
-        qdot = self.ibvs.hold()
+        t_ns = self._clock()
+        qdot = self.ibvs.hold(t_ns / 1e9)
         cmd = JointCommand(seq=seq, stamps=stamps, names=list(self.profile.active), qdot=qdot)
-        cmd.stamp("servo")
+        cmd.stamp("servo", t_ns)
         service.publish(keys.SERVO_COMMAND, cmd)
         service.publish(keys.SERVO_STATUS, ServoStatus(seq=seq, stamps=dict(cmd.stamps), phase="hold",
                                                        error_px=self._last_error_px, cond=self.ibvs.cond,

@@ -11,6 +11,16 @@ is the finite difference of consecutive accepted positions, v = (z_k − z_last)
 filter restarts, rule 1). P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
 R = diag(.1, .1, 30, 30), Δt = 1/loop rate.
 
+**Time from the stamps.** Δt is the measured interval h_k = c_k − c_{k−1} between the two frames'
+capture stamps (one clock: the camera's), not the configured ``dt``: a ``seq`` gap means frames were
+missed, not that time stood still. Per frame the prediction is s⁻ = F(h_k)·s with process noise
+Q·h_k/dt (Q is the paper's per-frame noise at the nominal dt; white noise scales with time), every
+finite difference divides by the time it spans, the gate of rule 1 grows with the nominal frames that
+elapsed, g = max(n, a/dt) (a the time since the last accepted position), and the coast bound compares
+elapsed time with ``max_coast_s``. A stamp that is missing, not after the previous one, or off by more
+than ``stamp_tolerance``× from n_seq·dt (n_seq the ``seq`` step) is replaced by n_seq·dt and counted
+(:func:`frame_interval`; the track stage does this). With h = dt every rule is the fixed-rate one.
+
 Three filters share that model: ``ukf`` (default; filterpy ``UnscentedKalmanFilter`` with
 ``MerweScaledSigmaPoints``), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman
 filter whose Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is
@@ -22,7 +32,8 @@ mode; an unknown, NaN confidence counts only when ``min_confidence`` is 0). Any 
 treated as missing. Per frame, for every keypoint already seen: predict, then
 
 1. **Gate.** The paper's threshold is a displacement between consecutive frames: a detection z
-   with n frames since the last accepted position z_a is accepted when ``‖z − z_a‖ ≤ n·gate_px``
+   with n frames since the last accepted position z_a is accepted when ``‖z − z_a‖ ≤ g·gate_px``
+   (g = max(n, elapsed/dt), = n at a steady rate)
    (n = 1: the paper's rule; for n > 1 the previous frame's detection must also lie within
    ``gate_px`` of z, so that a one-off outlier after a gap is not taken), or, after a gap, when it
    lies within ``gate_px`` of the filter's prediction x̂⁻; else it is *gated* (rejected). Both
@@ -162,7 +173,8 @@ class TrackSettings:
     reported missing (the bounded coast). ``weak``/``weak_confidence``: whether to use weak detections
     (flagged not visible, finite, c ≥ max(weak_confidence, min_confidence)) to carry a track (rule 4);
     ``weak_start``: also to start a keypoint never seen (rule 5; off: a start is unchecked).
-    ``p0`` … ``kappa`` are unused by ``hold``.
+    ``p0`` … ``kappa`` are unused by ``hold``. ``stamp_tolerance``: a capture interval h is used
+    when n_seq·dt/tol ≤ h ≤ tol·n_seq·dt, else replaced by n_seq·dt (:func:`frame_interval`).
     """
 
     filter: str = "ukf"
@@ -180,8 +192,12 @@ class TrackSettings:
     weak: bool = True
     weak_confidence: float = 0.1
     weak_start: bool = False
+    stamp_tolerance: float = 4.0
 
     def __post_init__(self) -> None:
+        if not (finite_number(self.stamp_tolerance) and float(self.stamp_tolerance) > 1.0):
+            raise InvalidGate(f"stamp_tolerance {self.stamp_tolerance!r} must be a number > 1 (how far a capture "
+                              "interval may stray from seq step · dt before it is replaced); try 4")
         if self.filter not in FILTERS:
             raise InvalidFilter(f"filter {self.filter!r} unknown; use one of {FILTERS}")
         check_timestep(self.dt)
@@ -213,6 +229,20 @@ class TrackSettings:
             raise InvalidSigmaPoints(f"beta {self.beta!r} must be >= 0; 2 is optimal for Gaussians")
         if not (np.isfinite(self.kappa) and self.kappa > -DIM_X):
             raise InvalidSigmaPoints(f"kappa {self.kappa!r} must be > -{DIM_X}; 0 or {3 - DIM_X} are usual")
+
+
+def frame_interval(c_prev_ns: int | None, c_ns: int | None, frames: int, dt: float,
+                   tolerance: float) -> tuple[float, bool]:
+    """(h, measured): the capture interval h = (c − c_prev) s when both stamps exist and
+    n·dt/tolerance ≤ h ≤ tolerance·n·dt (n = max(1, ``frames``), the seq step), else (n·dt, False)."""
+    n = max(1, int(frames))
+    nominal = n * dt
+    if c_prev_ns is None or c_ns is None:
+        return nominal, False
+    h = (int(c_ns) - int(c_prev_ns)) / 1e9
+    if nominal / tolerance <= h <= tolerance * nominal:
+        return h, True
+    return nominal, False
 
 
 def transition_matrix(dt: float) -> np.ndarray:
@@ -264,6 +294,7 @@ class KeypointFilter:
         f.Q = np.diag(settings.q)
         f.R = np.diag(settings.r)
         self._f = f
+        self._dt, self._q = dt, np.diag(settings.q)
 
     @property
     def x(self) -> np.ndarray:
@@ -284,9 +315,18 @@ class KeypointFilter:
         self._f.x = s.reshape(-1, 1) if self.kind != "ukf" else s.copy()
         self._f.P = p
 
-    def predict(self) -> np.ndarray:
-        """Prior state s⁻ = f(s)."""
-        self._f.predict()
+    def predict(self, dt: float | None = None) -> np.ndarray:
+        """Prior state s⁻ = f(s, Δt) with process noise Q·Δt/dt (Δt = ``dt``, default the configured one)."""
+        h = self._dt if dt is None else float(dt)
+        q = self._q if h == self._dt else self._q * (h / self._dt)
+        if self.kind == "ukf":
+            self._f.Q = q
+            self._f.predict(dt=h)
+        elif self.kind == "kf":
+            self._f.predict(F=transition_matrix(h), Q=q)
+        else:
+            self._f.F, self._f.Q = transition_matrix(h), q
+            self._f.predict()
         self._symmetrise()
         return self.x
 
@@ -325,8 +365,8 @@ class HoldFilter:
         self._s = np.zeros(DIM_X)
         self.update(np.concatenate([xy, np.zeros(2) if v is None else v]))
 
-    def predict(self) -> np.ndarray:
-        """The held state: same position, zero velocity."""
+    def predict(self, dt: float | None = None) -> np.ndarray:
+        """The held state: same position, zero velocity (whatever Δt)."""
         self._s[2:] = 0.0
         return self.x
 
@@ -378,13 +418,19 @@ class KeypointTracker:
         self._gated_run = np.zeros(k, int)            # consecutive self-consistent gated detections
         self._lost = np.zeros(k, bool)                # seen, but past the coast bound (reported missing)
         self._coast = np.zeros(k, int)                # frames since the last accepted measurement, weak included
+        self._age_s = np.zeros(k)                     # seconds since the last accepted position
+        self._coast_s = np.zeros(k)                   # seconds since the last accepted measurement, weak included
+        self._h = self.settings.dt                    # this frame's interval (s)
         self._weak_start = np.zeros(k, bool)          # started by a weak detection (rule 5), no confident one yet
 
     def update(self, xy: np.ndarray, visible: np.ndarray, confidence: np.ndarray | None = None,
-               image_wh: tuple[int, int] | None = None) -> TrackResult:
-        """Advance every filter one frame with detections ``xy`` (K, 2) px, flags ``visible`` (K,),
-        ``confidence`` (K,) in [0, 1] (None: all confident) and the image size ``(W, H)`` px (None:
-        unknown, no image bound)."""
+               image_wh: tuple[int, int] | None = None, dt: float | None = None) -> TrackResult:
+        """Advance every filter by ``dt`` s (the capture interval since the previous frame; None: the
+        configured dt) with detections ``xy`` (K, 2) px, flags ``visible`` (K,), ``confidence`` (K,) in
+        [0, 1] (None: all confident) and the image size ``(W, H)`` px (None: unknown, no image bound)."""
+        if dt is not None and not positive_number(dt):
+            raise InvalidMeasurement(f"dt {dt!r} must be a positive number of seconds")
+        h = self._h = self.settings.dt if dt is None else float(dt)
         xy = np.asarray(xy, float)
         visible = np.asarray(visible)
         if xy.shape != (self.n, 2) or visible.shape != (self.n,):
@@ -406,9 +452,11 @@ class KeypointTracker:
         status = np.full(k, KP_MISSING, np.uint8)
         prior = np.full((k, DIM_X), np.nan)
         for i in np.flatnonzero(self._seen & ~self._lost):
-            prior[i] = self._filters[i].predict()
+            prior[i] = self._filters[i].predict(None if dt is None else h)
         self._age[self._seen] += 1
         self._coast[self._seen] += 1
+        self._age_s[self._seen] += h
+        self._coast_s[self._seen] += h
 
         accepted = np.zeros(k, bool)   # accepted and updated with a real measurement this frame
         v_meas = np.full((k, 2), np.nan)  # their finite-difference velocities
@@ -426,9 +474,10 @@ class KeypointTracker:
             n = self._age[i]
             prev = self._last_raw[i]
             consistent = bool(np.isfinite(prev).all() and np.linalg.norm(z - prev) <= s.gate_px)
-            near_last = np.linalg.norm(z - self._last_acc[i]) <= s.gate_px * n and (n == 1 or consistent)
+            g = max(n, self._frames(self._age_s[i]))      # nominal frames elapsed (= n at a steady rate)
+            near_last = np.linalg.norm(z - self._last_acc[i]) <= s.gate_px * g and (n == 1 or consistent)
             if near_last or (n > 1 and np.linalg.norm(z - prior[i, :2]) <= s.gate_px):
-                v = (z - prev) / s.dt if consistent else (z - self._last_acc[i]) / (n * s.dt)
+                v = (z - prev) / h if consistent else (z - self._last_acc[i]) / self._age_s[i]
                 if n > 1 and self._filters[i].substitutes:   # back after a gap: start again from it
                     self._filters[i].init(z, v)
                 else:
@@ -440,7 +489,7 @@ class KeypointTracker:
                 continue
             self._gated_run[i] = self._gated_run[i] + 1 if consistent else 1
             if self._gated_run[i] >= s.reacquire_frames:
-                self._filters[i].init(z, (z - prev) / s.dt)
+                self._filters[i].init(z, (z - prev) / h)
                 self._accept(i, z)
                 status[i] = KP_MEASURED
             else:
@@ -481,6 +530,7 @@ class KeypointTracker:
                     self._seen[i] = self._weak_start[i] = True
                     self._last_acc[i] = z
                     self._coast[i] = 0
+                    self._coast_s[i] = 0.0
                     took[i] = True
                     status[i] = KP_PREDICTED
                 continue
@@ -490,6 +540,7 @@ class KeypointTracker:
                 else np.zeros(2)
             self._filters[i].update(np.concatenate([z, prior[i, 2:4] if v_nb is None else v_nb]))
             self._coast[i] = 0
+            self._coast_s[i] = 0.0
             took[i] = True
             if status[i] == KP_MISSING:
                 status[i] = KP_PREDICTED
@@ -501,7 +552,7 @@ class KeypointTracker:
         for i in np.flatnonzero(self._seen & (status != KP_MEASURED)):
             x, y = self._filters[i].x[:2]
             off_image = image_wh is not None and not (0.0 <= x < image_wh[0] and 0.0 <= y < image_wh[1])
-            if self._lost[i] or self._coast[i] * s.dt > s.max_coast_s or off_image:
+            if self._lost[i] or self._frames(self._coast_s[i]) * s.dt > s.max_coast_s or off_image:
                 self._lost[i] = True
                 if status[i] == KP_PREDICTED:
                     status[i] = KP_MISSING
@@ -511,7 +562,12 @@ class KeypointTracker:
         self._weak_start[i] = False
         self._last_acc[i] = z
         self._age[i] = self._coast[i] = 0
+        self._age_s[i] = self._coast_s[i] = 0.0
         self._gated_run[i] = 0
+
+    def _frames(self, seconds: float) -> float:
+        """Elapsed time in nominal frames, to 1e-6 frame (so a steady rate gives exact counts)."""
+        return round(float(seconds) / self.settings.dt, 6)
 
     def _neighbour_velocity(self, at: np.ndarray, accepted: np.ndarray, v_meas: np.ndarray) -> np.ndarray | None:
         """Measured velocity of the accepted keypoint nearest to ``at``, or None if none was accepted."""

@@ -1,4 +1,10 @@
-"""The track service: ``detect/keypoints`` → ``track/keypoints``, one filter per keypoint."""
+"""The track service: ``detect/keypoints`` → ``track/keypoints``, one filter per keypoint.
+
+Each frame advances the filters by the interval between its ``capture`` stamp and the previous frame's
+(:mod:`services.track.filters`, "Time from the stamps"): a ``seq`` gap is frames missed upstream, and the
+filters predict across the time they spanned. A missing or implausible stamp falls back to seq step · dt;
+those frames are counted in :attr:`TrackStage.stamp_fallbacks` and warned about at a limited rate.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ from common import keys
 from common.messages import Keypoints, MessageError, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
-from services.track.filters import KeypointTracker, TrackSettings
+from services.track.filters import KeypointTracker, TrackSettings, frame_interval
 
 
 @dataclass
@@ -28,22 +34,39 @@ class TrackStage:
         self.n_keypoints = len(get_profile(settings.profile).markers)
         self.tracker = KeypointTracker(self.n_keypoints, settings)
         self._last_seq = -1
+        self._last_capture: int | None = None
+        self.stamp_fallbacks = 0     # frames whose capture interval was replaced by seq step · dt
 
     def process(self, kp: Keypoints) -> Keypoints:
         if kp.kind != "detect":
             raise MessageError(f"track takes detect keypoints, got kind {kp.kind!r}")
         if len(kp.xy) != self.n_keypoints:
             raise MessageError(f"{len(kp.xy)} keypoints, profile {self.settings.profile} has {self.n_keypoints}")
-        if camera_restarted(kp.seq, self._last_seq):  # a new stream: the filters start over
-            self.tracker.reset()
+        capture = kp.stamps.get("capture")
+        dt = None
+        if camera_restarted(kp.seq, self._last_seq) or self._last_seq < 0:  # a new stream: start over
+            if self._last_seq >= 0:
+                self.tracker.reset()
+        else:
+            dt, measured = frame_interval(self._last_capture, capture, kp.seq - self._last_seq,
+                                          self.settings.dt, self.settings.stamp_tolerance)
+            self.stamp_fallbacks += not measured
         self._last_seq = kp.seq
-        res = self.tracker.update(kp.xy, kp.visible, kp.confidence, image_wh=kp.image_size)
+        self._last_capture = capture
+        res = self.tracker.update(kp.xy, kp.visible, kp.confidence, image_wh=kp.image_size, dt=dt)
         out = Keypoints(seq=kp.seq, stamps=dict(kp.stamps), kind="track", xy=res.xy, visible=res.visible,
                         confidence=kp.confidence, status=res.status, image_size=kp.image_size)
         out.stamp("track")
         return out
 
     def run(self, service: Service) -> None:
-        service.subscribe(keys.DETECT_KEYPOINTS, Keypoints,
-                          lambda kp: service.publish(keys.TRACK_KEYPOINTS, self.process(kp)))
+        def on_detect(kp: Keypoints) -> None:
+            seen = self.stamp_fallbacks
+            out = self.process(kp)
+            if self.stamp_fallbacks > seen:
+                service.limited.warn("stamps", f"frame {kp.seq}: capture stamp missing or implausible; predicted "
+                                               f"over seq step · dt ({self.stamp_fallbacks} so far)")
+            service.publish(keys.TRACK_KEYPOINTS, out)
+
+        service.subscribe(keys.DETECT_KEYPOINTS, Keypoints, on_detect)
         service.run()
