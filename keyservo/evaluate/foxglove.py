@@ -15,13 +15,13 @@ for each rig ``R`` of the recording (topics keep the keyservo key, with a leadin
 
 Every message's log time is its capture stamp (``stamps["capture"]``), so the streams line up; a message without
 one (robot/state, a command issued before the first frame) uses its earliest stamp, and a message without stamps
-its recording time. Malformed messages are skipped and counted, never fatal.
+its recording time. Malformed messages are skipped and counted, never fatal. The conversions live in
+:mod:`keyservo.evaluate.foxglove_schema`, shared with the live bridge (``keyservo view``).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import sys
@@ -32,24 +32,32 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-import cv2
 import foxglove
-import numpy as np
-from foxglove import channels as fch
 from foxglove import messages as fm
 from foxglove.mcap import MCAPWriteOptions
 
 from common import keys
 from common import messages as msg
 from common.mcap_io import RUN_METADATA, McapReadError, read_messages, read_metadata
-from keyservo.evaluate.score import reported
-from keyservo.evaluate.video import DETECT_BGR, GOAL_BGR, TRACK_BGR, TRUTH_BGR
+from keyservo.evaluate.foxglove_schema import (
+    LOG,
+    STREAMS,
+    Channels,
+    Converter,
+    Item,
+    annotations,
+    as_json,
+    decode,
+    json_schema,
+    shown_keypoints,
+    source_time_ns,
+    timestamp,
+)
+
+__all__ = ["ExportError", "ExportResult", "ExportSettings", "annotations", "as_json", "export_foxglove",
+           "json_schema", "main", "service_warnings", "shown_keypoints", "source_time_ns"]
 
 LOG_TOPIC = "/keyservo/log"
-_KP_STYLE = MappingProxyType({keys.DETECT_KEYPOINTS: (DETECT_BGR, 10.0), keys.TRACK_KEYPOINTS: (TRACK_BGR, 6.0),
-                              keys.CAMERA_TRUTH: (TRUTH_BGR, 4.0), keys.SERVO_GOAL: (GOAL_BGR, 12.0)})
-_IMAGE_STREAMS = (keys.CAMERA_IMAGE, keys.INPAINT_IMAGE)
-_JSON_STREAMS = (keys.ROBOT_STATE, keys.SERVO_COMMAND, keys.SERVO_STATUS)
 _LOG_LINE = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) (\S+) (DEBUG|INFO|WARNING|ERROR|CRITICAL) (.*)$")
 _LOG_LEVELS = MappingProxyType({"WARNING": fm.LogLevel.Warning, "ERROR": fm.LogLevel.Error,
                                 "CRITICAL": fm.LogLevel.Fatal})
@@ -85,92 +93,7 @@ class ExportResult:
     logs: int = 0
 
 
-# --------------------------------------------------------------------------------------------- conversions
-
-def source_time_ns(m: msg.Message, log_ns: int) -> int:
-    """A message's capture stamp, else its earliest stamp, else its recording time."""
-    if "capture" in m.stamps:
-        return int(m.stamps["capture"])
-    return int(min(m.stamps.values())) if m.stamps else int(log_ns)
-
-
-def _ts(ns: int) -> fm.Timestamp:
-    return fm.Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
-
-
-def _color(bgr: tuple[int, int, int], alpha: float = 1.0) -> fm.Color:
-    return fm.Color(r=bgr[2] / 255, g=bgr[1] / 255, b=bgr[0] / 255, a=alpha)
-
-
-def shown_keypoints(stream: str, kp: msg.Keypoints) -> np.ndarray:
-    """Indices of the keypoints exported for a message: track's reported ones, else the visible ones."""
-    mask = reported(kp) if stream == keys.TRACK_KEYPOINTS else np.asarray(kp.visible, bool)
-    return np.flatnonzero(mask & np.isfinite(kp.xy).all(axis=1))
-
-
-def annotations(stream: str, kp: msg.Keypoints, t_ns: int) -> fm.ImageAnnotations:
-    """The keypoints as one points annotation (one colour per point) and a text label per point."""
-    bgr, size = _KP_STYLE[stream]
-    idx = shown_keypoints(stream, kp)
-    ts = _ts(t_ns)
-    predicted = kp.status != msg.KP_MEASURED
-    colors = [_color(bgr, 0.5 if stream == keys.TRACK_KEYPOINTS and predicted[k] else 1.0) for k in idx]
-    points = fm.PointsAnnotation(timestamp=ts, type=fm.PointsAnnotationType.Points, thickness=size,
-                                 points=[fm.Point2(x=float(kp.xy[k, 0]), y=float(kp.xy[k, 1])) for k in idx],
-                                 outline_colors=colors, outline_color=_color(bgr), fill_color=_color(bgr))
-    texts = [fm.TextAnnotation(timestamp=ts, position=fm.Point2(x=float(kp.xy[k, 0]) + 6, y=float(kp.xy[k, 1]) - 6),
-                               text=f"{kp.kind} {k}", font_size=10.0, text_color=_color(bgr),
-                               background_color=fm.Color(r=0, g=0, b=0, a=0.5)) for k in idx] \
-        if stream == keys.TRACK_KEYPOINTS else []
-    return fm.ImageAnnotations(points=[points], texts=texts)
-
-
-def _floats(a: np.ndarray | None) -> Any:
-    return None if a is None else a.tolist()   # decoded arrays are finite
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def as_json(m: msg.Message) -> dict[str, Any]:
-    """The exported JSON of a JointState, JointCommand or ServoStatus (non-finite numbers as null)."""
-    head: dict[str, Any] = {"seq": m.seq, "stamps": dict(m.stamps)}
-    if isinstance(m, msg.JointState):
-        return {**head, "names": list(m.names), "q": m.q.tolist(), "qdot": m.qdot.tolist()}
-    if isinstance(m, msg.JointCommand):
-        return {**head, "names": list(m.names), "qdot": m.qdot.tolist()}
-    if isinstance(m, msg.ServoStatus):
-        return {**head, "phase": m.phase, "error_px": m.error_px, "cond": _finite(m.cond), "reason": m.reason,
-                "dq": _floats(m.dq), "feature_error": _floats(m.feature_error), "jhat": _floats(m.jhat)}
-    raise TypeError(f"no JSON export for {type(m).__name__}")
-
-
-_NUMS = {"type": "array", "items": {"type": "number"}}
-_HEAD = {"seq": {"type": "integer"}, "stamps": {"type": "object", "additionalProperties": {"type": "integer"},
-                                                 "description": "stage -> wall-clock ns"}}
-
-
-def json_schema(stream: str) -> dict[str, Any]:
-    """The JSON schema of an exported JSON stream (robot/state, servo/command, servo/status)."""
-    body: dict[str, Any] = {
-        keys.ROBOT_STATE: {"names": {"type": "array", "items": {"type": "string"}},
-                           "q": {**_NUMS, "description": "rad"}, "qdot": {**_NUMS, "description": "rad/s"}},
-        keys.SERVO_COMMAND: {"names": {"type": "array", "items": {"type": "string"}},
-                             "qdot": {**_NUMS, "description": "rad/s"}},
-        keys.SERVO_STATUS: {"phase": {"type": "string", "enum": list(msg.SERVO_PHASES)},
-                            "error_px": {"type": "number", "description": "||e|| px"},
-                            "cond": {"type": ["number", "null"], "description": "condition number of J-hat"},
-                            "reason": {"type": "string"},
-                            "dq": {"type": ["array", "null"], "items": {"type": "number"}},
-                            "feature_error": {"type": ["array", "null"], "items": {"type": "number"},
-                                              "description": "e = p - p* px"},
-                            "jhat": {"type": ["array", "null"], "items": _NUMS}},
-    }[stream]
-    title = {keys.ROBOT_STATE: "keyservo.JointState", keys.SERVO_COMMAND: "keyservo.JointCommand",
-             keys.SERVO_STATUS: "keyservo.ServoStatus"}[stream]
-    return {"title": title, "type": "object", "properties": {**_HEAD, **body}, "required": ["seq", "stamps"]}
-
+# --------------------------------------------------------------------------------------------- service logs
 
 def service_warnings(folder: Path) -> Iterator[tuple[int, str, str, str, str]]:
     """(time ns, level, logger, message, file name) of each WARNING+ entry in ``folder/*.log``.
@@ -203,22 +126,6 @@ def service_warnings(folder: Path) -> Iterator[tuple[int, str, str, str, str]]:
 
 # --------------------------------------------------------------------------------------------- export
 
-class _Out:
-    """The foxglove channels of one export (created on first use) and their message counts."""
-
-    def __init__(self, ctx: foxglove.Context) -> None:
-        self.ctx = ctx
-        self.channels: dict[str, Any] = {}
-        self.counts: dict[str, int] = {}
-
-    def log(self, topic: str, make: Any, message: Any, t_ns: int) -> None:
-        ch = self.channels.get(topic)
-        if ch is None:
-            ch = self.channels[topic] = make(topic)
-        ch.log(message, log_time=int(t_ns))
-        self.counts[topic] = self.counts.get(topic, 0) + 1
-
-
 def _split(topic: str) -> tuple[str, str] | None:
     parts = topic.split("/", 2)
     return (parts[1], parts[2]) if len(parts) == 3 and parts[0] == keys.PREFIX else None
@@ -244,15 +151,9 @@ def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     if s.logs is not None and not logs_dir.is_dir():
         raise ExportError(f"--logs {logs_dir}: no such folder; pass the run's logs/ folder or leave --logs out")
     ctx = foxglove.Context()
-    out = _Out(ctx)
-    image_ch = lambda t: fch.CompressedImageChannel(t, context=ctx)  # noqa: E731
-    ann_ch = lambda t: fch.ImageAnnotationsChannel(t, context=ctx)  # noqa: E731
-    log_ch = lambda t: fch.LogChannel(t, context=ctx)  # noqa: E731
+    out = Channels(ctx)
+    conv = Converter(s.image_format, s.jpeg_quality)
     malformed: dict[str, int] = {}
-    captures: dict[str, dict[int, int]] = {}     # rig -> seq -> capture ns of its camera frames
-    goals: dict[str, msg.Keypoints] = {}          # rig -> the goal in force
-    ext = ".jpg" if s.image_format == "jpeg" else ".png"
-    params = [cv2.IMWRITE_JPEG_QUALITY, s.jpeg_quality] if s.image_format == "jpeg" else []
     tmp = dst_p.with_name(dst_p.name + ".part")
     last_ns = 0
     n_logs = 0
@@ -266,50 +167,26 @@ def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str],
                 if where is None or (s.rig is not None and where[0] != s.rig):
                     continue
                 rig, stream = where
-                if stream not in (*_IMAGE_STREAMS, *_JSON_STREAMS, *_KP_STYLE):
+                if stream not in STREAMS:
                     continue
                 try:
-                    m = msg.decode_any(rec.payload)
-                    ok = isinstance(m, msg.Frame) if stream in _IMAGE_STREAMS else \
-                        isinstance(m, msg.Keypoints) if stream in _KP_STYLE else \
-                        not isinstance(m, (msg.Frame, msg.Keypoints))
-                    if not ok:
-                        raise msg.MessageError(f"{type(m).__name__} on {stream}")
+                    items = conv.convert(rig, stream, decode(stream, rec.payload), rec.log_time_ns)
                 except msg.MessageError:
                     malformed[stream] = malformed.get(stream, 0) + 1
                     continue
-                topic = f"/{rec.topic}"
                 last_ns = max(last_ns, rec.log_time_ns)
-                seq_caps = captures.setdefault(rig, {})
-                if isinstance(m, msg.Frame):
-                    t = source_time_ns(m, rec.log_time_ns)
-                    if stream == keys.CAMERA_IMAGE:
-                        seq_caps[m.seq] = t
-                    ok, buf = cv2.imencode(ext, m.image, params)
-                    out.log(topic, image_ch, fm.CompressedImage(timestamp=_ts(t), frame_id="camera",
-                                                                data=buf.tobytes(), format=s.image_format), t)
-                    if stream == keys.CAMERA_IMAGE and rig in goals:
-                        out.log(f"/{keys.key(rig, keys.SERVO_GOAL)}", ann_ch,
-                                annotations(keys.SERVO_GOAL, goals[rig], t), t)
-                elif isinstance(m, msg.Keypoints) and stream == keys.SERVO_GOAL:
-                    goals[rig] = m
-                elif isinstance(m, msg.Keypoints):
-                    t = int(m.stamps["capture"]) if "capture" in m.stamps else \
-                        seq_caps.get(m.seq, source_time_ns(m, rec.log_time_ns))
-                    out.log(topic, ann_ch, annotations(stream, m, t), t)
-                else:
-                    t = source_time_ns(m, rec.log_time_ns)
-                    out.log(topic, lambda tp, st=stream: foxglove.Channel(tp, schema=json_schema(st), context=ctx),
-                            as_json(m), t)
+                for item in items:
+                    out.log(item)
             if logs_dir.is_dir():
                 for t, level, name, text, fname in service_warnings(logs_dir):
-                    out.log(LOG_TOPIC, log_ch, fm.Log(timestamp=_ts(t), level=_LOG_LEVELS[level], message=text,
-                                                      name=name, file=fname), t)
+                    out.log(Item(LOG_TOPIC, LOG, "", fm.Log(timestamp=timestamp(t), level=_LOG_LEVELS[level],
+                                                            message=text, name=name, file=fname), t))
                     n_logs += 1
             for stream, n in sorted(malformed.items()):
-                out.log(LOG_TOPIC, log_ch, fm.Log(timestamp=_ts(last_ns), level=fm.LogLevel.Warning,
-                                                  name="keyservo.export", file=src_p.name,
-                                                  message=f"skipped {n} malformed message(s) on {stream}"), last_ns)
+                out.log(Item(LOG_TOPIC, LOG, "", fm.Log(timestamp=timestamp(last_ns), level=fm.LogLevel.Warning,
+                                                        name="keyservo.export", file=src_p.name,
+                                                        message=f"skipped {n} malformed message(s) on {stream}"),
+                             last_ns))
         os.replace(tmp, dst_p)
     finally:
         tmp.unlink(missing_ok=True)
