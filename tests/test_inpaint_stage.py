@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from common.messages import Frame, Keypoints, MessageError
+from common.views import plan_views
 from keyservo.torch_io import save_generator
 from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig
 from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
@@ -184,9 +185,24 @@ def test_inpainter_keeps_shape_and_dtype(inpainter, h, w):
     np.testing.assert_array_equal(img, _texture(h, w))          # the input is not modified in place
 
 
-@pytest.mark.parametrize("h, w", [(480, 480), (240, 320)])
-def test_composite_keeps_every_pixel_the_network_reproduced(inpainter, h, w, monkeypatch):
+def _painted_rects(h: int, w: int, s: int, fit: str, box=(60, 100, 120, 156)) -> list[tuple[float, ...]]:
+    """Where a generator that paints the input box (x0, y0, x1, y1) of every view lands in the frame: per view,
+    the box within the part of the input it owns, in frame px (x0, y0, x1, y1), and the frame px per input px."""
+    rects = []
+    for v in plan_views((w, h), s, fit):
+        ox0, ox1, oy0, oy1 = v.owned_in_input()
+        x0, y0, x1, y1 = max(box[0], ox0), max(box[1], oy0), min(box[2], ox1), min(box[3], oy1)
+        if x0 < x1 and y0 < y1:
+            (fx0, fy0), (fx1, fy1) = v.to_frame(np.array([[x0 - 0.5, y0 - 0.5], [x1 - 0.5, y1 - 0.5]])) + 0.5
+            rects.append((fx0, fy0, fx1, fy1, w / v.scaled_wh[0], h / v.scaled_wh[1]))
+    return rects
+
+
+@pytest.mark.parametrize("h, w, fit", [(480, 480, "tiles"), (240, 320, "tiles"), (480, 640, "tiles"),
+                                       (720, 1280, "tiles"), (480, 640, "letterbox"), (320, 240, "letterbox")])
+def test_composite_keeps_every_pixel_the_network_reproduced(weights, h, w, fit, monkeypatch):
     """A generator that repaints one square green: outside it (and its soft edge) the frame is untouched."""
+    inpainter = OcclusionInpainter(weights, InpainterSettings(runtime="torch", fit=fit))
     s = inpainter.size
 
     def paint_square(small):
@@ -200,21 +216,42 @@ def test_composite_keeps_every_pixel_the_network_reproduced(inpainter, h, w, mon
     out = inpainter(img)
     assert out.shape == img.shape and out.dtype == np.uint8
     ys, xs = np.mgrid[:h, :w]
-    sy, sx = h / s, w / s
     margin = 8                                                   # dilate 2 + blur 2 + resize, at S x S
-    far = (ys < (100 - margin) * sy) | (ys >= (156 + margin) * sy) | (xs < (60 - margin) * sx) | \
-        (xs >= (120 + margin) * sx)
-    np.testing.assert_array_equal(out[far], img[far])
-    inner = (ys >= (100 + margin) * sy) & (ys < (156 - margin) * sy) & (xs >= (60 + margin) * sx) & \
-        (xs < (120 - margin) * sx)
+    near, inner = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    for x0, y0, x1, y1, sx, sy in _painted_rects(h, w, s, fit):
+        near |= (ys >= y0 - margin * sy) & (ys < y1 + margin * sy) & (xs >= x0 - margin * sx) & (xs < x1 + margin * sx)
+        inner |= (ys >= y0 + margin * sy) & (ys < y1 - margin * sy) & (xs >= x0 + margin * sx) & (xs < x1 - margin * sx)
+    np.testing.assert_array_equal(out[~near], img[~near])
     assert inner.any()
     assert np.abs(out[inner].astype(int) - (0, 255, 0)).max() <= 1
     assert 0.0 < inpainter.changed_share < 0.2
 
 
+def test_a_letterbox_pad_the_network_repaints_is_not_composited(weights, monkeypatch):
+    """G may paint the pad (it is not the frame): the frame comes back as it is."""
+    inpainter = OcclusionInpainter(weights, InpainterSettings(runtime="torch", fit="letterbox"))
+
+    def paint_pad(small):
+        out = small.copy()
+        out[:32], out[224:] = 255, 255                           # 640x480 → 256x192 at rows 32..224
+        return out
+
+    monkeypatch.setattr(inpainter, "generate", paint_pad)
+    img = _texture(480, 640)
+    assert inpainter(img) is img and inpainter.changed_share == 0.0
+
+
+def test_tiles_run_the_network_on_each_tile(weights, monkeypatch):
+    inpainter = OcclusionInpainter(weights, InpainterSettings(runtime="torch"))
+    seen = []
+    monkeypatch.setattr(inpainter, "generate", lambda small: seen.append(small.shape) or small.copy())
+    inpainter(_texture(720, 1280))
+    assert seen == [(256, 256, 3)] * 2
+
+
 def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):
     inp = OcclusionInpainter(identity_weights, InpainterSettings(runtime="torch"))
-    for h, w in ((480, 480), (240, 320)):
+    for h, w in ((480, 480), (240, 320), (720, 1280)):
         img = _texture(h, w)
         out = inp(img)
         assert inp.changed_share == 0.0
@@ -223,6 +260,6 @@ def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):
 
 def test_inpainter_rejects_non_bgr_images(inpainter):
     for bad in (np.zeros((64, 64), np.uint8), np.zeros((64, 64, 1), np.uint8), np.zeros((64, 64, 4), np.uint8),
-                np.zeros((64, 64, 3), np.float32)):
+                np.zeros((64, 64, 3), np.float32), np.zeros((0, 64, 3), np.uint8)):
         with pytest.raises(ValueError, match="uint8 BGR"):
             inpainter(bad)

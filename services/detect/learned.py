@@ -2,17 +2,24 @@
 
 Pipeline for one BGR frame of W x H pixels (OpenCV convention: pixel centres at integers):
 
-1. resize to S x S with ``cv2.INTER_AREA`` (S = ``input_size``), scale to [0, 1], normalise per channel;
-2. :class:`HeatmapModel` gives, at output stride r (h = w = S / r cells), K heatmap logits and 2K offsets
-   (step 1's scaling and step 2 run as :class:`DetectorGraph`, in an inference runtime);
+1. letterbox into S x S (S = ``input_size``, :class:`Letterbox`): resize with ``cv2.INTER_AREA`` so that the
+   longer side fills S, keeping the aspect ratio, and pad the shorter side on both halves; a square frame is a
+   plain resize to S x S (no pad);
+2. scale to [0, 1], normalise per channel, and run :class:`HeatmapModel`, which gives, at output stride r
+   (h = w = S / r cells), K heatmap logits and 2K offsets (step 2 runs as :class:`DetectorGraph`, in an
+   inference runtime);
 3. decode each keypoint at its heatmap peak with the offsets (sub-pixel), map back to the frame.
 
-Coordinates. An image coordinate x (px) and the continuous cell coordinate c of the output grid
-(cell j has its centre at c = j) are related per axis by::
+Coordinates. The frame of W x H px sits in the network input scaled by s_x = w'/W, s_y = h'/H (w', h' the
+scaled size: the longer side is S, s_x = s_y up to rounding the shorter one) at offset (p_x, p_y) px. An image
+coordinate x (px), the input coordinate x_in and the continuous cell coordinate c of the output grid (cell j
+has its centre at c = j) are related per axis by::
 
-    c = (x + 0.5) · S / (W · r) − 0.5,        x = (c + 0.5) · r · W / S − 0.5
+    x_in = (x + 0.5) · s_x − 0.5 + p_x,       x = (x_in − p_x + 0.5) / s_x − 0.5
+    c = (x_in + 0.5) / r − 0.5,                so  x = (c + 0.5 − p_x / r) · r · W / w' − 0.5
 
-(the same with y, H). This keeps pixel areas aligned through the resize.
+(the same with y, H, h', p_y). This keeps pixel areas aligned through the resize. For a square frame
+w' = S, p = 0: ``x = (c + 0.5) · r · W / S − 0.5``, computed exactly as before letterboxing was added.
 """
 
 from __future__ import annotations
@@ -23,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -31,6 +37,7 @@ from torch import nn
 
 from common.fuse import fuse_batchnorm
 from common.inference import DETECTOR_RUNTIME, ExportCache, Net, Tolerance, check_runtime, compile_net, file_sha256
+from common.views import FIT, FITS, PAD_VALUE, InputView, pad_colour, plan_views, resize_frame
 from services.detect.backends import Detection
 
 CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"   # the weights file; written by keyservo.torch_io.save_detector
@@ -194,17 +201,14 @@ def count_macs(model: HeatmapModel) -> int:
 
 
 def frame_to_cells(xy: np.ndarray, config: ModelConfig, image_wh: tuple[int, int]) -> np.ndarray:
-    """Image px (..., 2) → continuous output-cell coordinates: c = (x + 0.5)·S/(W·r) − 0.5."""
-    scale = np.array([config.input_size / (image_wh[0] * config.stride),
-                      config.input_size / (image_wh[1] * config.stride)])
-    return (np.asarray(xy, np.float64) + 0.5) * scale - 0.5
+    """Image px (..., 2) → continuous output-cell coordinates, through the letterbox view (a square frame:
+    c = (x + 0.5)·S/(W·r) − 0.5)."""
+    return plan_views(image_wh, config.input_size, "letterbox")[0].frame_to_cells(xy, config.stride)
 
 
 def cells_to_frame(c: np.ndarray, config: ModelConfig, image_wh: tuple[int, int]) -> np.ndarray:
-    """Inverse of :func:`frame_to_cells`: x = (c + 0.5)·r·W/S − 0.5."""
-    scale = np.array([image_wh[0] * config.stride / config.input_size,
-                      image_wh[1] * config.stride / config.input_size])
-    return (np.asarray(c, np.float64) + 0.5) * scale - 0.5
+    """Inverse of :func:`frame_to_cells` (a square frame: x = (c + 0.5)·r·W/S − 0.5)."""
+    return plan_views(image_wh, config.input_size, "letterbox")[0].cells_to_frame(c, config.stride)
 
 
 def decode(logits: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -232,11 +236,11 @@ def decode(logits: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, t
     return torch.stack([cx, cy], dim=-1), conf
 
 
-def resize_input(image_bgr: np.ndarray, size: int) -> np.ndarray:
-    """(H, W, 3) uint8 → (size, size, 3) uint8 with ``cv2.INTER_AREA`` (the training images' resize)."""
-    if image_bgr.shape[:2] == (size, size):
-        return image_bgr
-    return cv2.resize(image_bgr, (size, size), interpolation=cv2.INTER_AREA)
+def resize_input(image_bgr: np.ndarray, size: int, pad: tuple[int, int, int] | int = 0) -> np.ndarray:
+    """(H, W, 3) uint8 → (size, size, 3) uint8: the letterbox view (:func:`plan_views`; ``cv2.INTER_AREA``, the
+    training images' resize); a square frame is a plain resize, a non-square one is padded with ``pad``."""
+    view = plan_views((image_bgr.shape[1], image_bgr.shape[0]), size, "letterbox")[0]
+    return view.take(resize_frame(image_bgr, view), pad)
 
 
 class DetectorGraph(nn.Module):
@@ -293,6 +297,20 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
     return model.eval()
 
 
+def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tiles' estimates (V, K, 2) frame px and confidences (V, K) → one per keypoint: the most confident of the
+    tiles whose owned part holds their own estimate (away from their cut edges), else the most confident tile."""
+    owns = np.zeros(conf.shape, bool)
+    for i, view in enumerate(views):
+        u0, u1, v0, v1 = view.owned
+        uv = view.to_input(xy[i]) - np.array(view.offset_xy, np.float64)     # resized-frame px
+        owns[i] = (uv[:, 0] >= u0 - 0.5) & (uv[:, 0] < u1 - 0.5) & (uv[:, 1] >= v0 - 0.5) & (uv[:, 1] < v1 - 0.5)
+    score = np.where(owns, conf.astype(np.float64) + 2.0, conf.astype(np.float64))
+    pick = np.argmax(score, axis=0)
+    k = np.arange(conf.shape[1])
+    return xy[pick, k], conf[pick, k]
+
+
 # --------------------------------------------------------------------------------------------- backend
 
 
@@ -308,8 +326,15 @@ class LearnedSettings:
     runtime: str = DETECTOR_RUNTIME  # common.inference.RUNTIMES; the fastest that keeps the accuracy (torch: fallback)
     threads: int = 1           # the runtime's threads (torch's own count is the process's: its entry point sets it)
     cache_dir: str = ""        # exported graphs; default common.inference.ExportCache's folder
+    fit: str = FIT             # non-square frames: "tiles" (the training scale) or "letterbox" (plan_views)
+    pad: str | int = PAD_VALUE  # a letterbox's pad: "mean" (255·mean, normalised 0) or a grey level 0..255
 
     def __post_init__(self) -> None:
+        if self.fit not in FITS:
+            raise ModelError(f"fit {self.fit!r}: choose one of {', '.join(FITS)}")
+        if not (self.pad == "mean" or (isinstance(self.pad, int) and not isinstance(self.pad, bool)
+                                       and 0 <= self.pad <= 255)):
+            raise ModelError(f"pad must be 'mean' or a grey level 0..255, got {self.pad!r}")
         if not 0.0 <= self.threshold <= 1.0:
             raise ModelError(f"threshold must be in [0, 1], got {self.threshold}")
         if not 0.0 < self.weak_floor <= 1.0:
@@ -353,6 +378,7 @@ class LearnedBackend:
                                 cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
                                 what=f"detector {Path(model_path).name}")
         self.runtime = self._net.runtime   # what runs: settings.runtime, or torch after a fallback
+        self._pad = pad_colour(cfg.mean) if settings.pad == "mean" else int(settings.pad)
         blank = np.zeros((cfg.image_size[1], cfg.image_size[0], 3), np.uint8)
         for _ in range(settings.warmup):
             self.detect(blank)
@@ -367,12 +393,20 @@ class LearnedBackend:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"detect needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
         h, w = image_bgr.shape[:2]
-        small = np.ascontiguousarray(resize_input(image_bgr, self.config.input_size))[None]
-        logits, offsets = self._net(small)
-        with torch.inference_mode():
-            cells, conf = decode(torch.from_numpy(logits), torch.from_numpy(offsets))
-        xy = cells_to_frame(cells[0].double().numpy(), self.config, (w, h))
-        return xy, np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32)
+        if h < 1 or w < 1:
+            raise ValueError(f"detect needs a non-empty image, got {image_bgr.shape}")
+        views = plan_views((w, h), self.config.input_size, self.settings.fit)
+        scaled = resize_frame(image_bgr, views[0])
+        xys, confs = [], []
+        for view in views:
+            logits, offsets = self._net(np.ascontiguousarray(view.take(scaled, self._pad))[None])
+            with torch.inference_mode():
+                cells, conf = decode(torch.from_numpy(logits), torch.from_numpy(offsets))
+            xys.append(view.cells_to_frame(cells[0].double().numpy(), self.config.stride))
+            confs.append(np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32))
+        if len(views) == 1:
+            return xys[0], confs[0]
+        return merge_views(views, np.stack(xys), np.stack(confs))
 
     def detect(self, image_bgr: np.ndarray, *, weak: bool = False) -> Detection:
         xy, conf = self.predict(image_bgr)

@@ -1,15 +1,19 @@
 """Run time of the occlusion inpainter: one frame in, the same frame with the occluders repainted out.
 
-For a W x H BGR frame I: resize to S x S (``cv2.INTER_AREA``), scale to [−1, 1] (x), run the
-generator G. The network is mask-free; the composite keeps the frame's own pixels wherever G
-reproduced them, so the unoccluded arm keeps its full resolution::
+For a W x H BGR frame I: cut it into S x S inputs x_v (:func:`services.detect.learned.plan_views`, the
+detector's geometry: a square frame is one plain ``cv2.INTER_AREA`` resize to S x S; a non-square one is
+resized once to w' x h' and tiled, or letterboxed with a pad), scale each to [−1, 1], run the generator G on
+each. The network is mask-free; the composite keeps the frame's own pixels wherever G reproduced them, so the
+unoccluded arm keeps its full resolution::
 
-    c = mean over channels |G(x) − x| · 127.5                     (grey levels, at S x S)
-    m = blur(dilate(c > τ, r px))                                 (soft, in [0, 1])
-    out = I · (1 − M) + up(G(x)) · M,     M = resize(m, W x H)
+    c_v = mean over channels |G(x_v) − x_v| · 127.5               (grey levels, at S x S)
+    m_v = blur(dilate(c_v > τ, r px))                             (soft, in [0, 1])
+    g, m = the views' G(x_v), m_v, each on the part of the resized frame it owns (w' x h')
+    out = I · (1 − M) + up(g) · M,     M = up(m),  up = resize to W x H (``cv2.INTER_LINEAR``)
 
-with τ = ``change_level`` grey levels and r = ``dilate_px``. ``changed_share`` is the mean of m:
-how much of the frame the network repainted.
+with τ = ``change_level`` grey levels and r = ``dilate_px``; a letterbox's pad is not the frame: its changes
+are dropped before dilating. ``changed_share`` is the mean of m:
+how much of the frame the network repainted. A square frame has one view that owns all of it: g = G(x).
 
 G runs, with its input and output scaling, as :class:`GeneratorGraph` in ``InpainterSettings.runtime``
 (:mod:`common.inference`; OpenVINO f32 by default on a CPU, torch on a CUDA device or when the runtime
@@ -30,6 +34,7 @@ from torch import nn
 from common.fuse import fuse_batchnorm
 from common.inference import INPAINTER_RUNTIME, ExportCache, Tolerance, check_runtime, compile_net, file_sha256
 from common.model_paths import OCCLUSION_INPAINTER, resolve
+from common.views import FIT, FITS, plan_views, resize_frame
 from services.inpaint.attention_unet import load_generator
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -100,10 +105,16 @@ class InpainterSettings:
     runtime: str = INPAINTER_RUNTIME  # common.inference.RUNTIMES (CPU); a CUDA device always runs torch
     threads: int = 1             # the runtime's threads (torch's own count is the process's: its entry point sets it)
     cache_dir: str = ""          # exported graphs; default common.inference.ExportCache's folder
+    fit: str = FIT               # non-square frames: "tiles" (the training scale) or "letterbox" (plan_views)
+    pad: int = 0                 # a letterbox's pad (grey level; G's changes there are dropped)
 
     def __post_init__(self) -> None:
         if not (self.change_level >= 0 and self.dilate_px >= 0):
             raise ValueError("need change_level >= 0 and dilate_px >= 0")
+        if self.fit not in FITS:
+            raise ValueError(f"fit {self.fit!r}: choose one of {', '.join(FITS)}")
+        if isinstance(self.pad, bool) or not isinstance(self.pad, int) or not 0 <= self.pad <= 255:
+            raise ValueError(f"pad must be a grey level 0..255, got {self.pad!r}")
         check_runtime(self.runtime)
         object.__setattr__(self, "device", resolve_device(self.device))
 
@@ -144,30 +155,56 @@ class OcclusionInpainter:
             y = self._net(x)[0][0]
         return y.astype(np.uint8)
 
-    def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
-        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
-            raise ValueError(f"inpaint needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
-        h, w = image_bgr.shape[:2]
+    def _view_masks(self, small: np.ndarray, gen: np.ndarray,
+                    frame_box: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(dilated binary mask, its soft version) of one view's S x S input and output; changes outside
+        ``frame_box`` (x0, x1, y0, y1: the input px that hold the frame) are dropped before dilating."""
         s = self.settings
-        small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
-        gen = self.generate(small)
         # mean over channels |G(x) − x| > τ, as the channel sum > 3τ (integers: no float pass over the image)
         diff = cv2.absdiff(gen, small)
         change = diff[..., 0].astype(np.uint16) + diff[..., 1] + diff[..., 2]   # 7x faster than .sum(axis=2)
         mask = (change > 3.0 * s.change_level).astype(np.uint8)
+        if frame_box is not None:
+            x0, x1, y0, y1 = frame_box
+            keep = np.zeros_like(mask)
+            keep[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
+            mask = keep
         if s.dilate_px:
             k = 2 * s.dilate_px + 1
             mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
-        soft = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+        return mask, cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+
+    def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
+        if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8 or 0 in image_bgr.shape:
+            raise ValueError(f"inpaint needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
+        h, w = image_bgr.shape[:2]
+        views = plan_views((w, h), self.size, self.settings.fit)
+        if views[0].plain:
+            small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
+            gen = self.generate(small)
+            mask, soft = self._view_masks(small, gen)
+        else:   # each view's G and mask on the part of the resized frame (w' x h') it owns
+            scaled = resize_frame(image_bgr, views[0])
+            gen = np.empty_like(scaled)
+            sw, sh = views[0].scaled_wh
+            mask, soft = np.empty((sh, sw), np.uint8), np.empty((sh, sw), np.float32)
+            for view in views:
+                small = view.take(scaled, self.settings.pad)
+                g = self.generate(small)
+                m, sm = self._view_masks(small, g, view.frame_in_input())
+                (u0, u1, v0, v1), (x0, x1, y0, y1) = view.owned, view.owned_in_input()
+                gen[v0:v1, u0:u1], mask[v0:v1, u0:u1], soft[v0:v1, u0:u1] = \
+                    g[y0:y1, x0:x1], m[y0:y1, x0:x1], sm[y0:y1, x0:x1]
         self.changed_share = float(soft.mean())
         if self.changed_share == 0.0:
             return image_bgr
         # blend only inside the box around the repainted pixels (the rest of M is 0): the mask's box grown by
         # the blur's radius (2), where its positive 5x5 kernel makes soft non-zero, mapped to the frame
+        gh, gw = mask.shape
         bx, by, bw, bh = cv2.boundingRect(mask)
-        sx, sy = w / self.size, h / self.size
-        x0, x1 = max(int(max(bx - 2, 0) * sx) - 2, 0), min(int(min(bx + bw + 2, self.size) * sx) + 2, w)
-        y0, y1 = max(int(max(by - 2, 0) * sy) - 2, 0), min(int(min(by + bh + 2, self.size) * sy) + 2, h)
+        sx, sy = w / gw, h / gh
+        x0, x1 = max(int(max(bx - 2, 0) * sx) - 2, 0), min(int(min(bx + bw + 2, gw) * sx) + 2, w)
+        y0, y1 = max(int(max(by - 2, 0) * sy) - 2, 0), min(int(min(by + bh + 2, gh) * sy) + 2, h)
         big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
         up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
         out = image_bgr.copy()
