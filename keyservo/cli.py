@@ -12,7 +12,7 @@ from common.settings import ArgumentParser, parse_settings
 SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")
 COMMANDS = {
     "up": "start every service locally, drive the arm to a goal, write a run directory",
-    "demo": "`up` with good defaults, then the report",
+    "demo": "the paper's method: `up` with the learned detector, the inpainter and a moving occluder",
     "run": "run one service (for spreading services over machines)",
     "router": "a Zenoh router process",
     "record": "record a rig's streams to MCAP",
@@ -29,6 +29,7 @@ COMMANDS = {
     "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
     "check": "check driver: the conformance check a real arm driver must pass",
     "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
+    "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -52,10 +53,10 @@ def _sub(verb: str, table: dict[str, str]):
 
 def _up(argv: list[str], *, demo: bool = False) -> int:
     from keyservo.rig.pipeline import PipelineError
-    from keyservo.rig.up import UpSettings, run_up
+    from keyservo.rig.up import DemoSettings, UpSettings, run_up
 
     prog = "keyservo demo" if demo else "keyservo up"
-    settings = parse_settings(prog, COMMANDS["demo" if demo else "up"], UpSettings, argv)
+    settings = parse_settings(prog, COMMANDS["demo" if demo else "up"], DemoSettings if demo else UpSettings, argv)
     try:
         run_dir = run_up(settings)
     except PipelineError as exc:
@@ -71,6 +72,9 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
     print(f"converged={summary['converged']} final_error_px={summary['final_error_px']} "
           f"final_truth_error_px={summary.get('final_truth_error_px')} frames={summary['frames']}")
     print(f"run directory: {run_dir.resolve()}")
+    for name in ("run.mp4", "index.html"):
+        if (run_dir / "report" / name).is_file():
+            print(f"{name}: {(run_dir / 'report' / name).resolve()}")
     return 0
 
 
@@ -130,6 +134,7 @@ HANDLERS = {
     "secure": _module_main("keyservo.deploy.secure"),
     "check": _module_main("keyservo.deploy.check"),
     "export": _sub("export", EXPORTERS),
+    "view": _module_main("keyservo.rig.view"),
 }
 
 

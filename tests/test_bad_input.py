@@ -78,7 +78,16 @@ def test_every_service_survives_and_counts_malformed_input(rig_net, tmp_path):
     pubs = {s: session.declare_publisher(keys.key(RIG, s)) for ins in INPUTS.values() for s in ins}
     time.sleep(0.5)
     junk = {s: junk_for(s) for s in pubs}
-    for _ in range(3):  # several rounds, interleaved with the good traffic
+
+    def short_of_three() -> list[str]:
+        return [svc for svc in INPUTS if (query_stats(session, RIG, svc) or {}).get("bad", 0) < 3]
+
+    # rounds interleaved with the good traffic: a busy service's latest-only inbox may replace a junk
+    # payload by a good frame before it is read (counted as dropped), so send rounds until each has counted 3
+    deadline = time.monotonic() + 20.0
+    rounds = 0
+    while rounds < 3 or (short_of_three() and time.monotonic() < deadline):
+        rounds += 1
         for stream, payloads in junk.items():
             for p in payloads:
                 pubs[stream].put(p)

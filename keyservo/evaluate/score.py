@@ -373,6 +373,7 @@ def summarize_log(log: RunLog, ref: RunLog | None = None) -> dict[str, Any]:
         "profile": md.get("profile"),
         "detector": md.get("detector"),
         "inpaint": md.get("inpaint"),
+        "detector_model": md.get("detector_model"),
         "rig": log.rig,
         "converged": _converged(log.statuses, hold_s),
         "converged_hold_s": hold_s,

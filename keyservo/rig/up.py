@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -36,6 +37,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.inference import check_runtime
 from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
@@ -59,8 +61,9 @@ class UpSettings:
     profile: str = "panda-3j5kp"
     detector: str = "aruco"
     model: str = ""               # learned detector weights; default models/<profile>/detector.pt
-    inpaint: str = "auto"         # off | on | auto (repaint only while the detector is unsure); learned detector
+    inpaint: str = "auto"         # off | on | auto (see `perception`); learned detector only
     inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter.pt
+    runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
     track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
     camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose
@@ -78,6 +81,8 @@ class UpSettings:
     quiet: bool = False
     secure: bool = False          # mutual TLS: every service a client of a router that enforces the access policy
     secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
+    view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
+    view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -89,6 +94,8 @@ class UpSettings:
             raise ValueError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
         check_background(self.background)
         parse_camera_offset(self.camera_offset)
+        if self.runtime:
+            check_runtime(self.runtime)
         if self.inpaint == "on" and self.detector != "learned":
             raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
@@ -105,6 +112,8 @@ class UpSettings:
         ZenohSettings(listen=(self.listen,))  # validates the endpoint
         if not self.listen.rsplit(":", 1)[-1].isdigit():
             raise ValueError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
+        if not 0 <= self.view_port <= 65535:
+            raise ValueError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
 
     @property
     def markers(self) -> bool:
@@ -112,9 +121,36 @@ class UpSettings:
         return self.detector == "aruco"
 
     @property
+    def occlusion_model(self) -> Path | None:
+        """The occlusion-trained detector that ``--inpaint auto`` runs, or None.
+
+        ``auto`` recovers hidden keypoints in keypoint space where it can: with the learned detector,
+        no ``--model`` and an occlusion-trained detector shipped for the profile
+        (``<profile>/detector_occluded.pt``, found as every model is), that detector reads the raw
+        frames and no inpainter runs. It beats pixel inpainting in the ablation on black and far more
+        on clutter, where the inpainter repaints the backdrop badly (README, occlusion). Otherwise
+        ``auto`` is the clean detector behind the confidence-gated inpainter.
+        """
+        if self.detector != "learned" or self.inpaint != "auto" or self.model:
+            return None
+        from common.model_paths import locate, occluded_detector_name
+
+        return locate(occluded_detector_name(self.profile)).path
+
+    @property
     def inpaint_mode(self) -> str:
-        """off, on or auto: what runs; the ArUco baseline never inpaints (its markers must stay)."""
-        return "off" if self.detector != "learned" else self.inpaint
+        """off, on or auto: whether and how the inpainter runs; the ArUco baseline never inpaints (its
+        markers must stay), and ``auto`` with an occlusion-trained detector needs no inpainter."""
+        if self.detector != "learned" or self.occlusion_model is not None:
+            return "off"
+        return self.inpaint
+
+    @property
+    def detector_model(self) -> str:
+        """The learned detector's weights for detect: ``--model``, the occlusion-trained one, or "" (the
+        profile's default)."""
+        occ = self.occlusion_model
+        return self.model or (str(occ) if occ is not None else "")
 
     def scene(self) -> SceneSettings:
         """The run's scene, as the camera renders it: the clutter layout and the room come from ``--seed``."""
@@ -123,10 +159,12 @@ class UpSettings:
                              camera_offset=parse_camera_offset(self.camera_offset))
 
     def goal_scene(self) -> SceneSettings:
-        """The scene a random goal is rendered in: the run's, with its occluders only when the inpainter
-        runs (the chain then repaints what they hide, at the goal as in the run); without an inpainter the
-        goal picture shows the whole arm, since a detector alone cannot see behind an occluder."""
-        return self.scene() if self.inpaint_mode != "off" else replace(self.scene(), occluder="none")
+        """The scene a random goal is rendered in: the run's, with its occluders only when the chain sees
+        through them (the inpainter, or the occlusion-trained detector): it then reads what they hide at
+        the goal as in the run, so its bias there cancels; a clean detector alone cannot see behind an
+        occluder, so its goal picture shows the whole arm."""
+        sees_through = self.inpaint_mode != "off" or self.occlusion_model is not None
+        return self.scene() if sees_through else replace(self.scene(), occluder="none")
 
     def run_dir(self) -> Path:
         """The run directory, absolute (a relative ``--out`` is the caller's)."""
@@ -134,6 +172,16 @@ class UpSettings:
             return Path(os.path.abspath(self.out))
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         return Path(os.path.abspath(Path("runs") / f"{stamp}-{self.profile}"))
+
+
+@dataclass
+class DemoSettings(UpSettings):
+    """``keyservo demo``: the paper's method, as ``up`` runs it with these defaults: the learned detector
+    (no markers in the scene) behind the inpainter, with an occluder passing in front of the arm."""
+
+    detector: str = "learned"
+    inpaint: str = "on"
+    occluder: str = "moving"
 
 
 def _path_arg(path: str) -> str:
@@ -155,7 +203,9 @@ def find_goal(client: GoalClient, s: UpSettings, picture: Goal | None = None) ->
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
-    meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode, "track": s.track,
+    meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode,
+            "detector_model": "occlusion-trained" if s.occlusion_model is not None else
+            ("given" if s.model else "default"), "track": s.track,
             "background": s.background, "camera_offset": json.dumps(list(parse_camera_offset(s.camera_offset))),
             "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
             "control": json.dumps(list(profile.control)), "active": json.dumps(list(profile.active)),
@@ -172,13 +222,15 @@ def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
 def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
     """Start robot_sim and the perception chain (inpaint, detect, track): what answers a goal frame."""
     prof = ["--profile", s.profile]
+    runtime = ["--runtime", s.runtime] if s.runtime else []
     pipe.start("robot_sim", prof)
     inpainting = s.inpaint_mode != "off"
     if inpainting:
-        pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto",
+        pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto", *runtime,
                                *(["--model", _path_arg(s.inpainter)] if s.inpainter else [])])
     pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if inpainting else "camera",
-                          *(["--model", _path_arg(s.model)] if s.model else [])])
+                          *(runtime if s.detector == "learned" else []),
+                          *(["--model", _path_arg(s.detector_model)] if s.detector_model else [])])
     pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
     pipe.wait_ready(session)
 
@@ -270,9 +322,25 @@ class Progress:
         sys.stderr.flush()
 
 
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt
+
+
 def run_up(s: UpSettings) -> Path:
+    """The run of the module docstring; SIGTERM ends it as Ctrl-C does (stopped, scored, reported)."""
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main else None
+    try:
+        return _run_up(s)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run_up(s: UpSettings) -> Path:
     from keyservo.evaluate.report import make_report
     from keyservo.evaluate.score import summarize
+    from keyservo.rig.view import view_beside
 
     run_dir = s.run_dir()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -289,7 +357,11 @@ def run_up(s: UpSettings) -> Path:
         router.close()
         raise ValueError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
                          "Pick a free endpoint with --listen tcp/127.0.0.1:PORT") from None
-    with router, session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe:
+    with router, session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe, \
+            view_beside(network, enabled=s.view, rig=s.rig, port=s.view_port,
+                        log_path=run_dir / "logs" / "view.log") as view:   # a child process; closed first
+        if view is not None:
+            sys.stderr.write(f"Foxglove: open {view.url} (Open connection, Foxglove WebSocket)\n")
         for stream in (*PROGRESS_STREAMS, keys.SERVO_STATUS):
             session.declare_subscriber(keys.key(s.rig, stream),
                                        lambda smp, st=stream: progress.on_sample(st, smp.payload.to_bytes()))
@@ -313,7 +385,7 @@ def run_up(s: UpSettings) -> Path:
                 if progress.converged_for() >= s.converged_hold_s + HOLD_MARGIN_S:
                     break
                 time.sleep(0.05)
-        except KeyboardInterrupt:  # Ctrl-C ends the run early; it is still scored
+        except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) ends the run early; it is still scored
             sys.stderr.write("\ninterrupted: stopping the services\n")
         progress.show(time.monotonic() - t0)
         if not s.quiet:
