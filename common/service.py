@@ -97,17 +97,20 @@ def die_with_launcher() -> bool:
     if not want.isdigit() or not sys.platform.startswith("linux"):
         return True
     if os.getppid() != int(want):
-        try:
-            os.kill(int(want), 0)
-        except ProcessLookupError:
-            return False                     # the launcher died before this process got this far
-        except PermissionError:
-            pass
-        return True
+        return _running(int(want))           # dead (or a zombie): it died before this process got this far
     import ctypes
 
     ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     return os.getppid() == int(want)         # it died between the two looks: nobody would signal
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie (a killed launcher not yet reaped still has a pid)."""
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
 
 
 def add_service_args(parser: argparse.ArgumentParser) -> None:
@@ -134,6 +137,7 @@ class Service:
         self._session: zenoh.Session | None = None
         self._resources: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._parent: int | None = None      # the launcher's pid while it is this process's parent
 
     # -- lifecycle -----------------------------------------------------------------------------
     def session_settings(self) -> ZenohSettings:
@@ -153,6 +157,8 @@ class Service:
             if not die_with_launcher():
                 self.log.warning("the launcher (pid %s) is gone: stopping", os.environ.get(PARENT_PID_ENV))
                 self.stop()
+        if os.environ.get(PARENT_PID_ENV, "").isdigit():
+            self._parent = os.getppid()      # run() also stops when this changes (the signal's backstop)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -252,6 +258,10 @@ class Service:
         next_stats = time.monotonic() + stats_every_s
         while not self.stopping:
             now = time.monotonic()
+            if self._parent is not None and os.getppid() != self._parent:
+                self.log.warning("the launcher (pid %s) is gone: stopping", self._parent)
+                self.stop()
+                break
             if tick is not None and period_s is not None and now >= next_tick:
                 tick()
                 # keep the schedule without bursting after a stall
