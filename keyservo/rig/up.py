@@ -32,6 +32,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
+from functools import cached_property
 from pathlib import Path
 
 import zenoh
@@ -120,7 +121,7 @@ class UpSettings:
         """Markers exist only for the marker baseline; run time is markerless otherwise."""
         return self.detector == "aruco"
 
-    @property
+    @cached_property
     def occlusion_model(self) -> Path | None:
         """The occlusion-trained detector that ``--inpaint auto`` runs, or None.
 
