@@ -25,6 +25,7 @@ def run(*args):
     (["run", "detect", "--connect", "localhost"], "tcp/"),
     (["run", "detect", "--backend", "aruco", "--input", "inpaint"], "removes the markers"),
     (["up", "--converge-px", "0"], "--converge-px"),
+    (["up", "--driver", "no_such.driver"], "no such Python module"),
     (["score", "/no/such/file.mcap"], "file"),
     (["replay", "/no/such/file.mcap"], "no such file"),
     (["frobnicate"], "choose one of"),

@@ -84,6 +84,7 @@ class UpSettings:
     secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
+    driver: str = ""              # a Python module run in robot_sim's place with its options (README: the driver contract)
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -113,6 +114,9 @@ class UpSettings:
         ZenohSettings(listen=(self.listen,))  # validates the endpoint
         if not self.listen.rsplit(":", 1)[-1].isdigit():
             raise ValueError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
+        if self.driver and not _module_exists(self.driver):
+            raise ValueError(f"--driver {self.driver!r}: no such Python module (give a dotted name, e.g. "
+                             "tests.drivers.laggy, importable from this folder)")
         if not 0 <= self.view_port <= 65535:
             raise ValueError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
 
@@ -185,6 +189,20 @@ class DemoSettings(UpSettings):
     occluder: str = "moving"
 
 
+def _module_exists(name: str) -> bool:
+    """Whether ``python -m name`` would find the module in a child (run in this folder, which ``-m`` puts first
+    on its path)."""
+    import importlib.util
+
+    sys.path.insert(0, os.getcwd())
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+    finally:
+        sys.path.pop(0)
+
+
 def _path_arg(path: str) -> str:
     """A path for a child process: absolute, so that it means what it meant to the caller."""
     return os.path.abspath(path)
@@ -224,7 +242,7 @@ def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
     """Start robot_sim and the perception chain (inpaint, detect, track): what answers a goal frame."""
     prof = ["--profile", s.profile]
     runtime = ["--runtime", s.runtime] if s.runtime else []
-    pipe.start("robot_sim", prof)
+    pipe.start("robot_sim", prof, module=s.driver or None)
     inpainting = s.inpaint_mode != "off"
     if inpainting:
         pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto", *runtime,
