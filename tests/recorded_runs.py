@@ -31,13 +31,10 @@ def inpainted_run(factory: pytest.TempPathFactory) -> Path:
     run_dir = factory.getbasetemp() / "shared-runs" / "panda-inpaint"
     if (run_dir / "summary.json").is_file():
         return run_dir
-    for attempt in (1, 2):  # a loaded machine can miss up's 60 s start deadline once; nothing else is retried
-        shutil.rmtree(run_dir, ignore_errors=True)
-        cmd = [sys.executable, "-m", "keyservo.cli", "up", *RUN_ARGS, "--out", str(run_dir),
-               "--listen", f"tcp/127.0.0.1:{free_port()}", "--quiet"]
-        proc = subprocess.run(cmd, env=child_env(), cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-        if proc.returncode == 0 or attempt == 2 or "not alive after" not in proc.stderr:
-            break
+    shutil.rmtree(run_dir, ignore_errors=True)
+    cmd = [sys.executable, "-m", "keyservo.cli", "up", *RUN_ARGS, "--out", str(run_dir),
+           "--listen", f"tcp/127.0.0.1:{free_port()}", "--quiet"]
+    proc = subprocess.run(cmd, env=child_env(), cwd=REPO_ROOT, capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return run_dir
 

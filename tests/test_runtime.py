@@ -217,10 +217,10 @@ def test_up_and_bench_pass_the_runtime_to_detect_and_inpaint_only():
         def __init__(self):
             self.started = {}
 
-        def start(self, name, args):
+        def start(self, name, args, **kw):
             self.started[name] = args
 
-        def wait_ready(self, session):
+        def wait_ready(self, session, **kw):
             pass
 
     for runtime, want in (("openvino", ["--runtime", "openvino"]), ("", [])):

@@ -120,7 +120,7 @@ def test_the_windowed_update_pulls_a_wrong_estimate_to_the_plant_jacobian(seed: 
     rng = np.random.default_rng(seed)
     q0 = np.array([0.8, -0.9, -0.4])
     j_true, p0 = plant_jacobian(q0), project(q0)
-    s = ServoSettings(stall_steps=0)
+    s = ServoSettings(stall_s=0)
     ctrl = AdaptiveIBVS(3, 10, s)
 
     def features(dq: np.ndarray) -> np.ndarray:
@@ -253,6 +253,24 @@ def test_closed_loop_tolerates_a_frame_of_extra_latency() -> None:
     assert r["overshoot"] <= 15.0
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_settings_in_seconds_converge_at_30_hz_no_slower_than_at_10_hz(seed: int) -> None:
+    """Durations are in seconds: at 30 Hz the excitation swings each joint as far as at 10 Hz, and the same
+    λ (1/s) converges in no more seconds (a frame of delay is a third as long)."""
+    q0, q1 = sample_start_goal(np.random.default_rng(seed), 3)
+    seconds = {}
+    for hz in (10, 30):
+        s = ServoSettings(dt=1.0 / hz)
+        assert s.excite_steps == 24 * hz // 10 and s.window == hz and s.stall_steps == 2 * hz
+        swing = np.abs(np.cumsum(excitation_pattern(3, s.excite_steps, s.excite_amplitude, 0), 0) * s.dt).max(0)
+        np.testing.assert_allclose(swing, 0.4 * s.excite_amplitude, rtol=1e-9)   # a·E·Δt/2N = a·2.4/6 rad
+        r = closed_loop(q0, q1, seed=300 + seed, settings=s, steps=15 * hz)
+        assert r["converged_at"] is not None and r["final_px"] <= 2.5, (hz, r)
+        assert r["overshoot"] <= 10.0, (hz, r)
+        seconds[hz] = r["converged_at"] * s.dt
+    assert seconds[30] <= seconds[10] + 0.1, seconds
+
+
 def test_the_estimate_points_the_right_way_after_excitation() -> None:
     q0, q1 = sample_start_goal(np.random.default_rng(3), 3)
     ctrl = AdaptiveIBVS(3, 10, ServoSettings())
@@ -270,7 +288,7 @@ def test_the_estimate_points_the_right_way_after_excitation() -> None:
 
 
 def test_converged_commands_zero_and_rearms_when_the_error_grows() -> None:
-    s = ServoSettings(excite_steps=4)
+    s = ServoSettings(excite_s=0.4)
     ctrl = AdaptiveIBVS(2, 4, s)
     j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
     goal = np.array([10.0, 20.0, 30.0, 40.0])
@@ -381,7 +399,7 @@ def test_a_blocked_arm_gets_exactly_max_reexcite_kicks_then_holds(budget: int) -
 
 
 def test_hold_returns_zero_keeps_state_and_skips_the_gap_pair() -> None:
-    s = ServoSettings(excite_steps=4)
+    s = ServoSettings(excite_s=0.4)
     ctrl = AdaptiveIBVS(2, 4, s)
     j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
     ctrl.set_goal(np.zeros(4))
@@ -410,21 +428,23 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     with pytest.raises(InvalidShape):
         AdaptiveIBVS(3, 9, ServoSettings())
     with pytest.raises(InvalidExcitation):
-        AdaptiveIBVS(4, 10, ServoSettings(excite_steps=6))
+        AdaptiveIBVS(4, 10, ServoSettings(excite_s=0.6))
     assert ctrl.cond == float("inf") and not ctrl.jhat.any()
 
 
 @pytest.mark.parametrize("kwargs, error", [
     ({"gain": 0.0}, InvalidGain),
     ({"gain": 12.0}, InvalidGain),              # gain·dt ≥ 1
-    ({"window": 0}, InvalidWindow),
-    ({"window": 2.5}, InvalidWindow),
+    ({"window_s": 0.0}, InvalidWindow),
+    ({"window_s": 0.05}, InvalidWindow),          # shorter than one frame at dt = 0.1
+    ({"window_s": float("nan")}, InvalidWindow),
     ({"gamma": 2.0}, InvalidGamma),
     ({"gamma": 0.0}, InvalidGamma),
     ({"damping": -1.0}, InvalidDamping),
     ({"qdot_max": 0.0}, InvalidVelocityLimit),
     ({"dt": -0.1}, InvalidTimestep),
-    ({"excite_steps": 1}, InvalidExcitation),
+    ({"excite_s": 0.1}, InvalidExcitation),       # one frame at dt = 0.1
+    ({"stall_s": -1.0}, InvalidThreshold),
     ({"excite_amplitude": 0.0}, InvalidExcitation),
     ({"excite_amplitude": 1.0, "qdot_max": 0.5}, InvalidExcitation),
     ({"min_excitation": 0.0}, InvalidExcitation),
@@ -492,23 +512,23 @@ def test_stamp_timing_identifies_the_plant_and_the_loop_delay_through_drops_jitt
     """Noise free and linear: the excitation's fit is exact and L̂ = pipeline + latency (60 ms), whatever the
     frame drops, the jitter and the 200 ms clock offset; the loop then converges."""
     j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
-    first, _, _ = timed_loop(j_true, ServoSettings(stall_steps=0), drop_every=drop_every, jitter=jitter,
+    first, _, _ = timed_loop(j_true, ServoSettings(stall_s=0), drop_every=drop_every, jitter=jitter,
                              until_fit=True)
     np.testing.assert_allclose(first.jhat, j_true, rtol=1e-6, atol=1e-6)
     assert first.delay_s == pytest.approx(0.06, abs=1e-9) and first.stamp_fallbacks == 0
-    ctrl, phases, _ = timed_loop(j_true, ServoSettings(stall_steps=0), drop_every=drop_every, jitter=jitter)
+    ctrl, phases, _ = timed_loop(j_true, ServoSettings(stall_s=0), drop_every=drop_every, jitter=jitter)
     assert phases[-1] == "converged", phases[-10:]
 
 
 def test_the_dt_rule_misreads_the_plant_when_frames_drop() -> None:
     """The same dropped frames under ``timing="dt"``: Δq = q̇·dt for a pair that spans two frame periods."""
     j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
-    ctrl, _, _ = timed_loop(j_true, ServoSettings(timing="dt", stall_steps=0), drop_every=3, until_fit=True)
+    ctrl, _, _ = timed_loop(j_true, ServoSettings(timing="dt", stall_s=0), drop_every=3, until_fit=True)
     assert np.linalg.norm(ctrl.jhat - j_true) / np.linalg.norm(j_true) > 0.2
 
 
 def test_a_bad_capture_stamp_is_timed_by_the_receive_time_and_counted() -> None:
-    ctrl = AdaptiveIBVS(2, 4, ServoSettings(excite_steps=4))
+    ctrl = AdaptiveIBVS(2, 4, ServoSettings(excite_s=0.4))
     ctrl.set_goal(np.zeros(4))
     for k, stamp in enumerate([1.0, 1.1, None, 1.1, 1.4, float("nan"), 1.6]):   # missing, repeated, NaN
         ctrl.step(np.full(4, 10.0 + k), t_capture=stamp, t_now=5.0 + 0.1 * k + 0.02)
@@ -522,7 +542,7 @@ def test_delay_compensation_removes_the_overshoot_of_a_slow_arm() -> None:
     j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
     overshoot = {}
     for predict in (True, False):
-        ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_steps=0, predict_delay=predict),
+        ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0, predict_delay=predict),
                                         latency=0.25, steps=150)
         assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and phases[-1] == "converged"
         overshoot[predict] = overshoot_pct(seen[phases.index("servo"):], ctrl._goal)

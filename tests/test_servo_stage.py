@@ -86,7 +86,7 @@ def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_ta
     max_reexcite re-excitations the servo publishes phase ``hold`` with the reason and zero commands for
     good; a new goal re-arms it."""
     _, service, tap = servo_and_tap
-    settings = ServoServiceSettings(profile="planar3", excite_steps=12, stall_steps=10, max_reexcite=1)
+    settings = ServoServiceSettings(profile="planar3", excite_s=1.2, stall_s=1.0, max_reexcite=1)
     clock = {"ns": 1_700_000_000_000_000_000}     # the servo's clock: 20 ms after each frame's capture
     stage = ServoStage(settings, clock=lambda: clock["ns"])
     j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],

@@ -51,10 +51,10 @@ def test_inpaint_auto_runs_the_occlusion_trained_detector_where_one_ships(tmp_pa
     started = []
 
     class Recorder:                                       # records what start_chain would launch
-        def start(self, name, args):
+        def start(self, name, args, **kw):
             started.append((name, args))
 
-        def wait_ready(self, session):
+        def wait_ready(self, session, **kw):
             pass
 
     start_chain(Recorder(), None, auto)

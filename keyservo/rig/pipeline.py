@@ -18,6 +18,7 @@ import subprocess
 import sys
 import sysconfig
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +31,11 @@ from common.zenoh_session import LocalNetwork
 # The folder the running packages (common, services, keyservo) were imported from: a checkout, or
 # site-packages. Here only the children's imports use it; it is never their working directory or a data path.
 REPO_ROOT = Path(__file__).resolve().parents[2]
-LAST = ("recorder",)  # stopped after the others have exited, so that it takes their last messages
+LAST = ("recorder",)
+# A service is alive once it has built its stage. The first start of detect and inpaint on a machine exports
+# their networks (common.inference: ~5-10 s each, several times that on a loaded 2-core machine); later starts
+# load the cached export. The deadline is for a hang, not for that.
+START_TIMEOUT_S = 180.0  # stopped after the others have exited, so that it takes their last messages
 
 
 class PipelineError(RuntimeError):
@@ -86,16 +91,22 @@ class Pipeline:
                 tail = c.log_path.read_text(errors="replace")[-2000:] if self.log_dir else ""
                 raise PipelineError(f"service {c.name} exited with code {code} (log: {c.log_path})\n{tail}")
 
-    def wait_ready(self, session: zenoh.Session, timeout_s: float = 60.0) -> None:
-        """Block until every child has declared its ``alive/<name>`` liveliness token."""
+    def wait_ready(self, session: zenoh.Session, timeout_s: float = START_TIMEOUT_S,
+                   notice: Callable[[list[str]], None] | None = None, notice_after_s: float = 15.0) -> None:
+        """Block until every child has declared its ``alive/<name>`` liveliness token (a child that dies
+        raises at once); ``notice(missing)`` once if that takes longer than ``notice_after_s``."""
         want = {c.name for c in self.children}
-        deadline = time.monotonic() + timeout_s
+        start = time.monotonic()
+        deadline, noticed = start + timeout_s, notice is None
         while time.monotonic() < deadline:
             self.check_alive()
             seen = {str(r.ok.key_expr).rsplit("/", 1)[-1]
                     for r in session.liveliness().get(keys.alive(self.rig, "*"), timeout=1.0) if r.ok}
             if want <= seen:
                 return
+            if not noticed and time.monotonic() - start > notice_after_s:
+                notice(sorted(want - seen))
+                noticed = True
             time.sleep(0.2)
         raise PipelineError(f"services not alive after {timeout_s:.0f} s: {sorted(want - seen)}")
 

@@ -251,7 +251,12 @@ def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
                           *(runtime if s.detector == "learned" else []),
                           *(["--model", _path_arg(s.detector_model)] if s.detector_model else [])])
     pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
-    pipe.wait_ready(session)
+    pipe.wait_ready(session, notice=None if s.quiet else _waiting)
+
+
+def _waiting(missing: list[str]) -> None:
+    print(f"waiting for {', '.join(missing)} to start (a first start on this machine exports the networks; "
+          "later starts load them from the cache)", flush=True)
 
 
 def start_loop(pipe: Pipeline, session: zenoh.Session, s: UpSettings, mcap_path: Path | None,

@@ -34,8 +34,13 @@ the servo never reads joint angles, only its own commands and the tracked featur
 * Delay compensation (``predict_delay``, stamp timing only): the command takes over from the ones in
   flight at s = r_k, and frame k shows the arm at c_k + κ, so the control law acts on the predicted
   error ê_k = e_k + Ĵ ∫ u(σ) dσ over [c_k + κ, r_k] (a Smith predictor) instead of e_k.
-* Initial Ĵ: an excitation of ``excite_steps`` frames, each joint in turn driven at
-  ±``excite_amplitude`` in blocks of m = ⌊excite_steps / 2N⌋ frames (+m then −m, so the arm returns to
+* Rates. Every duration is a setting in seconds and becomes a count of frames at the loop's Δt:
+  excitation E = round(``excite_s``/Δt) frames, window n = round(``window_s``/Δt) pairs, stall
+  S = round(``stall_s``/Δt) steps. The excitation then swings each joint by the same angle at any
+  rate, and λ (1/s) gives the same decay e^{−λt}: a faster camera shortens the delay, not the stability
+  margin (λΔt < 1 is checked; 2 / 10 Hz = 0.2).
+* Initial Ĵ: an excitation of E frames, each joint in turn driven at
+  ±``excite_amplitude`` in blocks of m = ⌊E / 2N⌋ frames (+m then −m, so the arm returns to
   where it started; which sign comes first is drawn per joint from ``seed``), then
   Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ by least squares over the *steady* excitation pairs, those whose command
   equals the one before it (stamp timing: whose interval, extended back by Δt, sees one command;
@@ -63,7 +68,7 @@ the servo never reads joint angles, only its own commands and the tracked featur
 * Convergence: ‖e‖ ≤ ``converge_px`` → phase "converged" and q̇ = 0; it is left (back to "servo")
   when ‖e‖ > ``rearm_factor`` · ``converge_px``.
 * Re-excitation (not in the paper): if ‖e‖ > ``stall_px`` has not fallen below 0.9× its best value
-  for ``stall_steps`` servo steps, the excitation runs again from the current pose and Ĵ is re-fitted
+  for S servo steps (``stall_s``), the excitation runs again from the current pose and Ĵ is re-fitted
   there. This catches an estimate gone wrong where the window cannot fix it: close to the goal the
   commands are too small to adapt on, and a Ĵ with Ĵ⁺J not positive definite then creeps away from
   the goal instead of towards it (seen with 1 px noise on the out-of-plane joint).
@@ -155,13 +160,13 @@ def _int(v: object) -> bool:
 class ServoSettings:
     """Settings of :class:`AdaptiveIBVS` (see the module docstring for the math).
 
-    ``gain`` λ (1/s); ``window`` n pairs; ``gamma`` normalised adaptation step in (0, 2);
+    ``gain`` λ (1/s); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step in (0, 2);
     ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
-    ``dt`` (s) = 1 / loop rate; ``excite_steps`` frames of excitation (≥ 2 per joint);
+    ``dt`` (s) = 1 / loop rate; ``excite_s`` (s) of excitation (≥ 2 frames per joint);
     ``excite_amplitude`` (rad/s); ``converge_px`` threshold on ‖e‖ (px, whole vector);
     ``rearm_factor`` leave "converged" above rearm_factor·converge_px; ``min_excitation`` the update
-    needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_steps``/``stall_px``
-    re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_steps steps (0: never);
+    needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_s``/``stall_px``
+    re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s seconds (0: never);
     ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase "hold") until a
     new goal; ``seed`` the excitation's signs.
 
@@ -173,17 +178,17 @@ class ServoSettings:
     """
 
     gain: float = 2.0
-    window: int = 10
+    window_s: float = 1.0
     gamma: float = 0.5
     damping: float = 10.0
     qdot_max: float = 0.5
     dt: float = 0.1
-    excite_steps: int = 24
+    excite_s: float = 2.4
     excite_amplitude: float = 0.2
     converge_px: float = 2.0
     rearm_factor: float = 1.5
     min_excitation: float = 0.25
-    stall_steps: int = 20
+    stall_s: float = 2.0
     stall_px: float = 5.0
     max_reexcite: int = 2
     seed: int = 0
@@ -202,16 +207,17 @@ class ServoSettings:
         if self.gain * self.dt >= 1.0:
             raise InvalidGain(f"gain·dt = {self.gain * self.dt:.3g} must be < 1 or the loop overshoots every "
                               f"step; lower gain below {1.0 / self.dt:.3g}")
-        if not (_int(self.window) and self.window >= 1):
-            raise InvalidWindow(f"window {self.window!r} must be a positive int (pairs); try 10")
+        if not (finite_number(self.window_s) and self.window_s >= self.dt):
+            raise InvalidWindow(f"window_s {self.window_s!r} must be at least one frame (dt = {self.dt} s); try 1.0")
         if not (finite_number(self.gamma) and 0 < self.gamma < 2):
             raise InvalidGamma(f"gamma {self.gamma!r} must be in (0, 2) (normalised step); try 0.5")
         if not (finite_number(self.damping) and self.damping >= 0):
             raise InvalidDamping(f"damping {self.damping!r} must be >= 0 (px/rad); try 10")
         if not (finite_number(self.qdot_max) and self.qdot_max > 0):
             raise InvalidVelocityLimit(f"qdot_max {self.qdot_max!r} must be a positive number (rad/s)")
-        if not (_int(self.excite_steps) and self.excite_steps >= 2):
-            raise InvalidExcitation(f"excite_steps {self.excite_steps!r} must be an int >= 2 per joint")
+        if not (finite_number(self.excite_s) and self.excite_s > 0 and self.excite_steps >= 2):
+            raise InvalidExcitation(f"excite_s {self.excite_s!r} must last at least 2 frames (dt = {self.dt} s); "
+                                    "try 2.4")
         if not (finite_number(self.excite_amplitude) and 0 < self.excite_amplitude <= self.qdot_max):
             raise InvalidExcitation(f"excite_amplitude {self.excite_amplitude!r} must be in (0, qdot_max = "
                                     f"{self.qdot_max}] rad/s")
@@ -221,8 +227,9 @@ class ServoSettings:
             raise InvalidThreshold(f"converge_px {self.converge_px!r} must be a positive number of px")
         if not (finite_number(self.rearm_factor) and self.rearm_factor >= 1):
             raise InvalidThreshold(f"rearm_factor {self.rearm_factor!r} must be >= 1")
-        if not (_int(self.stall_steps) and self.stall_steps >= 0):
-            raise InvalidThreshold(f"stall_steps {self.stall_steps!r} must be an int >= 0 (0 disables re-excitation)")
+        if not (finite_number(self.stall_s) and self.stall_s >= 0):
+            raise InvalidThreshold(f"stall_s {self.stall_s!r} must be a number of seconds >= 0 (0 disables "
+                                   "re-excitation)")
         if not (_int(self.max_reexcite) and self.max_reexcite >= 0):
             raise InvalidThreshold(f"max_reexcite {self.max_reexcite!r} must be an int >= 0 (re-excitations per goal "
                                    "before the servo holds; 0 holds at the first stall); try 2")
@@ -244,6 +251,22 @@ class ServoSettings:
             raise InvalidTiming(f"max_interval_s {self.max_interval_s!r} must be a positive number of seconds")
         if not (_int(self.offset_window) and self.offset_window >= 1):
             raise InvalidTiming(f"offset_window {self.offset_window!r} must be a positive int (frames); try 50")
+
+    def frames(self, seconds: float) -> int:
+        """A duration as a count of loop steps at ``dt``: round(seconds / dt)."""
+        return int(round(seconds / self.dt))
+
+    @property
+    def excite_steps(self) -> int:
+        return self.frames(self.excite_s)
+
+    @property
+    def window(self) -> int:
+        return max(1, self.frames(self.window_s))
+
+    @property
+    def stall_steps(self) -> int:
+        return self.frames(self.stall_s)
 
 
 @dataclass
@@ -330,8 +353,10 @@ class AdaptiveIBVS:
             raise InvalidShape(f"n_features {n_features!r} must be 2K, a positive even int")
         self.settings = settings if settings is not None else ServoSettings()
         if self.settings.excite_steps < 2 * n_joints:
-            raise InvalidExcitation(f"excite_steps {self.settings.excite_steps} cannot excite {n_joints} joints; "
-                                    f"raise it to at least {2 * n_joints} (2 per joint; 4 per joint is better)")
+            s = self.settings
+            raise InvalidExcitation(f"excite_s {s.excite_s} ({s.excite_steps} frames) cannot excite {n_joints} "
+                                    f"joints; raise it to at least {2 * n_joints * s.dt:.3g} s (2 frames per "
+                                    "joint; 4 per joint is better)")
         self.n_joints, self.n_features = int(n_joints), int(n_features)
         self._pattern = excitation_pattern(self.n_joints, self.settings.excite_steps,
                                            self.settings.excite_amplitude, self.settings.seed)
