@@ -12,6 +12,13 @@ Linux sends it SIGTERM when the launcher is gone, however it died (``prctl(PR_SE
 killed ``up`` leaves no services behind and the recorder still closes its file. With ``--secure DIR`` a service
 presents the certificate named after itself (``DIR/<name>.crt``), so the router grants it its own
 keys only.
+
+One process may serve several rigs (``--rig sim0 --rig sim1``; only services whose :class:`ServiceSpec`
+has ``per_rig``: inpaint, detect, track). :meth:`Service.for_rig` adds a rig on the same session and run
+thread: that rig has its own subscriptions, publishers, counters, liveliness token and stats queryable
+(under its own ``keyservo/<rig>/``), and its own stage (``per_rig``: its own state, the first stage's
+network). :meth:`Service.run` serves the rigs round-robin: each round hands every rig its newest inputs
+once, the rig after the last round's first going first, so a busy rig never starves another.
 """
 
 from __future__ import annotations
@@ -74,12 +81,37 @@ class _Inbox:
 
 
 @dataclass
+class _Timer:
+    fn: Callable[[], None]
+    period_s: float
+    next_at: float = 0.0
+
+
+@dataclass
+class _Shared:
+    """What the rigs of one process share: one lock and wake-up, one stop, the launcher's pid, the members."""
+
+    wake: threading.Condition = field(default_factory=threading.Condition)
+    stop: threading.Event = field(default_factory=threading.Event)
+    members: list[Service] = field(default_factory=list)
+    parent: int | None = None    # the launcher's pid while it is this process's parent
+
+
+@dataclass
 class ServiceOptions:
-    """What every service takes from the command line: rig and network."""
+    """What every service takes from the command line: rig(s) and network.
+
+    ``rigs``: every rig the process serves, the first being ``rig``; empty means ``(rig,)``.
+    """
 
     rig: str = keys.DEFAULT_RIG
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     log_level: str = "INFO"
+    rigs: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.rigs = tuple(self.rigs) or (self.rig,)
+        self.rig = self.rigs[0]
 
 
 PARENT_PID_ENV = "KEYSERVO_PARENT_PID"
@@ -113,31 +145,60 @@ def _running(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+SEVERAL_RIGS = ("inpaint", "detect", "track")   # the services whose one process may serve several rigs
+
+
 def add_service_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rig", default=keys.DEFAULT_RIG, help="rig name in keyservo/<rig>/... (default sim0)")
+    parser.add_argument("--rig", action="append", default=None, metavar="RIG",
+                        help=f"rig name in keyservo/<rig>/... (default {keys.DEFAULT_RIG}); "
+                             f"{', '.join(SEVERAL_RIGS)} take it once per rig to serve several from one process")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(parser, secure=True)
 
 
-def options_from_args(args: argparse.Namespace) -> ServiceOptions:
-    return ServiceOptions(rig=keys.check_rig(args.rig), zenoh=settings_from_args(args), log_level=args.log_level)
+def check_rigs(rigs: list[str] | tuple[str, ...], several: bool = False) -> tuple[str, ...]:
+    """The rigs of ``--rig``, each a valid name (:func:`keys.check_rig`) given once; more than one only if ``several``.
+
+    A ValueError says what to change, in one line.
+    """
+    for rig in rigs:
+        keys.check_rig(rig)
+    repeated = next((r for i, r in enumerate(rigs) if r in rigs[:i]), None)
+    if repeated is not None:
+        raise ValueError(f"--rig {repeated} is given twice: name each rig once")
+    if len(rigs) > 1 and not several:
+        raise ValueError(f"--rig is given {len(rigs)} times ({', '.join(rigs)}), but this serves one rig: start "
+                         f"one per rig (only {', '.join(SEVERAL_RIGS)} serve several from one process)")
+    return tuple(rigs)
+
+
+def options_from_args(args: argparse.Namespace, several: bool = False) -> ServiceOptions:
+    """The service options ``args`` name; ``several``: the process may serve more than one rig."""
+    rigs = check_rigs(args.rig or [keys.DEFAULT_RIG], several)
+    return ServiceOptions(rigs=rigs, zenoh=settings_from_args(args), log_level=args.log_level)
 
 
 class Service:
-    """One pipeline stage's connection to the rig; use as a context manager."""
+    """One pipeline stage's connection to one rig; use as a context manager (the first rig's, see :meth:`for_rig`)."""
 
-    def __init__(self, name: str, options: ServiceOptions) -> None:
-        self.name, self.options, self.rig = name, options, options.rig
+    def __init__(self, name: str, options: ServiceOptions, *, _host: Service | None = None,
+                 _rig: str | None = None) -> None:
+        self.name, self.options = name, options
+        self.rig = _rig or options.rig
+        self._host = _host                   # the service that owns the session; None: this one
+        self._shared = _host._shared if _host is not None else _Shared()
+        self._shared.members.append(self)
         self.counters = Counters()
-        self.log = logging.getLogger(f"keyservo.{name}")
+        several = len(options.rigs) > 1 or _host is not None
+        self.log = logging.getLogger(f"keyservo.{name}" + (f".{self.rig}" if several else ""))
         self.limited = RateLimitedLog(self.log)
         self._inboxes: dict[str, _Inbox] = {}
-        self._wake = threading.Condition()
-        self._stop = threading.Event()
+        self._timers: list[_Timer] = []
+        self._wake = self._shared.wake
+        self._stop = self._shared.stop
         self._session: zenoh.Session | None = None
         self._resources: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._parent: int | None = None      # the launcher's pid while it is this process's parent
 
     # -- lifecycle -----------------------------------------------------------------------------
     def session_settings(self) -> ZenohSettings:
@@ -146,11 +207,12 @@ class Service:
         return replace(zs, identity=self.name) if zs.secure and not zs.identity else zs
 
     def __enter__(self) -> Service:
+        if self._host is not None:
+            raise RuntimeError("a rig added with for_rig() lives in its host's `with` block")
         logging.basicConfig(level=self.options.log_level, stream=sys.stderr,
                             format="%(asctime)s %(name)s %(levelname)s %(message)s")
         self._session = open_session(self.session_settings())
-        self._resources.append(self._session.liveliness().declare_token(keys.alive(self.rig, self.name)))
-        self._resources.append(self._session.declare_queryable(keys.stats(self.rig, self.name), self._answer_stats))
+        self._declare_presence()
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop())
@@ -158,19 +220,38 @@ class Service:
                 self.log.warning("the launcher (pid %s) is gone: stopping", os.environ.get(PARENT_PID_ENV))
                 self.stop()
         if os.environ.get(PARENT_PID_ENV, "").isdigit():
-            self._parent = os.getppid()      # run() also stops when this changes (the signal's backstop)
+            self._shared.parent = os.getppid()   # run() also stops when this changes (the signal's backstop)
         return self
+
+    def _declare_presence(self) -> None:
+        """This rig's liveliness token ``alive/<name>`` and stats queryable ``stats/<name>``."""
+        self._resources.append(self.session.liveliness().declare_token(keys.alive(self.rig, self.name)))
+        self._resources.append(self.session.declare_queryable(keys.stats(self.rig, self.name), self._answer_stats))
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-        for res in reversed(self._resources):
-            try:
-                res.undeclare()
-            except Exception:  # already gone with the session: nothing left to release
-                pass
+        for member in reversed(self._shared.members):
+            for res in reversed(member._resources):
+                try:
+                    res.undeclare()
+                except Exception:  # already gone with the session: nothing left to release
+                    pass
         if self._session is not None:
             self._session.close()
-        self.log.info("stopped: %s", self.counters.as_dict())
+        for member in self._shared.members:
+            member.log.info("stopped: %s", member.counters.as_dict())
+
+    def for_rig(self, rig: str) -> Service:
+        """Another rig served by this process: its own keys, inboxes, counters, token and stats queryable, on this
+        service's session and run loop (inside its ``with`` block; :meth:`run` serves them all)."""
+        host = self._host or self
+        if host._session is None:
+            raise RuntimeError("add rigs inside the first rig's `with` block")
+        if rig in (m.rig for m in self._shared.members):
+            raise ValueError(f"rig {rig!r} is already served by this process")
+        member = Service(self.name, self.options, _host=host, _rig=keys.check_rig(rig))
+        member._declare_presence()
+        return member
 
     def _answer_stats(self, query: zenoh.Query) -> None:
         with self._wake:
@@ -188,9 +269,10 @@ class Service:
 
     @property
     def session(self) -> zenoh.Session:
-        if self._session is None:
+        session = self._host._session if self._host is not None else self._session
+        if session is None:
             raise RuntimeError("use the Service inside a `with` block")
-        return self._session
+        return session
 
     # -- inputs and outputs --------------------------------------------------------------------
     def subscribe(self, stream: str, msg_type: type[Message], handler: Callable[[Any], None]) -> None:
@@ -228,6 +310,10 @@ class Service:
         pub.put(msg.encode())
         self.counters.published += 1
 
+    def every(self, period_s: float, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` on the run thread every ``period_s`` seconds, from the first round of :meth:`run` on."""
+        self._timers.append(_Timer(fn, period_s))
+
     # -- the loop ------------------------------------------------------------------------------
     def _take_ready(self) -> list[tuple[_Inbox, bytes]]:
         ready = []
@@ -236,6 +322,9 @@ class Service:
                 ready.append((inbox, inbox.payload))
                 inbox.payload = None
         return ready
+
+    def _has_ready(self) -> bool:
+        return any(inbox.payload is not None for inbox in self._inboxes.values())
 
     def dispatch(self, inbox_payloads: list[tuple[_Inbox, bytes]]) -> None:
         for inbox, payload in inbox_payloads:
@@ -251,41 +340,73 @@ class Service:
                 self.counters.bad += 1
                 self.limited.warn(f"bad:{inbox.stream}", f"dropped message on {inbox.stream}: {exc}")
 
+    def _run_timers(self, now: float) -> None:
+        for timer in self._timers:
+            if now >= timer.next_at:
+                timer.fn()
+                # keep the schedule without bursting after a stall
+                timer.next_at = max(timer.next_at + timer.period_s, time.monotonic())
+
     def run(self, tick: Callable[[], None] | None = None, period_s: float | None = None,
             stats_every_s: float = 10.0) -> None:
-        """Process inputs until stopped; call ``tick()`` every ``period_s`` seconds if given."""
-        next_tick = time.monotonic()
-        next_stats = time.monotonic() + stats_every_s
+        """Process inputs until stopped; call ``tick()`` every ``period_s`` seconds if given (:meth:`every`).
+
+        Serves every rig of the process (:meth:`for_rig`) round-robin: each round runs each rig's due timers
+        and hands it its newest inputs once, starting one rig further on than the round before.
+        """
+        if tick is not None and period_s is not None:
+            self.every(period_s, tick)
+        shared = self._shared
+        members = shared.members
+        now = time.monotonic()
+        for member in members:
+            for timer in member._timers:
+                timer.next_at = now
+        next_stats = now + stats_every_s
+        first = 0
         while not self.stopping:
-            now = time.monotonic()
-            if self._parent is not None and os.getppid() != self._parent:
-                self.log.warning("the launcher (pid %s) is gone: stopping", self._parent)
+            if shared.parent is not None and os.getppid() != shared.parent:
+                self.log.warning("the launcher (pid %s) is gone: stopping", shared.parent)
                 self.stop()
                 break
-            if tick is not None and period_s is not None and now >= next_tick:
-                tick()
-                # keep the schedule without bursting after a stall
-                next_tick = max(next_tick + period_s, time.monotonic())
+            now = time.monotonic()
             if now >= next_stats:
-                self.log.info("stats %s", self.counters.as_dict())
+                for member in members:
+                    member.log.info("stats %s", member.counters.as_dict())
                 next_stats = now + stats_every_s
-            timeout = 0.5 if tick is None or period_s is None else max(0.0, next_tick - time.monotonic())
+            served = False
+            for i in range(len(members)):
+                member = members[(first + i) % len(members)]
+                member._run_timers(time.monotonic())
+                with self._wake:
+                    ready = member._take_ready()
+                if ready:
+                    member.dispatch(ready)
+                    served = True
+            first = (first + 1) % len(members)
+            if served:
+                continue
+            due = [t.next_at for m in members for t in m._timers]
+            timeout = min(0.5, max(0.0, min(due) - time.monotonic())) if due else 0.5
             with self._wake:
-                ready = self._take_ready()
-                if not ready and not self.stopping:
+                if not self.stopping and not any(m._has_ready() for m in members):
                     self._wake.wait(timeout)
-                    ready = self._take_ready()
-            self.dispatch(ready)
 
 
 @dataclass(frozen=True)
 class ServiceSpec:
-    """What ``keyservo run NAME`` needs: the settings dataclass and how to build the stage from it."""
+    """What ``keyservo run NAME`` needs: the settings dataclass and how to build the stage from it.
+
+    ``per_rig``: one more rig's stage from the first one (its own state, the first one's network), for a process
+    that serves several rigs (``--rig A --rig B``); None: the service serves one rig and refuses a second ``--rig``.
+    A stage that serves several has ``attach(service)``: it subscribes and sets its timers, and returns.
+    """
 
     name: str
     description: str
     settings_cls: type
     build: Callable[[Any], Any]
+    per_rig: Callable[[Any], Any] | None = None
 
 
 def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tuple[ServiceOptions, Any]:
@@ -295,21 +416,34 @@ def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tupl
     add_settings_args(parser, spec.settings_cls)
     args = parser.parse_args(argv)
     try:
-        return options_from_args(args), settings_from_namespace(args, spec.settings_cls)
+        options = options_from_args(args, several=spec.per_rig is not None)
+        return options, settings_from_namespace(args, spec.settings_cls)
     except ValueError as exc:
         parser.exit(2, f"keyservo run {spec.name}: error: {exc}\n")
 
 
 def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
-    """Shared ``main()``: parse the options, build the stage, run it inside a :class:`Service`."""
+    """Shared ``main()``: parse the options, build the stage, run it inside a :class:`Service`.
+
+    Several rigs: the stage is built once and ``spec.per_rig`` makes the other rigs' stages from it; each is
+    attached to its rig's service (:meth:`Service.for_rig`) and one :meth:`Service.run` serves them all.
+    """
     options, settings = parse_service_args(spec, argv)
     try:
-        stage = spec.build(settings)
+        stages = [spec.build(settings)]
+        for _ in options.rigs[1:]:
+            stages.append(spec.per_rig(stages[0]))   # type: ignore[misc]  # parse_service_args refused it if None
     except (ValueError, FileNotFoundError) as exc:
         sys.exit(f"keyservo run {spec.name}: error: {exc}")
     try:
         with Service(spec.name, options) as service:
-            stage.run(service)
+            if len(stages) == 1:
+                stages[0].run(service)
+                return 0
+            for stage, rig in zip(stages, options.rigs, strict=True):
+                stage.attach(service if rig == service.rig else service.for_rig(rig))
+            service.log.info("serving rigs %s from one process", ", ".join(options.rigs))
+            service.run()
     except LinkError as exc:  # no router, or a certificate or endpoint the router refuses: one line
         sys.exit(f"keyservo run {spec.name}: error: {exc}")
     return 0

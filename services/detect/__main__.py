@@ -16,7 +16,7 @@ def start(settings: DetectSettings) -> DetectStage:
 
 
 SPEC = ServiceSpec("detect", "Detect keypoints in each image; answer each goal/image on servo/goal.", DetectSettings,
-                   start)
+                   start, per_rig=DetectStage.for_rig)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,6 +19,10 @@ answers, as long as no newer goal frame has come. Every arrival is answered (goa
 until the servo has the goal; the servo ignores repeats). A goal frame in which a control keypoint
 was not found is answered all the same, with that keypoint not visible, so that the goal tool can
 say why; the servo refuses such a goal.
+
+Several rigs in one process (``--rig A --rig B``): :meth:`DetectStage.for_rig` gives each rig its own
+input and goal selectors on the first stage's backend (the network loaded once); each rig's goal frames
+are answered on that rig's ``servo/goal``.
 """
 
 from __future__ import annotations
@@ -31,9 +35,10 @@ from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
-from services.detect.backends import BACKENDS, make_backend, model_path
+from services.detect.backends import BACKENDS, KeypointBackend, make_backend, model_path
 
 INPUTS = ("camera", "inpaint")
+TICK_S = 0.02   # --input inpaint: how often the fallbacks (raw frames, raw goal readings) are looked at
 
 
 @dataclass
@@ -145,11 +150,15 @@ class GoalSelector:
 
 
 class DetectStage:
-    def __init__(self, settings: DetectSettings) -> None:
+    """One rig's detection; ``backend``: a backend already loaded (another rig's), else it loads its own."""
+
+    def __init__(self, settings: DetectSettings, *, backend: KeypointBackend | None = None) -> None:
         self.settings = settings
         self.profile = get_profile(settings.profile)
         n = len(self.profile.markers)
-        if settings.backend == "learned":
+        if backend is not None:
+            self.backend = backend
+        elif settings.backend == "learned":
             from services.detect.learned import LearnedBackend, LearnedSettings
 
             self.backend = LearnedBackend(n, model_path(settings.profile, settings.model),
@@ -158,6 +167,10 @@ class DetectStage:
             self.backend = make_backend(settings.backend, n, profile=settings.profile, model=settings.model)
         self.selector = InputSelector(settings.fallback_s)
         self.goals = GoalSelector(settings.goal_wait_s)
+
+    def for_rig(self) -> DetectStage:
+        """Another rig's stage: its own input and goal selectors, this stage's backend."""
+        return DetectStage(self.settings, backend=self.backend)
 
     def _keypoints(self, frame: Frame, kind: str) -> Keypoints:
         """The backend's keypoints of ``frame``. On a frame the inpainter repainted, a learned backend also
@@ -192,6 +205,11 @@ class DetectStage:
         service.publish(keys.SERVO_GOAL, kp)
 
     def run(self, service: Service) -> None:
+        self.attach(service)
+        service.run()
+
+    def attach(self, service: Service) -> None:
+        """Subscribe to the rig's inputs on ``service`` and set its fallback timer (its run loop then serves them)."""
         if self.settings.backend == "learned":
             service.log.info("learned detector: runtime %s (asked: %s), %d thread(s)", self.backend.runtime,
                              self.settings.runtime, self.settings.threads)
@@ -199,7 +217,6 @@ class DetectStage:
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))
             service.subscribe(keys.GOAL_IMAGE, Frame, lambda f: self._answer(service, self.read_goal(f)))
-            service.run()
             return
 
         def on_inpainted(f: Frame) -> None:
@@ -246,4 +263,4 @@ class DetectStage:
         service.subscribe(keys.CAMERA_IMAGE, Frame, on_raw)
         service.subscribe(keys.GOAL_IMAGE, Frame, on_goal)          # before inpaint/goal: one batch offers, then takes
         service.subscribe(keys.INPAINT_GOAL, Frame, on_inpainted_goal)
-        service.run(tick=tick, period_s=0.02)
+        service.every(TICK_S, tick)

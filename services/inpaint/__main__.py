@@ -15,7 +15,8 @@ def start(settings: InpaintSettings) -> InpaintStage:
     return InpaintStage(settings)
 
 
-SPEC = ServiceSpec("inpaint", "Remove occlusions before detection.", InpaintSettings, start)
+SPEC = ServiceSpec("inpaint", "Remove occlusions before detection.", InpaintSettings, start,
+                   per_rig=InpaintStage.for_rig)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,12 +17,16 @@ Goal frames (``goal/image``) get the same policy, on their own: the inpainter's 
 neither opens nor closes for them. ``always`` repaints a goal frame at once; ``auto`` waits for
 detect's reading of that goal frame (``detect/goal``, same ``seq``) and repaints it only when that
 reading's lowest confidence is below ``auto_confidence``.
+
+Several rigs in one process (``--rig A --rig B``): :meth:`InpaintStage.for_rig` gives each rig its own
+gate and goal state on the first stage's network, loaded once.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +34,9 @@ from common import keys
 from common.inference import INPAINTER_RUNTIME, RUNTIMES, check_runtime
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
+
+if TYPE_CHECKING:
+    from services.inpaint.inpainter import OcclusionInpainter
 
 INPAINT_BACKENDS = ("net", "copy")
 INPAINT_POLICIES = ("always", "auto")
@@ -76,17 +83,23 @@ class AutoGate:
 
 
 class InpaintStage:
-    def __init__(self, settings: InpaintSettings) -> None:
+    """One rig's inpainting; ``network``: an inpainter already loaded (another rig's), else it loads its own."""
+
+    def __init__(self, settings: InpaintSettings, *, network: OcclusionInpainter | None = None) -> None:
         self.settings = settings
         self.gate = AutoGate(settings)
         self._goal: Frame | None = None              # auto: the newest goal frame, until detect's reading of it
         self._goal_reading: Keypoints | None = None
-        self._inpainter = None
-        if settings.backend == "net":
+        self._inpainter = network
+        if settings.backend == "net" and network is None:
             from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
 
             self._inpainter = OcclusionInpainter(settings.model or None, InpainterSettings(
                 device=settings.device, runtime=settings.runtime, threads=settings.threads))
+
+    def for_rig(self) -> InpaintStage:
+        """Another rig's stage: its own gate and goal state, this stage's network."""
+        return InpaintStage(self.settings, network=self._inpainter)
 
     def inpaint(self, image: np.ndarray) -> np.ndarray:
         return image if self._inpainter is None else self._inpainter(image)
@@ -130,6 +143,11 @@ class InpaintStage:
         return self._version(frame, gate.active(now=0.0))
 
     def run(self, service: Service) -> None:
+        self.attach(service)
+        service.run()
+
+    def attach(self, service: Service) -> None:
+        """Subscribe to the rig's inputs on ``service`` (its run loop then serves them)."""
         if self._inpainter is not None:
             service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s)",
                              self._inpainter.runtime, self.settings.runtime, self._inpainter.settings.device,
@@ -144,4 +162,3 @@ class InpaintStage:
         if self.settings.policy == "auto":
             service.subscribe(keys.DETECT_KEYPOINTS, Keypoints, self.on_detection)
             service.subscribe(keys.DETECT_GOAL, Keypoints, lambda kp: publish_goal(self.on_goal_reading(kp)))
-        service.run()

@@ -5,7 +5,8 @@ import sys
 from common.service import ServiceSpec, run_spec
 from services.track.stage import TrackServiceSettings, TrackStage
 
-SPEC = ServiceSpec("track", "Filter keypoints over time (UKF per keypoint).", TrackServiceSettings, TrackStage)
+SPEC = ServiceSpec("track", "Filter keypoints over time (UKF per keypoint).", TrackServiceSettings, TrackStage,
+                   per_rig=TrackStage.for_rig)
 
 
 def main(argv: list[str] | None = None) -> int:

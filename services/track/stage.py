@@ -4,6 +4,7 @@ Each frame advances the filters by the interval between its ``capture`` stamp an
 (:mod:`services.track.filters`, "Time from the stamps"): a ``seq`` gap is frames missed upstream, and the
 filters predict across the time they spanned. A missing or implausible stamp falls back to seq step · dt;
 those frames are counted in :attr:`TrackStage.stamp_fallbacks` and warned about at a limited rate.
+Several rigs in one process: each rig has its own stage (:meth:`TrackStage.for_rig`), so its own filters.
 """
 
 from __future__ import annotations
@@ -37,6 +38,10 @@ class TrackStage:
         self._last_capture: int | None = None
         self.stamp_fallbacks = 0     # frames whose capture interval was replaced by seq step · dt
 
+    def for_rig(self) -> TrackStage:
+        """Another rig's stage: the same settings, its own filters."""
+        return TrackStage(self.settings)
+
     def process(self, kp: Keypoints) -> Keypoints:
         if kp.kind != "detect":
             raise MessageError(f"track takes detect keypoints, got kind {kp.kind!r}")
@@ -60,6 +65,12 @@ class TrackStage:
         return out
 
     def run(self, service: Service) -> None:
+        self.attach(service)
+        service.run()
+
+    def attach(self, service: Service) -> None:
+        """Subscribe to the rig's inputs on ``service`` (its run loop then serves them)."""
+
         def on_detect(kp: Keypoints) -> None:
             seen = self.stamp_fallbacks
             out = self.process(kp)
@@ -69,4 +80,3 @@ class TrackStage:
             service.publish(keys.TRACK_KEYPOINTS, out)
 
         service.subscribe(keys.DETECT_KEYPOINTS, Keypoints, on_detect)
-        service.run()
