@@ -312,3 +312,16 @@ def test_rig_comes_from_topics_when_metadata_rig_has_no_streams(tmp_path):
     s = summarize(path)
     assert s["rig"] == "lab1" and s["final_error_px"] == 3.0
     assert any("sim9" in w for w in s["warnings"])
+
+
+def test_a_status_command_counts_for_as_long_as_it_was_in_force():
+    """Direction agreement integrates each command over the interval to the next status (a dropped frame doubles it);
+    the last gets dt, and a gap (a hold, a lost link) is clipped to 5·dt."""
+    from keyservo.evaluate.score import StatusSample, _held_for
+
+    def at(t_s: float) -> StatusSample:
+        return StatusSample(t_ns=int(t_s * 1e9), seq=0, phase="servo", error_px=0.0, cond=0.0, jhat=None, dq=None,
+                            feature_error=None)
+
+    held = _held_for([at(0.0), at(0.1), at(0.3), at(3.3), at(3.4)], dt=0.1)
+    np.testing.assert_allclose(held, [0.1, 0.2, 0.5, 0.1, 0.1], atol=1e-9)

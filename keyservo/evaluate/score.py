@@ -315,6 +315,15 @@ def _keypoints(log: RunLog, ref: RunLog | None) -> dict[str, float | None]:
     return keypoint_metrics(np.stack(preds), np.stack(reps), np.stack(rxy), np.stack(exps))
 
 
+def _held_for(series: list[StatusSample], dt: float) -> np.ndarray:
+    """How long each status's command was in force (s): until the next status, by the log times (one clock, the
+    recorder's); ``dt`` for the last, and any gap clipped to [0, 5·dt] (a hold or a lost link is not motion).
+    A dropped frame is then a longer interval, not a missing ``dt``."""
+    t = np.array([s.t_ns for s in series], np.float64) / 1e9
+    held = np.diff(t, append=t[-1] + dt) if len(t) else np.zeros(0)
+    return np.clip(held, 0.0, 5.0 * dt)
+
+
 def _jacobian(log: RunLog) -> dict[str, float | None]:
     series = _servo_series(log.statuses, ("servo",), need_jac=True)
     if not series:
@@ -325,7 +334,7 @@ def _jacobian(log: RunLog) -> dict[str, float | None]:
         dt = float(np.median(np.diff(tt))) if len(tt) > 1 else 0.0
         log.warnings.append(f"metadata dt missing; used the median status period {dt:.4f} s")
     jhat = np.stack([s.jhat for s in series])  # type: ignore[misc]
-    dq = np.stack([s.dq for s in series]) * dt  # type: ignore[misc]
+    dq = np.stack([s.dq for s in series]) * _held_for(series, dt)[:, None]  # type: ignore[misc]
     feats = np.stack([s.feature_error for s in series])  # type: ignore[misc]
     n_c = feats.shape[1] // 2
     ctrl = log.control_indices() or list(range(n_c))
