@@ -32,6 +32,7 @@ from common.messages import ServoStatus
 from common.scene import Scene, SceneSettings, sample_goal
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session
 from keyservo.cli import SERVICES
+from keyservo.rig.pipeline import START_TIMEOUT_S
 from tests.conftest import Tap
 from tests.test_install import ROOT, Procs, assert_isolated, install_wheel, run
 
@@ -208,7 +209,7 @@ def test_every_compose_command_runs_for_real_and_the_loop_converges(image_venv, 
             procs.start(name, service_argv(svc["command"], endpoint, runs))
         with open_session(ZenohSettings(connect=(endpoint,))) as session:
             tap = Tap(session, keys.DEFAULT_RIG, [keys.SERVO_STATUS])
-            deadline, alive = time.monotonic() + 60, set()
+            deadline, alive = time.monotonic() + START_TIMEOUT_S, set()   # a first start exports the networks
             while time.monotonic() < deadline and not set(services) <= alive:
                 assert not procs.dead(), procs.dead()
                 alive = {str(r.ok.key_expr).rsplit("/", 1)[-1]

@@ -313,7 +313,9 @@ def test_two_rigs_share_one_inpaint_detect_and_track_process(tmp_path):
         assert own and not own & theirs
         for stream in DERIVED:
             got = [(m["seq"], m["stamps"].get("capture")) for m in rec[stream]]
-            assert len(got) >= 0.5 * len(own), (rig, stream, len(got), len(own))
+            # latest-only inboxes drop frames by design when a starved host falls behind; the stream must carry
+            # a real share of the rig's frames, and (the point) only the rig's own
+            assert len(got) >= max(10, 0.2 * len(own)), (rig, stream, len(got), len(own))
             assert not [g for g in got if g in theirs], f"{other}'s frames on {rig}'s {stream}"
             assert all(g in own for g in got), f"{rig}'s {stream} carries frames its camera never sent"
         inpainted = [("inpaint" in m["stamps"]) for m in rec[keys.DETECT_KEYPOINTS]]

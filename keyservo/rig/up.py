@@ -84,7 +84,7 @@ class UpSettings:
     secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
-    driver: str = ""              # a Python module run in robot_sim's place with its options (README: the driver contract)
+    driver: str = ""              # a module run in robot_sim's place with its options (README: driver contract)
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
