@@ -35,20 +35,7 @@ from typing import Any
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-
-
-def interleaved(fns: dict[str, Callable[[], Any]], calls: int) -> dict[str, dict[str, float]]:
-    """Median and p95 ms of each function over ``calls`` rounds, one call of each per round (after 3 warm-ups)."""
-    for f in fns.values():
-        for _ in range(3):
-            f()
-    ms: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(calls):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            ms[k].append((time.perf_counter() - t0) * 1e3)
-    return {k: {"p50": statistics.median(v), "p95": float(np.percentile(v, 95))} for k, v in ms.items()}
+from runtime_sweep import interleaved  # noqa: E402  (bench/ is on the path when run as a script)
 
 
 def two_frames(profile: str, size: int) -> np.ndarray:

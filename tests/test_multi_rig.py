@@ -25,6 +25,7 @@ from common.service import SEVERAL_RIGS, Service, ServiceOptions, ServiceSpec, p
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, loopback, open_session
 from keyservo.rig.goal import GoalClient, random_goals, resolve_goal
 from keyservo.rig.pipeline import Pipeline, query_stats
+from tests.test_service import _wait
 
 SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")
 
@@ -113,15 +114,6 @@ def test_each_rigs_stage_has_its_own_state_on_one_network():
 
 
 # --------------------------------------------------------------------------------------------- run loop
-
-
-def _wait(cond, timeout_s: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def test_a_flooded_rig_does_not_starve_another_and_each_rig_has_its_own_counters_and_token():
