@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import sys
 
 from common.service import add_service_args
@@ -146,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(f"  {name:<{width}}  {text}" for name, text in COMMANDS.items()))
         return 0 if argv else 2
     handler = HANDLERS.get(argv[0])
+    os.environ.setdefault("MUJOCO_GL", "egl")   # every render here is offscreen: headless EGL unless the user chose
     if handler is None:
         print(f"keyservo: error: unknown command {argv[0]!r}; choose one of {', '.join(COMMANDS)}",
               file=sys.stderr)
