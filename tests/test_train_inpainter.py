@@ -8,6 +8,7 @@ import math
 import os
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -21,6 +22,7 @@ from keyservo.training.inpainter import (  # noqa: E402
     InpainterTrainConfig,
     TrainInpainterError,
     load_pairs,
+    load_pooled,
     train,
 )
 from services.inpaint.attention_unet import InpainterModelError, load_generator  # noqa: E402
@@ -70,6 +72,26 @@ def test_load_pairs_resizes_and_holds_out_a_frame(occ_data):
     assert (train_set.occluded != train_set.clean).any(axis=(1, 2, 3)).all()
     t2, _ = load_pairs(occ_data, 256, max_frames=3)
     assert len(t2) == 3
+
+
+def test_several_data_folders_are_pooled_and_each_recipe_is_on_the_card(occ_data, tmp_path_factory):
+    """``--data A B``: one training set of A's pairs then B's, one validation set; the card names both recipes."""
+    other = tmp_path_factory.mktemp("occ2") / "data"
+    run_datagen(DatagenSettings(profile="planar3", frames=3, seed=5, out=str(other), markers="off",
+                                occlusion="on", width=160, height=160, quiet=True))
+    (a, a_val), (b, b_val) = load_pairs(occ_data, 256), load_pairs(other, 256)
+    pooled, pooled_val = load_pooled([occ_data, other], 256)
+    assert (len(pooled), len(pooled_val)) == (len(a) + len(b), len(a_val) + len(b_val))
+    np.testing.assert_array_equal(pooled.clean[len(a):], b.clean)
+    np.testing.assert_array_equal(pooled.masks[:len(a)], a.masks)
+    root = tmp_path_factory.mktemp("pooled")
+    argv = ["--data", str(occ_data), str(other), "--out", str(root / "p.pt"), "--config", "smoke", "--steps", "1",
+            "--checkpoint", str(root / "p.ckpt.pt")]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert train_inpainter.main(argv) == 0
+    card = (root / "p.md").read_text()
+    assert f"{len(pooled)} training pairs" in card and card.count("made with: `keyservo datagen") == 2
+    assert f"`{occ_data}`" in card and f"`{other}`" in card and "--seed 5" in card
 
 
 def test_smoke_config_writes_weights_and_model_card(smoke_run):

@@ -1,6 +1,7 @@
 """``keyservo train inpainter``: the mask-free occlusion inpainter, trained as a WGAN-GP with an L1 term.
 
-Data: a ``keyservo datagen --markers off --occlusion on`` folder: ``occluded/`` (input),
+Data: one or more ``keyservo datagen --markers off --occlusion on`` folders (pooled: their pairs are one
+training set, and their held-out frames one validation set): ``occluded/`` (input),
 ``images/`` (the clean target) and ``occluder_masks/``, all resized to S x S (``cv2.INTER_AREA``)
 and scaled to [−1, 1]. Every 20th frame is held out. A training sample is the stored pair, or
 (``p_fresh``) a fresh 2D overlay on the clean image (:func:`keyservo.data.occlusion.occlude`), or
@@ -30,6 +31,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -280,7 +282,17 @@ class Nets:
                 "opt_d": self.opt_d}
 
 
-def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFAULT_WEIGHTS, seed: int = 0,
+def load_pooled(folders: Sequence[Path], size: int, max_frames: int = 0) -> tuple[PairSet, PairSet]:
+    """(train, validation) of :func:`load_pairs` over each folder, concatenated in the given order."""
+    parts = [load_pairs(Path(f), size, max_frames) for f in folders]
+
+    def cat(sets: list[PairSet]) -> PairSet:
+        return PairSet(*(np.concatenate(col) for col in zip(*((p.occluded, p.clean, p.masks) for p in sets))))
+    return cat([t for t, _ in parts]), cat([v for _, v in parts])
+
+
+def train(data: Path | str | Sequence[Path | str], cfg: InpainterTrainConfig, *, out: Path | str = DEFAULT_WEIGHTS,
+          seed: int = 0,
           resume: bool = False, checkpoint: Path | str | None = None, progress: bool = True, command: str = "",
           stop_after: int | None = None, device: str = "cpu") -> TrainResult:
     """Train (or resume), checkpointing every ``cfg.checkpoint_every`` steps; write the weights and model card.
@@ -289,11 +301,14 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
     ``device`` is ``cpu`` or ``cuda`` (the paper preset is meant for a GPU). Uses ``cfg.threads``
     torch threads while it runs (the caller's count is restored).
     """
-    data, out, shown = Path(data), Path(out), Progress(progress)
+    folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
+    if not folders:
+        raise TrainInpainterError("--data: give at least one datagen folder")
+    out, shown = Path(out), Progress(progress)
     with torch_threads(cfg.threads):
         torch.manual_seed(seed)
         t_load = time.perf_counter()
-        pairs, val = load_pairs(data, cfg.input_size, cfg.max_frames)
+        pairs, val = load_pooled(folders, cfg.input_size, cfg.max_frames)
         load_s = time.perf_counter() - t_load
         nets = Nets.build(cfg, device)
         ckpt = Checkpoint.for_weights(out, checkpoint, nets.parts(), error=TrainInpainterError)
@@ -304,12 +319,13 @@ def train(data: Path | str, cfg: InpainterTrainConfig, *, out: Path | str = DEFA
         history, wall = _steps(nets, pairs, val, cfg, seed, ckpt, state, stop_after=stop_after, progress=shown,
                                device=device)
         gen = nets.gen.cpu().eval()
-        meta = {"train_config": cfg.to_dict(), "seed": seed, "data": str(data), "train_frames": len(pairs),
+        meta = {"train_config": cfg.to_dict(), "seed": seed, "data": [str(f) for f in folders],
+                "train_frames": len(pairs),
                 "val_frames": len(val), "load_s": round(load_s, 1), "wall_s": round(wall, 1), "history": history,
                 "command": command, "torch": str(torch.__version__), "params": count_parameters(gen),
                 "critic_params": count_parameters(nets.critic)}
         save_generator(out, gen, meta)
-        write_model_card(out, meta, data)
+        write_model_card(out, meta, folders)
         return TrainResult(out, history, wall, count_parameters(gen))
 
 
@@ -393,10 +409,14 @@ def _critic_steps(nets: Nets, pairs: PairSet, cfg: InpainterTrainConfig, rng: np
 # --------------------------------------------------------------------------------------------- model card
 
 
-def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
+def write_model_card(weights: Path, meta: dict[str, Any], folders: Sequence[Path]) -> Path:
     """``<weights>.md``: the configuration, command, data recipe, wall time and validation scores."""
     cfg = meta["train_config"]
-    data_meta = card.read_meta(data)
+    recipes = []
+    for folder in folders:
+        data_meta = card.read_meta(folder)
+        recipes.append(f"- `{folder}` made with: `{card.datagen_command(data_meta, folder)}` (3D occluder renders: "
+                       f"{data_meta.get('render3d_share')} of the frames, 2D overlays the rest)")
     return card.write(weights, [
         f"# Model card: {weights.name}",
         "",
@@ -409,10 +429,10 @@ def write_model_card(weights: Path, meta: dict[str, Any], data: Path) -> Path:
         *card.command(meta["command"] or "(called from Python)"),
         "## Data",
         "",
-        f"- folder `{meta['data']}`: {meta['train_frames']} training pairs, {meta['val_frames']} held out "
+        f"- {'folder' if len(folders) == 1 else 'folders (pooled)'} {', '.join(f'`{f}`' for f in folders)}: "
+        f"{meta['train_frames']} training pairs, {meta['val_frames']} held out "
         f"(every {VAL_EVERY}th); loaded at {cfg['input_size']} x {cfg['input_size']} in {meta['load_s']} s",
-        f"- made with: `{card.datagen_command(data_meta, data)}` (3D occluder renders: "
-        f"{data_meta.get('render3d_share')} of the frames, 2D overlays the rest)",
+        *recipes,
         f"- per step: the stored pair, or (p {cfg['p_fresh']}) a fresh 2D overlay, or (p {cfg['p_identity']}) the "
         "clean frame as its own target",
         "",
@@ -453,7 +473,8 @@ def _card_training(meta: dict[str, Any]) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
-                       "a `keyservo datagen --markers off --occlusion on` folder", DEFAULT_WEIGHTS)
+                       "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
+                       several=True)
     p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     add_resume_args(p)

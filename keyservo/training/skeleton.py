@@ -190,10 +190,11 @@ class TrainResult:
 # --------------------------------------------------------------------------------------------- CLI
 
 
-def trainer_parser(prog: str, description: str, data_help: str, out: Path) -> ArgumentParser:
-    """The inpainter trainers' parser with ``--data DIR`` and ``--out PATH`` (default ``out``)."""
+def trainer_parser(prog: str, description: str, data_help: str, out: Path, several: bool = False) -> ArgumentParser:
+    """The inpainter trainers' parser with ``--data DIR`` (``several``: ``--data DIR [DIR ...]``, a list)
+    and ``--out PATH`` (default ``out``)."""
     p = ArgumentParser(prog=prog, description=description)
-    p.add_argument("--data", type=Path, required=True, help=data_help)
+    p.add_argument("--data", type=Path, required=True, help=data_help, **({"nargs": "+"} if several else {}))
     p.add_argument("--out", type=Path, default=out, help="weights file to write")
     return p
 
