@@ -50,12 +50,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+
+from tests.samples import Samples
 
 ROUTER_PORT, PERCEPTION_PORT, INPAINT_PORT = 7447, 7448, 7449
 SERVICE_HOST = {"robot_sim": "robot", "servo": "robot", "recorder": "robot", "camera": "camera",
@@ -300,18 +301,17 @@ def read_ready(proc: Proc, word: str, timeout_s: float = 30.0) -> str:
 
 # ------------------------------------------------------------------------------------- the observer
 
-class Observer:
+class Observer(Samples):
     """A Zenoh client in one host that streams the samples of ``streams`` (and the rig's liveliness tokens)
     to this process, and puts what it is given: the test's eyes and hands inside the rig.
 
-    The same reading API as ``tests.conftest.Tap``: ``get(stream)`` → [(receive_ns, payload)].
+    Read it as any :class:`tests.samples.Samples`: ``get(stream)`` → [(receive_ns, payload)].
     """
 
     def __init__(self, hosts: Hosts, host: str, connect: str, rig: str, streams: Sequence[str],
                  zenoh_config: Path | None = None, timeout_s: float = 30.0) -> None:
+        super().__init__()
         self.rig = rig
-        self.lock = threading.Lock()
-        self.samples: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         self.alive: set[str] = set()
         self.replies: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self._ready = threading.Event()
@@ -331,8 +331,7 @@ class Observer:
             unpacker.feed(data)
             for kind, name, t_ns, payload in unpacker:
                 if kind == "s":
-                    with self.lock:
-                        self.samples[name].append((t_ns, payload))
+                    self.add(name, t_ns, payload)
                 elif kind in ("a", "d"):
                     with self.lock:
                         (self.alive.add if kind == "a" else self.alive.discard)(name)
@@ -378,22 +377,6 @@ class Observer:
                                      f"{dead[0].tail()}")
             time.sleep(0.1)
         raise NetnsError(f"not alive after {timeout_s:g} s: {sorted(missing)}")
-
-    def count(self, stream: str) -> int:
-        with self.lock:
-            return len(self.samples[stream])
-
-    def get(self, stream: str) -> list[tuple[int, bytes]]:
-        with self.lock:
-            return list(self.samples[stream])
-
-    def wait_for(self, stream: str, n: int = 1, timeout_s: float = 20.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.count(stream) >= n:
-                return True
-            time.sleep(0.05)
-        return False
 
 
 def observe(argv: list[str]) -> int:

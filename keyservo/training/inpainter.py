@@ -285,6 +285,8 @@ class Nets:
 def load_pooled(folders: Sequence[Path], size: int, max_frames: int = 0) -> tuple[PairSet, PairSet]:
     """(train, validation) of :func:`load_pairs` over each folder, concatenated in the given order."""
     parts = [load_pairs(Path(f), size, max_frames) for f in folders]
+    if len(parts) == 1:
+        return parts[0]                 # one folder: no copy of its frames
 
     def cat(sets: list[PairSet]) -> PairSet:
         return PairSet(*(np.concatenate(col) for col in zip(*((p.occluded, p.clean, p.masks) for p in sets))))
