@@ -3,6 +3,8 @@ against a nonlinear numpy plant (a 3-link arm seen by a pinhole camera, one-fram
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -254,9 +256,10 @@ def test_closed_loop_tolerates_a_frame_of_extra_latency() -> None:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_settings_in_seconds_converge_at_30_hz_no_slower_than_at_10_hz(seed: int) -> None:
-    """Durations are in seconds: at 30 Hz the excitation swings each joint as far as at 10 Hz, and the same
-    λ (1/s) converges in no more seconds (a frame of delay is a third as long)."""
+def test_settings_in_seconds_and_the_default_gain_converge_sooner_at_30_hz(seed: int) -> None:
+    """Durations are in seconds: at 30 Hz the excitation swings each joint as far as at 10 Hz; the default
+    gain keeps λΔt = 0.2, so the servo phase (after the excitation's 2.4 s, the same at both rates) is
+    shorter at 30 Hz; a fixed λ (1/s) takes no more seconds than at 10 Hz."""
     q0, q1 = sample_start_goal(np.random.default_rng(seed), 3)
     seconds = {}
     for hz in (10, 30):
@@ -264,11 +267,13 @@ def test_settings_in_seconds_converge_at_30_hz_no_slower_than_at_10_hz(seed: int
         assert s.excite_steps == 24 * hz // 10 and s.window == hz and s.stall_steps == 2 * hz
         swing = np.abs(np.cumsum(excitation_pattern(3, s.excite_steps, s.excite_amplitude, 0), 0) * s.dt).max(0)
         np.testing.assert_allclose(swing, 0.4 * s.excite_amplitude, rtol=1e-9)   # a·E·Δt/2N = a·2.4/6 rad
-        r = closed_loop(q0, q1, seed=300 + seed, settings=s, steps=15 * hz)
-        assert r["converged_at"] is not None and r["final_px"] <= 2.5, (hz, r)
-        assert r["overshoot"] <= 10.0, (hz, r)
-        seconds[hz] = r["converged_at"] * s.dt
-    assert seconds[30] <= seconds[10] + 0.1, seconds
+        for gain in (None, 2.0):
+            r = closed_loop(q0, q1, seed=300 + seed, settings=replace(s, gain=gain), steps=15 * hz)
+            assert r["converged_at"] is not None and r["final_px"] <= 2.5, (hz, gain, r)
+            assert r["overshoot"] <= 10.0, (hz, gain, r)
+            seconds[hz, gain] = (r["converged_at"] - r["servo_at"]) * s.dt
+    assert seconds[30, None] <= 0.7 * seconds[10, None], seconds
+    assert seconds[30, 2.0] <= seconds[10, 2.0] + 0.1, seconds
 
 
 def test_the_estimate_points_the_right_way_after_excitation() -> None:
@@ -475,6 +480,15 @@ def test_integrate_commands_is_the_integral_of_the_piecewise_constant_history() 
     np.testing.assert_allclose(integrate_commands(times, values, 0.0, 1.5), [0.5, 0.0])   # zero before 1.0
     np.testing.assert_allclose(integrate_commands(times, values, 1.5, 3.0), [0.5 - 0.5, 1.0])
     np.testing.assert_allclose(integrate_commands(times, values, 3.0, 2.0), [0.0, 0.0])
+    # many intervals at once (the delay fit's batch): each row is its own scalar integral
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0.0, 3.5, (4, 6))
+    b = a + rng.uniform(-0.5, 1.5, a.shape)
+    batch = integrate_commands(times, values, a, b)
+    assert batch.shape == (4, 6, 2)
+    for i, j in np.ndindex(a.shape):
+        np.testing.assert_allclose(batch[i, j], integrate_commands(times, values, a[i, j], b[i, j]), atol=1e-12)
+    assert integrate_commands(times[:0], values[:0], a, b).shape == (4, 6, 2)
 
 
 def timed_loop(j_true: np.ndarray, settings: ServoSettings, *, drop_every: int = 0, jitter: float = 0.0,
@@ -537,13 +551,30 @@ def test_a_bad_capture_stamp_is_timed_by_the_receive_time_and_counted() -> None:
 
 
 def test_delay_compensation_removes_the_overshoot_of_a_slow_arm() -> None:
-    """250 ms of command latency (L = 270 ms, 2.7 frames): with the Smith predictor the loop converges with
-    no overshoot; acting on the stale error instead overshoots."""
+    """250 ms of command latency (L = 270 ms, 2.7 frames) at a fixed λ = 2 s⁻¹: with the Smith predictor the
+    loop converges with no overshoot; acting on the stale error instead overshoots."""
     j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
     overshoot = {}
     for predict in (True, False):
-        ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0, predict_delay=predict),
+        ctrl, phases, seen = timed_loop(j_true, ServoSettings(gain=2.0, stall_s=0, predict_delay=predict),
                                         latency=0.25, steps=150)
         assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and phases[-1] == "converged"
         overshoot[predict] = overshoot_pct(seen[phases.index("servo"):], ctrl._goal)
     assert overshoot[True] <= 0.5 < overshoot[False], overshoot
+
+
+def test_the_default_gain_follows_the_rate_and_backs_off_for_a_slow_loop() -> None:
+    """λ = min(0.2/Δt, 0.3/L̂): 2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz before a delay is known; the 270 ms loop above
+    fits L̂ = 0.27 s and gets λ = 1.11 s⁻¹, which does not overshoot even without the predictor; a fixed
+    gain is kept as given."""
+    assert AdaptiveIBVS(3, 6, ServoSettings(dt=0.1)).gain == pytest.approx(2.0)
+    assert AdaptiveIBVS(3, 6, ServoSettings(dt=1 / 30)).gain == pytest.approx(6.0)
+    assert AdaptiveIBVS(3, 6, ServoSettings(dt=1 / 30, gain=2.5)).gain == 2.5
+    j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
+    ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0, predict_delay=False), latency=0.25, steps=150)
+    assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and ctrl.gain == pytest.approx(0.3 / 0.27)
+    assert phases[-1] == "converged" and overshoot_pct(seen[phases.index("servo"):], ctrl._goal) <= 0.5
+    with pytest.raises(InvalidGain):
+        ServoSettings(gain_per_frame=1.0)
+    with pytest.raises(InvalidGain):
+        ServoSettings(delay_margin=0.0)

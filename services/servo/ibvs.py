@@ -37,8 +37,15 @@ the servo never reads joint angles, only its own commands and the tracked featur
 * Rates. Every duration is a setting in seconds and becomes a count of frames at the loop's Δt:
   excitation E = round(``excite_s``/Δt) frames, window n = round(``window_s``/Δt) pairs, stall
   S = round(``stall_s``/Δt) steps. The excitation then swings each joint by the same angle at any
-  rate, and λ (1/s) gives the same decay e^{−λt}: a faster camera shortens the delay, not the stability
-  margin (λΔt < 1 is checked; 2 / 10 Hz = 0.2).
+  rate, and a fixed λ (1/s) gives the same decay e^{−λt} (λΔt < 1 is checked).
+* Gain. ``gain`` fixes λ (1/s); by default (None) it follows the rate and the fitted loop delay::
+
+      λ = min(g_f / Δt, g_L / L̂)          g_f = ``gain_per_frame`` (0.2), g_L = ``delay_margin`` (0.3)
+
+  g_f/Δt is the per-frame step the analysis below is for (2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz: a faster
+  camera settles sooner); g_L/L̂ keeps the phase lost to the loop delay at the crossover, ω_c·L ≈ λL̂,
+  at 0.3 rad (17°), whatever the rate: a laggy arm or a slow link lowers λ instead of ringing. Before
+  the first fit (L̂ = ``delay_s``, 0 by default) only g_f/Δt applies.
 * Initial Ĵ: an excitation of E frames, each joint in turn driven at
   ±``excite_amplitude`` in blocks of m = ⌊E / 2N⌋ frames (+m then −m, so the arm returns to
   where it started; which sign comes first is drawn per joint from ``seed``), then
@@ -84,7 +91,7 @@ the servo never reads joint angles, only its own commands and the tracked featur
 With a perfect Ĵ and the one-frame delay (or stamp timing with delay compensation, whatever the delay)
 the error obeys e_{k+1} = (1 − λΔt) e_k; with one extra frame
 of latency e_{k+1} = e_k − λΔt e_{k−1}, which stays free of oscillation for λΔt ≤ ¼. The default
-λ = 2 s⁻¹ at Δt = 0.1 s (λΔt = 0.2) keeps overshoot small under both, and under Jacobian errors of
+λΔt = 0.2 (λ = 2 s⁻¹ at Δt = 0.1 s) keeps overshoot small under both, and under Jacobian errors of
 tens of percent. On the test plant (3-link arm through a pinhole camera, 40-200 px moves, ±0.3 px
 noise, 20 seeded start/goal pairs each) the defaults converge to ‖e‖ ≤ 2 px in a median of 46 (3 joints)
 and 43 (4 joints, one out of plane) frames, excitation included, with overshoot 0.5-0.7 % on average
@@ -160,7 +167,8 @@ def _int(v: object) -> bool:
 class ServoSettings:
     """Settings of :class:`AdaptiveIBVS` (see the module docstring for the math).
 
-    ``gain`` λ (1/s); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step in (0, 2);
+    ``gain`` λ (1/s), None: from the rate and the loop delay (``gain_per_frame``, ``delay_margin``, module
+    docstring "Gain"); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step in (0, 2);
     ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
     ``dt`` (s) = 1 / loop rate; ``excite_s`` (s) of excitation (≥ 2 frames per joint);
     ``excite_amplitude`` (rad/s); ``converge_px`` threshold on ‖e‖ (px, whole vector);
@@ -177,7 +185,9 @@ class ServoSettings:
     m = min(r − c); ``predict_delay`` act on the delay-compensated error.
     """
 
-    gain: float = 2.0
+    gain: float | None = None
+    gain_per_frame: float = 0.2
+    delay_margin: float = 0.3
     window_s: float = 1.0
     gamma: float = 0.5
     damping: float = 10.0
@@ -201,12 +211,18 @@ class ServoSettings:
     predict_delay: bool = True
 
     def __post_init__(self) -> None:
-        if not (finite_number(self.gain) and self.gain > 0):
-            raise InvalidGain(f"gain {self.gain!r} must be a positive number (1/s); try 2.0")
         check_timestep(self.dt)
-        if self.gain * self.dt >= 1.0:
-            raise InvalidGain(f"gain·dt = {self.gain * self.dt:.3g} must be < 1 or the loop overshoots every "
-                              f"step; lower gain below {1.0 / self.dt:.3g}")
+        if self.gain is not None:
+            if not (finite_number(self.gain) and self.gain > 0):
+                raise InvalidGain(f"gain {self.gain!r} must be a positive number (1/s); try 2.0, or leave it "
+                                  "unset to follow the rate")
+            if self.gain * self.dt >= 1.0:
+                raise InvalidGain(f"gain·dt = {self.gain * self.dt:.3g} must be < 1 or the loop overshoots every "
+                                  f"step; lower gain below {1.0 / self.dt:.3g}")
+        if not (finite_number(self.gain_per_frame) and 0 < self.gain_per_frame < 1):
+            raise InvalidGain(f"gain_per_frame {self.gain_per_frame!r} must be in (0, 1) (λ·dt); try 0.2")
+        if not (finite_number(self.delay_margin) and self.delay_margin > 0):
+            raise InvalidGain(f"delay_margin {self.delay_margin!r} must be a positive number (λ·L, rad); try 0.3")
         if not (finite_number(self.window_s) and self.window_s >= self.dt):
             raise InvalidWindow(f"window_s {self.window_s!r} must be at least one frame (dt = {self.dt} s); try 1.0")
         if not (finite_number(self.gamma) and 0 < self.gamma < 2):
@@ -314,13 +330,20 @@ def jacobian_update(j: np.ndarray, dq: np.ndarray, dp: np.ndarray, gamma: float,
     return j - (gamma / lam) * (resid.T @ dq)
 
 
-def integrate_commands(times: np.ndarray, values: np.ndarray, a: float, b: float) -> np.ndarray:
+def integrate_commands(times: np.ndarray, values: np.ndarray, a: float | np.ndarray,
+                       b: float | np.ndarray) -> np.ndarray:
     """∫ u(σ) dσ over [a, b] for the piecewise-constant u(σ) = values[j] on [times[j], times[j+1]) (the
-    last one held on; zero before times[0]). ``times`` (M,) ascending, ``values`` (M, N); zero if b ≤ a."""
-    if len(times) == 0 or b <= a:
-        return np.zeros(values.shape[1] if values.ndim == 2 else 0)
+    last one held on; zero before times[0]). ``times`` (M,) ascending, ``values`` (M, N); zero if b ≤ a.
+
+    Scalar a, b give (N,); arrays of P intervals give (P, N), all in one product:
+    Σ_j (clip(t_{j+1}, a, b) − clip(t_j, a, b)) · values[j]."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = values.shape[1] if values.ndim == 2 else 0
+    if len(times) == 0:
+        return np.zeros((*a.shape, n))
+    lo, hi = a[..., None], np.maximum(a, b)[..., None]         # b ≤ a: an empty interval
     ends = np.append(times[1:], np.inf)
-    return (np.clip(ends, a, b) - np.clip(times, a, b)) @ values
+    return (np.clip(ends, lo, hi) - np.clip(times, lo, hi)) @ values
 
 
 def excitation_pattern(n_joints: int, steps: int, amplitude: float, seed: int) -> np.ndarray:
@@ -415,6 +438,15 @@ class AdaptiveIBVS:
     def delay_s(self) -> float:
         """L̂ (s): the loop delay of the last fit (``delay_s`` before one)."""
         return self._delay
+
+    @property
+    def gain(self) -> float:
+        """λ (1/s) in force: ``settings.gain``, else min(gain_per_frame/Δt, delay_margin/L̂) (module docstring)."""
+        s = self.settings
+        if s.gain is not None:
+            return float(s.gain)
+        rate = s.gain_per_frame / s.dt
+        return min(rate, s.delay_margin / self._delay) if self._delay > 0 else rate
 
     @property
     def kappa(self) -> float | None:
@@ -537,7 +569,7 @@ class AdaptiveIBVS:
                 if s.predict_delay and c is not None and t_now is not None:
                     kappa = min(self._lat) - self._delay
                     e_ctrl = e + self.jhat @ self._integral(c + kappa, float(t_now))   # ê_k: motion in flight
-                raw = -s.gain * (damped_pinv(self.jhat, s.damping) @ e_ctrl)
+                raw = -self.gain * (damped_pinv(self.jhat, s.damping) @ e_ctrl)
                 qdot = saturate(raw, s.qdot_max)
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
@@ -556,19 +588,17 @@ class AdaptiveIBVS:
             return None
         times, values = np.array(self._cmd_t), np.array(self._cmd_v)
         m = min(self._lat)
-        best: tuple[float, float, np.ndarray] | None = None
-        for delay in np.arange(0.0, s.max_delay_s + 0.5 * s.delay_step_s, s.delay_step_s):
-            cand = dq.copy()
-            cand[timed] = [integrate_commands(times, values, a + m - delay, b + m - delay) for a, b in span[timed]]
-            if np.linalg.matrix_rank(cand) < self.n_joints:
-                continue
-            sol = np.linalg.lstsq(cand, dp, rcond=None)[0]
-            res = float(np.linalg.norm(cand @ sol - dp))
-            if best is None or res < best[0] - 1e-12:
-                best = (res, float(delay), cand)
-        if best is None:
+        delays = np.arange(0.0, s.max_delay_s + 0.5 * s.delay_step_s, s.delay_step_s)       # (D,)
+        cands = np.repeat(dq[None], len(delays), axis=0)                                     # (D, P, N)
+        shift = m - delays[:, None]
+        cands[:, timed] = integrate_commands(times, values, span[timed, 0] + shift, span[timed, 1] + shift)
+        full = np.linalg.matrix_rank(cands) == self.n_joints
+        if not full.any():
             return None
-        self._delay, dq = best[1], best[2]
+        fits = cands[full] @ (np.linalg.pinv(cands[full]) @ dp)                              # ΔQ(L) Ĵ(L)ᵀ
+        res = np.linalg.norm(fits - dp, axis=(1, 2))
+        best = int(np.flatnonzero(res <= res.min() + 1e-12)[0])   # the shortest delay among equal fits
+        self._delay, dq = float(delays[full][best]), cands[full][best]
         steady = np.array(self._excite_steady, bool)
         kappa = m - self._delay
         for i in np.flatnonzero(timed):   # one command in force over [a − Δt, b]: no change sent in it
