@@ -460,7 +460,7 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"seed": -1}, InvalidSeed),
     ({"seed": 1.5}, InvalidSeed),
     ({"timing": "wall"}, InvalidTiming),
-    ({"delay_s": 0.5}, InvalidTiming),            # above max_delay_s
+    ({"delay_s": 0.7}, InvalidTiming),            # above max_delay_s (0.6)
     ({"max_delay_s": -0.1}, InvalidTiming),
     ({"delay_step_s": 0.0}, InvalidTiming),
     ({"max_interval_s": 0.0}, InvalidTiming),
@@ -574,6 +574,9 @@ def test_the_default_gain_follows_the_rate_and_backs_off_for_a_slow_loop() -> No
     ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0, predict_delay=False), latency=0.25, steps=150)
     assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and ctrl.gain == pytest.approx(0.3 / 0.27)
     assert phases[-1] == "converged" and overshoot_pct(seen[phases.index("servo"):], ctrl._goal) <= 0.5
+    assert not ctrl.delay_at_bound
+    short, _, _ = timed_loop(j_true, ServoSettings(stall_s=0, max_delay_s=0.1), latency=0.25, steps=40, until_fit=True)
+    assert short.delay_s == pytest.approx(0.1) and short.delay_at_bound     # a grid too short for this loop
     with pytest.raises(InvalidGain):
         ServoSettings(gain_per_frame=1.0)
     with pytest.raises(InvalidGain):

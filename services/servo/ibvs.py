@@ -204,7 +204,7 @@ class ServoSettings:
     seed: int = 0
     timing: str = "stamps"
     delay_s: float = 0.0
-    max_delay_s: float = 0.3
+    max_delay_s: float = 0.6
     delay_step_s: float = 0.005
     max_interval_s: float = 1.0
     offset_window: int = 50
@@ -256,7 +256,7 @@ class ServoSettings:
         if self.timing not in TIMINGS:
             raise InvalidTiming(f"timing {self.timing!r}: use one of {', '.join(TIMINGS)}")
         if not (finite_number(self.max_delay_s) and 0 <= self.max_delay_s <= 5.0):
-            raise InvalidTiming(f"max_delay_s {self.max_delay_s!r} must be in [0, 5] s; try 0.3")
+            raise InvalidTiming(f"max_delay_s {self.max_delay_s!r} must be in [0, 5] s; try 0.6")
         if not (finite_number(self.delay_s) and 0 <= self.delay_s <= self.max_delay_s):
             raise InvalidTiming(f"delay_s {self.delay_s!r} must be in [0, max_delay_s = {self.max_delay_s}] s")
         if not (finite_number(self.delay_step_s) and 0 < self.delay_step_s
@@ -438,6 +438,12 @@ class AdaptiveIBVS:
     def delay_s(self) -> float:
         """L̂ (s): the loop delay of the last fit (``delay_s`` before one)."""
         return self._delay
+
+    @property
+    def delay_at_bound(self) -> bool:
+        """Whether L̂ sits at the top of the fit's grid (``max_delay_s``): the loop is slower than the grid."""
+        s = self.settings
+        return self._delay >= s.max_delay_s - 0.5 * s.delay_step_s
 
     @property
     def gain(self) -> float:

@@ -134,6 +134,9 @@ class ServoStage:
         if step.phase != "excite" and self._phase == "excite":
             service.log.info("Ĵ fitted: loop delay L̂ = %.0f ms, κ(Ĵ) = %.1f, gain λ = %.2f 1/s",
                              1e3 * self.ibvs.delay_s, step.cond, self.ibvs.gain)
+            if self.ibvs.delay_at_bound:
+                service.log.warning("the loop delay fit reached --max-delay-s (%g s): the loop is slower than "
+                                    "that; raise --max-delay-s", self.settings.max_delay_s)
         self._phase = step.phase
         if step.reason and step.reason != self._ibvs_reason:
             service.log.warning("hold: %s", step.reason)
