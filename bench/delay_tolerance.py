@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import sys
 import time
@@ -138,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     if why:
         print(f"delay_tolerance: {why}", file=sys.stderr)
         return 2
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # a kill still tears the namespaces down (finally)
     rows = []
     for d in args.delays:
         for seed in args.seeds:

@@ -564,15 +564,15 @@ def test_delay_compensation_removes_the_overshoot_of_a_slow_arm() -> None:
 
 
 def test_the_default_gain_follows_the_rate_and_backs_off_for_a_slow_loop() -> None:
-    """λ = min(0.2/Δt, 0.3/L̂): 2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz before a delay is known; the 270 ms loop above
-    fits L̂ = 0.27 s and gets λ = 1.11 s⁻¹, which does not overshoot even without the predictor; a fixed
-    gain is kept as given."""
+    """λ = min(0.2/Δt, 0.5/L̂): 2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz before a delay is known; the 270 ms loop above
+    fits L̂ = 0.27 s and gets λ = 1.85 s⁻¹, which with the predictor does not overshoot; a grid too short for
+    the loop is flagged; a fixed gain is kept as given."""
     assert AdaptiveIBVS(3, 6, ServoSettings(dt=0.1)).gain == pytest.approx(2.0)
     assert AdaptiveIBVS(3, 6, ServoSettings(dt=1 / 30)).gain == pytest.approx(6.0)
     assert AdaptiveIBVS(3, 6, ServoSettings(dt=1 / 30, gain=2.5)).gain == 2.5
     j_true = np.random.default_rng(4).normal(0, 200, (6, 3))
-    ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0, predict_delay=False), latency=0.25, steps=150)
-    assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and ctrl.gain == pytest.approx(0.3 / 0.27)
+    ctrl, phases, seen = timed_loop(j_true, ServoSettings(stall_s=0), latency=0.25, steps=150)
+    assert ctrl.delay_s == pytest.approx(0.27, abs=1e-9) and ctrl.gain == pytest.approx(0.5 / 0.27)
     assert phases[-1] == "converged" and overshoot_pct(seen[phases.index("servo"):], ctrl._goal) <= 0.5
     assert not ctrl.delay_at_bound
     short, _, _ = timed_loop(j_true, ServoSettings(stall_s=0, max_delay_s=0.1), latency=0.25, steps=40, until_fit=True)

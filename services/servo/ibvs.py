@@ -25,12 +25,14 @@ the servo never reads joint angles, only its own commands and the tracked featur
   frame that shows it, less the wait for that frame (the arm's lag folded in as a delay). L is fitted
   at the end of every excitation: for each L on a grid of ``delay_step_s`` in [0, ``max_delay_s``],
   Ĵ(L) = argmin ‖ΔQ(L) Ĵᵀ − ΔP‖ over all excitation pairs, and L̂ = argmin of that residual (the
-  pairs at a sign change pin it down). Before the first fit L = ``delay_s``. A dropped frame merely
-  lengthens [c_{k−1}, c_k]; jitter moves its ends; a clock offset moves m and leaves κ's meaning
-  intact. A capture stamp that is missing, not after the previous one, or more than
-  ``max_interval_s`` after it is replaced by r_k − m (the frame as if captured with the fastest
-  pipeline) and counted in :attr:`AdaptiveIBVS.stamp_fallbacks`; without a receive time the pair
-  falls back to q̇·Δt.
+  pairs at a sign change pin it down). The grid runs as one batched product inside the step that ends
+  the excitation (a few ms, ``bench/servo_step.py``): that step's command is stamped with its ``t_now``,
+  so a step that took a frame or more would credit the arm with motion it has not made yet. Before
+  the first fit L = ``delay_s``. A dropped frame merely lengthens [c_{k−1}, c_k]; jitter moves its
+  ends; a clock offset moves m and leaves κ's meaning intact. A capture stamp that is missing, not
+  after the previous one, or more than ``max_interval_s`` after it is replaced by r_k − m (the frame as
+  if captured with the fastest pipeline) and counted in :attr:`AdaptiveIBVS.stamp_fallbacks`; without
+  a receive time the pair falls back to q̇·Δt.
 * Delay compensation (``predict_delay``, stamp timing only): the command takes over from the ones in
   flight at s = r_k, and frame k shows the arm at c_k + κ, so the control law acts on the predicted
   error ê_k = e_k + Ĵ ∫ u(σ) dσ over [c_k + κ, r_k] (a Smith predictor) instead of e_k.
@@ -40,11 +42,12 @@ the servo never reads joint angles, only its own commands and the tracked featur
   rate, and a fixed λ (1/s) gives the same decay e^{−λt} (λΔt < 1 is checked).
 * Gain. ``gain`` fixes λ (1/s); by default (None) it follows the rate and the fitted loop delay::
 
-      λ = min(g_f / Δt, g_L / L̂)          g_f = ``gain_per_frame`` (0.2), g_L = ``delay_margin`` (0.3)
+      λ = min(g_f / Δt, g_L / L̂)          g_f = ``gain_per_frame`` (0.2), g_L = ``delay_margin`` (0.5)
 
   g_f/Δt is the per-frame step the analysis below is for (2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz: a faster
   camera settles sooner); g_L/L̂ keeps the phase lost to the loop delay at the crossover, ω_c·L ≈ λL̂,
-  at 0.3 rad (17°), whatever the rate: a laggy arm or a slow link lowers λ instead of ringing. Before
+  at 0.5 rad (29°, leaving 61° of phase margin), whatever the rate: a slow link lowers λ instead of
+  ringing (the Smith predictor below removes a delay it knows exactly; the margin covers what it does not). Before
   the first fit (L̂ = ``delay_s``, 0 by default) only g_f/Δt applies.
 * Initial Ĵ: an excitation of E frames, each joint in turn driven at
   ±``excite_amplitude`` in blocks of m = ⌊E / 2N⌋ frames (+m then −m, so the arm returns to
@@ -187,7 +190,7 @@ class ServoSettings:
 
     gain: float | None = None
     gain_per_frame: float = 0.2
-    delay_margin: float = 0.3
+    delay_margin: float = 0.5
     window_s: float = 1.0
     gamma: float = 0.5
     damping: float = 10.0
@@ -222,7 +225,7 @@ class ServoSettings:
         if not (finite_number(self.gain_per_frame) and 0 < self.gain_per_frame < 1):
             raise InvalidGain(f"gain_per_frame {self.gain_per_frame!r} must be in (0, 1) (λ·dt); try 0.2")
         if not (finite_number(self.delay_margin) and self.delay_margin > 0):
-            raise InvalidGain(f"delay_margin {self.delay_margin!r} must be a positive number (λ·L, rad); try 0.3")
+            raise InvalidGain(f"delay_margin {self.delay_margin!r} must be a positive number (λ·L, rad); try 0.5")
         if not (finite_number(self.window_s) and self.window_s >= self.dt):
             raise InvalidWindow(f"window_s {self.window_s!r} must be at least one frame (dt = {self.dt} s); try 1.0")
         if not (finite_number(self.gamma) and 0 < self.gamma < 2):
