@@ -303,10 +303,18 @@ def test_converged_commands_zero_and_rearms_when_the_error_grows() -> None:
         out = ctrl.step(goal + j @ (q - np.array([0.2, -0.1])))
         q = q + s.dt * out.qdot
     assert out.phase == "converged" and not out.qdot.any() and out.error_px <= s.converge_px
-    # a small disturbance inside the hysteresis band keeps it converged, a bigger one re-arms
+    # a small disturbance inside the hysteresis band keeps it converged; a bigger one shorter than rearm_s
+    # (a passing occluder) leaves the arm still; one that lasts rearm_s re-arms
     assert ctrl.step(goal + np.array([2.5, 0.0, 0.0, 0.0])).phase == "converged"
-    out2 = ctrl.step(goal + np.array([10.0, 0.0, 0.0, 0.0]))
-    assert out2.phase == "servo" and out2.qdot.any()
+    spike = goal + np.array([10.0, 0.0, 0.0, 0.0])
+    for _ in range(s.rearm_steps - 1):
+        out = ctrl.step(spike)
+        assert out.phase == "converged" and not out.qdot.any()
+    assert ctrl.step(goal).phase == "converged"                  # the spike ends: the count starts over
+    for _ in range(s.rearm_steps - 1):
+        assert ctrl.step(spike).phase == "converged"
+    out2 = ctrl.step(spike)
+    assert s.rearm_steps == 5 and out2.phase == "servo" and out2.qdot.any()
     # set_goal re-arms from converged too
     ctrl.step(goal)
     ctrl.set_goal(goal + 50.0)
@@ -455,6 +463,7 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"min_excitation": 0.0}, InvalidExcitation),
     ({"converge_px": 0.0}, InvalidThreshold),
     ({"rearm_factor": 0.5}, InvalidThreshold),
+    ({"rearm_s": -1.0}, InvalidThreshold),
     ({"max_reexcite": -1}, InvalidThreshold),
     ({"max_reexcite": 1.5}, InvalidThreshold),
     ({"seed": -1}, InvalidSeed),

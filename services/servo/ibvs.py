@@ -76,7 +76,9 @@ the servo never reads joint angles, only its own commands and the tracked featur
   far below it are not driven), then saturation: q̇ ← q̇ · min(1, q̇_max / max|q̇ᵢ|), which keeps the
   direction.
 * Convergence: ‖e‖ ≤ ``converge_px`` → phase "converged" and q̇ = 0; it is left (back to "servo")
-  when ‖e‖ > ``rearm_factor`` · ``converge_px``.
+  when ‖e‖ > ``rearm_factor`` · ``converge_px`` for R = max(1, round(``rearm_s``/Δt)) steps in a row,
+  so a brief bias on the features (an occluder passing over a keypoint) does not move a converged arm,
+  and a lasting error (a pushed arm, a drifting camera) does, ``rearm_s`` later.
 * Re-excitation (not in the paper): if ‖e‖ > ``stall_px`` has not fallen below 0.9× its best value
   for S servo steps (``stall_s``), the excitation runs again from the current pose and Ĵ is re-fitted
   there. This catches an estimate gone wrong where the window cannot fix it: close to the goal the
@@ -175,8 +177,8 @@ class ServoSettings:
     ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
     ``dt`` (s) = 1 / loop rate; ``excite_s`` (s) of excitation (≥ 2 frames per joint);
     ``excite_amplitude`` (rad/s); ``converge_px`` threshold on ‖e‖ (px, whole vector);
-    ``rearm_factor`` leave "converged" above rearm_factor·converge_px; ``min_excitation`` the update
-    needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_s``/``stall_px``
+    ``rearm_factor``/``rearm_s`` leave "converged" after rearm_s seconds above rearm_factor·converge_px;
+    ``min_excitation`` the update needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_s``/``stall_px``
     re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s seconds (0: never);
     ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase "hold") until a
     new goal; ``seed`` the excitation's signs.
@@ -200,6 +202,7 @@ class ServoSettings:
     excite_amplitude: float = 0.2
     converge_px: float = 2.0
     rearm_factor: float = 1.5
+    rearm_s: float = 0.5
     min_excitation: float = 0.25
     stall_s: float = 2.0
     stall_px: float = 5.0
@@ -246,6 +249,9 @@ class ServoSettings:
             raise InvalidThreshold(f"converge_px {self.converge_px!r} must be a positive number of px")
         if not (finite_number(self.rearm_factor) and self.rearm_factor >= 1):
             raise InvalidThreshold(f"rearm_factor {self.rearm_factor!r} must be >= 1")
+        if not (finite_number(self.rearm_s) and self.rearm_s >= 0):
+            raise InvalidThreshold(f"rearm_s {self.rearm_s!r} must be a number of seconds >= 0 (0: leave "
+                                   "converged at the first frame above the band); try 0.5")
         if not (finite_number(self.stall_s) and self.stall_s >= 0):
             raise InvalidThreshold(f"stall_s {self.stall_s!r} must be a number of seconds >= 0 (0 disables "
                                    "re-excitation)")
@@ -282,6 +288,10 @@ class ServoSettings:
     @property
     def window(self) -> int:
         return max(1, self.frames(self.window_s))
+
+    @property
+    def rearm_steps(self) -> int:
+        return max(1, self.frames(self.rearm_s))
 
     @property
     def stall_steps(self) -> int:
@@ -409,6 +419,7 @@ class AdaptiveIBVS:
         self._q_prev: np.ndarray | None = None
         self._q_prev2: np.ndarray | None = None
         self._converged = False
+        self._above = 0                                       # steps in a row above the re-arm band
         self._excite_span: list[tuple[float, float]] = []   # (c_{k−1}, c_k) of timed pairs, NaN if untimed
         self._c_prev: float | None = None                     # capture time of the previous frame (camera clock)
         self._cmd_t: deque[float] = deque(maxlen=self._history)      # send times s_j (servo clock)
@@ -472,7 +483,7 @@ class AdaptiveIBVS:
         """Set p* (2K,) and re-arm: leave "converged" and "hold", and refill the re-excitation budget.
         Ĵ and its data are kept (an unfinished excitation continues)."""
         self._goal = self._features(p_star, "p_star")
-        self._converged = False
+        self._converged, self._above = False, 0
         self._best_err, self._since_best = np.inf, 0
         self._reexcites, self._hold_reason = 0, ""
 
@@ -551,8 +562,9 @@ class AdaptiveIBVS:
             self._fit_initial()
         if not self._exciting and not self._hold_reason:   # a hold is left only by set_goal or reset
             updated = self._adapt() if new_pair else False
-            if self._converged and err > s.rearm_factor * s.converge_px:
-                self._converged = False
+            self._above = self._above + 1 if self._converged and err > s.rearm_factor * s.converge_px else 0
+            if self._converged and self._above >= s.rearm_steps:
+                self._converged, self._above = False, 0
                 self._best_err, self._since_best = np.inf, 0
             elif not self._converged and err <= s.converge_px:
                 self._converged = True
