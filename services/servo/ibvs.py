@@ -47,8 +47,8 @@ the servo never reads joint angles, only its own commands and the tracked featur
   g_f/Δt is the per-frame step the analysis below is for (2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz: a faster
   camera settles sooner); g_L/L̂ keeps the phase lost to the loop delay at the crossover, ω_c·L ≈ λL̂,
   at 0.5 rad (29°, leaving 61° of phase margin), whatever the rate: a slow link lowers λ instead of
-  ringing (the Smith predictor below removes a delay it knows exactly; the margin covers what it does not). Before
-  the first fit (L̂ = ``delay_s``, 0 by default) only g_f/Δt applies.
+  ringing (the Smith predictor below removes a delay it knows exactly; the margin covers what it does
+  not). Before the first fit (L̂ = ``delay_s``, 0 by default) only g_f/Δt applies.
 * Initial Ĵ: an excitation of E frames, each joint in turn driven at
   ±``excite_amplitude`` in blocks of m = ⌊E / 2N⌋ frames (+m then −m, so the arm returns to
   where it started; which sign comes first is drawn per joint from ``seed``), then
@@ -173,15 +173,15 @@ class ServoSettings:
     """Settings of :class:`AdaptiveIBVS` (see the module docstring for the math).
 
     ``gain`` λ (1/s), None: from the rate and the loop delay (``gain_per_frame``, ``delay_margin``, module
-    docstring "Gain"); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step in (0, 2);
-    ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
+    docstring "Gain"); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step
+    in (0, 2); ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
     ``dt`` (s) = 1 / loop rate; ``excite_s`` (s) of excitation (≥ 2 frames per joint);
     ``excite_amplitude`` (rad/s); ``converge_px`` threshold on ‖e‖ (px, whole vector);
     ``rearm_factor``/``rearm_s`` leave "converged" after rearm_s seconds above rearm_factor·converge_px;
-    ``min_excitation`` the update needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt; ``stall_s``/``stall_px``
-    re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s seconds (0: never);
-    ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase "hold") until a
-    new goal; ``seed`` the excitation's signs.
+    ``min_excitation`` the update needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt;
+    ``stall_s``/``stall_px`` re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s
+    seconds (0: never); ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase
+    "hold") until a new goal; ``seed`` the excitation's signs.
 
     Timing (module docstring, "Stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
     interval, when :meth:`AdaptiveIBVS.step` gets times) or "dt" (Δq = q̇·dt always); ``delay_s`` the
