@@ -122,6 +122,8 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
                                   checkpoint_every=1000, threads=2),
     # the committed weights: about 40 minutes on this 2-core CPU
     "cpu": InpainterTrainConfig(),
+    # the cpu recipe at half width from the second stage on: about 1.9x faster to run, 36 min to train here
+    "cpu-half": InpainterTrainConfig(name="cpu-half", widths=(4, 8, 16, 32, 48, 48, 48, 48), bottleneck=48),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
                                   critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,
@@ -477,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
                        "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
                        several=True)
-    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), paper, or smoke")
+    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), cpu-half, paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
