@@ -572,6 +572,19 @@ def test_delay_compensation_removes_the_overshoot_of_a_slow_arm() -> None:
     assert overshoot[True] <= 0.5 < overshoot[False], overshoot
 
 
+def test_fitted_marks_the_one_step_that_ends_each_excitation() -> None:
+    s = ServoSettings(excite_s=0.6)
+    ctrl = AdaptiveIBVS(3, 6, s)
+    j = np.random.default_rng(1).normal(0, 200, (6, 3))
+    ctrl.set_goal(j @ np.array([0.1, -0.1, 0.05]) + 100.0)
+    q, steps = np.zeros(3), []
+    for _ in range(20):
+        steps.append(ctrl.step(j @ q + 100.0))
+        q = q + s.dt * steps[-1].qdot
+    first_servo = next(i for i, st in enumerate(steps) if st.phase != "excite")
+    assert [i for i, st in enumerate(steps) if st.fitted] == [first_servo] == [s.excite_steps]
+
+
 def test_the_default_gain_follows_the_rate_and_backs_off_for_a_slow_loop() -> None:
     """λ = min(0.2/Δt, 0.5/L̂): 2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz before a delay is known; the 270 ms loop above
     fits L̂ = 0.27 s and gets λ = 1.85 s⁻¹, which with the predictor does not overshoot; a grid too short for

@@ -302,8 +302,8 @@ class ServoSettings:
 class ServoStep:
     """One control step: command ``qdot`` (N,) rad/s, ``phase``, ``error`` e = p − p* (2K,),
     ``error_px`` = ‖e‖, ``cond`` = κ(Ĵ) (inf before Ĵ exists), ``updated`` whether Ĵ was adapted,
-    ``saturated`` whether q̇ was scaled down to q̇_max, ``reason`` why the servo holds (phase "hold"
-    only, else empty)."""
+    ``fitted`` whether this step ended an excitation (L̂ and Ĵ fitted afresh), ``saturated`` whether q̇
+    was scaled down to q̇_max, ``reason`` why the servo holds (phase "hold" only, else empty)."""
 
     qdot: np.ndarray
     phase: str
@@ -313,6 +313,7 @@ class ServoStep:
     updated: bool = False
     saturated: bool = False
     reason: str = ""
+    fitted: bool = False
 
 
 def damped_pinv(j: np.ndarray, mu: float) -> np.ndarray:
@@ -557,9 +558,10 @@ class AdaptiveIBVS:
         self._c_prev = c
         e = p - self._goal
         err = float(np.linalg.norm(e))
-        updated = saturated = False
+        updated = saturated = fitted = False
         if self._exciting and self._excite_i >= s.excite_steps:
             self._fit_initial()
+            fitted = not self._exciting
         if not self._exciting and not self._hold_reason:   # a hold is left only by set_goal or reset
             updated = self._adapt() if new_pair else False
             self._above = self._above + 1 if self._converged and err > s.rearm_factor * s.converge_px else 0
@@ -597,7 +599,7 @@ class AdaptiveIBVS:
         if s.timing == "stamps" and t_now is not None:
             self._record(float(t_now), qdot)
         return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e, error_px=err, cond=self.cond,
-                         updated=updated, saturated=saturated, reason=self._hold_reason)
+                         updated=updated, saturated=saturated, reason=self._hold_reason, fitted=fitted)
 
     def _fit_delay(self, dq: np.ndarray, dp: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """L̂ = argmin_L min_Ĵ ‖ΔQ(L) Ĵᵀ − ΔP‖ over the timed excitation pairs (untimed pairs keep their
@@ -616,10 +618,10 @@ class AdaptiveIBVS:
         full = np.linalg.matrix_rank(cands) == self.n_joints
         if not full.any():
             return None
-        fits = cands[full] @ (np.linalg.pinv(cands[full]) @ dp)                              # ΔQ(L) Ĵ(L)ᵀ
-        res = np.linalg.norm(fits - dp, axis=(1, 2))
+        cands, delays = cands[full], delays[full]
+        res = np.linalg.norm(cands @ (np.linalg.pinv(cands) @ dp) - dp, axis=(1, 2))   # ‖ΔQ(L) Ĵ(L)ᵀ − ΔP‖
         best = int(np.flatnonzero(res <= res.min() + 1e-12)[0])   # the shortest delay among equal fits
-        self._delay, dq = float(delays[full][best]), cands[full][best]
+        self._delay, dq = float(delays[best]), cands[best]
         steady = np.array(self._excite_steady, bool)
         kappa = m - self._delay
         for i in np.flatnonzero(timed):   # one command in force over [a − Δt, b]: no change sent in it

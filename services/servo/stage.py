@@ -88,7 +88,6 @@ class ServoStage:
         self._measured_at = np.full(len(self.profile.control), -np.inf)  # monotonic s of each control kp
         self._holding = False
         self._ibvs_reason = ""   # the control law's own hold (an unreachable goal), as last logged
-        self._phase = "excite"   # the control law's phase at the last step (a fit ends an excitation)
         self._last_error_px = 0.0
 
     def on_goal(self, service: Service, kp: Keypoints) -> None:
@@ -131,13 +130,12 @@ class ServoStage:
             self._fallbacks_seen = self.ibvs.stamp_fallbacks
             service.limited.warn("stamps", f"frame {kp.seq}: capture stamp missing or out of order; timed by its "
                                            f"receive time ({self._fallbacks_seen} so far)")
-        if step.phase != "excite" and self._phase == "excite":
+        if step.fitted:
             service.log.info("Ĵ fitted: loop delay L̂ = %.0f ms, κ(Ĵ) = %.1f, gain λ = %.2f 1/s",
                              1e3 * self.ibvs.delay_s, step.cond, self.ibvs.gain)
             if self.ibvs.delay_at_bound:
                 service.log.warning("the loop delay fit reached --max-delay-s (%g s): the loop is slower than "
                                     "that; raise --max-delay-s", self.settings.max_delay_s)
-        self._phase = step.phase
         if step.reason and step.reason != self._ibvs_reason:
             service.log.warning("hold: %s", step.reason)
         self._ibvs_reason = step.reason
