@@ -58,7 +58,10 @@ def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net):
     pipe.wait_ready(session)
     tap = Tap(session, keys.DEFAULT_RIG, [keys.TRACK_KEYPOINTS])
     time.sleep(0.5)  # let the new subscriptions propagate, so the first replayed frame is not lost in routing
-    sent = replay(session, run_dir / "session.mcap", rate=1.0, pattern="camera/image")
+    # Half speed: the stages keep only the newest frame, and a recording's first frames can come 3 ms apart
+    # (the camera catching up after a slow first render), so at full speed one slow first frame on a loaded
+    # host drops the next by design. The track's time comes from the stamps, so its output is the same.
+    sent = replay(session, run_dir / "session.mcap", rate=0.5, pattern="camera/image")
     assert sent > 20
     time.sleep(1.0)
     recorded = {}
