@@ -40,12 +40,20 @@ def now_ns() -> int:
 SEQ_RESTART_GAP = 100
 
 
-def camera_restarted(seq: int, last_seq: int) -> bool:
-    """Whether ``seq`` starts a new stream: it lies ``SEQ_RESTART_GAP`` or more frames below ``last_seq``.
+def camera_restarted(seq: int, last_seq: int, capture_ns: int | None = None,
+                     last_capture_ns: int | None = None) -> bool:
+    """Whether a frame ``seq`` (captured at ``capture_ns``) starts a new stream after ``last_seq``.
 
-    A restarted camera counts from 0 again; a smaller step back is a late or repeated frame of the same stream.
+    A restarted camera counts from 0 again. A step back in ``seq`` is a restart when it is ``SEQ_RESTART_GAP``
+    or more frames, or when the frame was captured after the last one: a late or repeated frame of the same
+    stream was captured before it (one camera, one clock). A replayed recording's stamps start over with its
+    seq, so a replay that loops is told by the gap alone.
     """
-    return seq <= last_seq - SEQ_RESTART_GAP
+    if seq > last_seq:
+        return False
+    if seq <= last_seq - SEQ_RESTART_GAP:
+        return True
+    return capture_ns is not None and last_capture_ns is not None and capture_ns > last_capture_ns
 
 
 def encode_array(a: np.ndarray) -> dict[str, Any]:

@@ -171,3 +171,20 @@ def test_goal_frames_do_not_touch_the_live_frame_order():
     goals.offer_raw(_reading(1_800_000_000_000), now=0.0)
     assert goals.take_inpainted(_f(1_800_000_000_000, "goal+inpainted"))
     assert live.take_inpainted(_f(51), now=0.1)
+
+
+def _at(seq: int, capture_s: float) -> Frame:
+    return Frame(seq=seq, stamps={"capture": int(capture_s * 1e9)}, image=np.zeros((2, 2, 3), np.uint8))
+
+
+def test_a_camera_restarted_within_the_seq_gap_is_told_by_its_capture_stamps():
+    """The bench's rate ladder restarts the camera 65 frames in: its new frames step back in seq (within
+    SEQ_RESTART_GAP) but were captured later, so they start a new stream; a late frame was captured earlier."""
+    sel = InputSelector(0.5)
+    assert sel.take_inpainted(_at(65, 6.5), now=0.0)
+    assert not sel.take_inpainted(_at(60, 6.0), now=0.1)                  # late: captured before frame 65
+    assert not sel.take_inpainted(_at(65, 6.5), now=0.1)                  # repeated
+    assert sel.take_inpainted(_at(1, 8.0), now=0.2)                       # restarted: captured after it
+    assert sel.take_inpainted(_at(2, 8.05), now=0.3)
+    sel.offer_raw(_at(1, 8.0))
+    assert sel.due_raw(1.0) is None                                       # raw 1 was already detected

@@ -10,12 +10,14 @@ from hypothesis import strategies as st
 
 from common.messages import (
     KP_GATED,
+    SEQ_RESTART_GAP,
     Frame,
     JointCommand,
     JointState,
     Keypoints,
     MessageError,
     ServoStatus,
+    camera_restarted,
     decode_any,
     encode_array,
 )
@@ -168,3 +170,13 @@ def test_servo_status_reason_round_trips_and_is_checked():
         obj["reason"] = bad
         with pytest.raises(MessageError, match="reason"):
             ServoStatus.decode(msgpack.packb(obj))
+
+
+def test_a_restart_is_a_step_back_in_seq_of_the_gap_or_one_captured_after_the_last_frame():
+    assert not camera_restarted(11, 10) and not camera_restarted(11, 10, 1, 2)     # forward is never a restart
+    assert camera_restarted(0, SEQ_RESTART_GAP) and camera_restarted(0, SEQ_RESTART_GAP, 1, 2)   # the gap alone
+    assert not camera_restarted(5, 60)                                             # no stamps: late, within the gap
+    assert camera_restarted(5, 60, capture_ns=2_000, last_capture_ns=1_000)        # captured later: restarted
+    assert not camera_restarted(5, 60, capture_ns=500, last_capture_ns=1_000)      # captured earlier: late
+    assert not camera_restarted(60, 60, capture_ns=1_000, last_capture_ns=1_000)   # repeated
+    assert not camera_restarted(5, 60, capture_ns=2_000, last_capture_ns=None)     # one stamp missing

@@ -261,6 +261,20 @@ def test_the_track_stage_predicts_over_the_capture_interval_and_counts_bad_stamp
     assert stage.stamp_fallbacks == 2
 
 
+def test_the_track_stage_starts_over_when_the_camera_restarts_within_the_seq_gap() -> None:
+    """A camera restarted 40 frames in steps back in seq by less than SEQ_RESTART_GAP, but its frames were
+    captured later: the tracker starts over (its first frame is a first detection), no stamp fallback."""
+    stage = TrackStage(TrackServiceSettings(profile="planar3", dt=PERIOD_S))
+    xy = np.array([[100.0 + 10 * j, 200.0] for j in range(5)])
+    for i in range(40):
+        stage.process(Keypoints(seq=i + 1, stamps={"capture": int(i * PERIOD_S * 1e9)}, kind="detect",
+                                xy=xy + [3.0 * i, 0.0]))
+    moved = xy + [300.0, 50.0]                      # far from the old track: its gate would reject it
+    out = stage.process(Keypoints(seq=1, stamps={"capture": int(45 * PERIOD_S * 1e9)}, kind="detect", xy=moved))
+    np.testing.assert_allclose(out.xy, moved)
+    assert out.visible.all() and stage.stamp_fallbacks == 0
+
+
 @pytest.mark.parametrize("seed", range(1, 6))
 def test_a_laggy_arm_converges_without_overshoot(seed: int) -> None:
     """30 ms command latency and a 60 ms first-order velocity lag (tests/drivers/laggy.py's arm, in process):

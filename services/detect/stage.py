@@ -83,6 +83,7 @@ class InputSelector:
         self.fallback_s = fallback_s
         self._inpaint_at = -float("inf")
         self._last_seq = -1
+        self._last_capture: int | None = None   # the capture stamp of the last frame handed out
         self.pending: Frame | None = None
         self.fallbacks = 0            # times detect switched to raw frames
         self.using_raw = False
@@ -107,9 +108,11 @@ class InputSelector:
         return frame
 
     def _newer(self, frame: Frame) -> bool:
-        if frame.seq <= self._last_seq and not camera_restarted(frame.seq, self._last_seq):  # late or repeated
+        capture = frame.stamps.get("capture")
+        if frame.seq <= self._last_seq and not camera_restarted(frame.seq, self._last_seq, capture,
+                                                                self._last_capture):  # late or repeated
             return False
-        self._last_seq = frame.seq
+        self._last_seq, self._last_capture = frame.seq, capture
         return True
 
 

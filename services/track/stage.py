@@ -49,7 +49,7 @@ class TrackStage:
             raise MessageError(f"{len(kp.xy)} keypoints, profile {self.settings.profile} has {self.n_keypoints}")
         capture = kp.stamps.get("capture")
         dt = None
-        if camera_restarted(kp.seq, self._last_seq) or self._last_seq < 0:  # a new stream: start over
+        if camera_restarted(kp.seq, self._last_seq, capture, self._last_capture) or self._last_seq < 0:  # new stream
             if self._last_seq >= 0:
                 self.tracker.reset()
         else:
