@@ -1,7 +1,7 @@
 """Where weight files are found: one search order for every model that a default uses.
 
 A weights file has a *name* relative to a models folder (``panda-3j5kp/detector.pt``,
-``occlusion_inpainter.pt``). It is looked for, in this order:
+``occlusion_inpainter_half.pt``). It is looked for, in this order:
 
 1. an explicit path (``--model``/``--inpainter``); when one is given it is the only place looked at;
 2. ``$KEYSERVO_MODELS/<name>``, when the environment variable names a folder;
@@ -24,7 +24,8 @@ ENV = "KEYSERVO_MODELS"
 PACKAGE = "keyservo_models"
 SOURCES = ("explicit", ENV, "package")
 
-OCCLUSION_INPAINTER = "occlusion_inpainter.pt"
+OCCLUSION_INPAINTER = "occlusion_inpainter_half.pt"   # the default: half width, sustains 20 Hz (its model card)
+OCCLUSION_INPAINTER_FULL = "occlusion_inpainter.pt"   # the full-width one (--inpainter models/occlusion_inpainter.pt)
 MARKER_INPAINTER = "marker_inpainter.pt"
 
 

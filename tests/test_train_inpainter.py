@@ -176,16 +176,19 @@ def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
     assert words in err and err.count("\n") == 1 and err.startswith("keyservo train inpainter: error:")
 
 
-def test_the_committed_inpainter_and_its_card_match():
-    """models/occlusion_inpainter.pt loads, says which configuration made it, and its card quotes the command."""
-    from services.inpaint.attention_unet import load_generator
+def test_the_committed_inpainters_and_their_cards_match():
+    """The default (half width) and the full-width inpainter load, say which configuration made them, and their
+    cards quote the command that makes them."""
+    from common.model_paths import OCCLUSION_INPAINTER_FULL, resolve
     from services.inpaint.inpainter import DEFAULT_INPAINTER
 
-    assert DEFAULT_INPAINTER.is_file(), "commit models/occlusion_inpainter.pt (keyservo train inpainter)"
-    model, meta = load_generator(DEFAULT_INPAINTER)
-    assert meta["train_config"]["name"] == "cpu"
-    assert len(model.encoder) == 8 and len(model.gates) == 8 and len(model.decoder) == 8
-    card = DEFAULT_INPAINTER.with_suffix(".md").read_text()
-    assert "**Configuration: `cpu`**" in card and meta["command"] in card and "wall time" in card
-    assert meta["command"].startswith("keyservo train inpainter --data")
-    assert DEFAULT_INPAINTER.stat().st_size < 5 * 2**20
+    assert DEFAULT_INPAINTER.name == "occlusion_inpainter_half.pt"
+    for path, config in ((DEFAULT_INPAINTER, "cpu-half"), (resolve(OCCLUSION_INPAINTER_FULL), "cpu")):
+        model, meta = load_generator(path)
+        assert meta["train_config"]["name"] == config
+        assert tuple(meta["train_config"]["widths"]) == CONFIGS[config].widths == model.config.widths
+        assert len(model.encoder) == 8 and len(model.gates) == 8 and len(model.decoder) == 8
+        card = path.with_suffix(".md").read_text()
+        assert f"**Configuration: `{config}`**" in card and "wall time" in card
+        assert f"keyservo train inpainter {'--config cpu-half ' if config == 'cpu-half' else ''}--data" in card
+        assert path.stat().st_size < 5 * 2**20

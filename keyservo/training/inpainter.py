@@ -120,9 +120,10 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
     "paper": InpainterTrainConfig(name="paper", widths=(32, 64, 128, 256, 512, 512, 512, 512), bottleneck=512,
                                   critic_widths=(64, 128, 256, 512, 512), steps=100_000, l1_steps=0,
                                   checkpoint_every=1000, threads=2),
-    # the committed weights: about 40 minutes on this 2-core CPU
+    # models/occlusion_inpainter.pt, the full width: about 40 minutes on this 2-core CPU
     "cpu": InpainterTrainConfig(),
-    # the cpu recipe at half width from the second stage on: about 1.9x faster to run, 36 min to train here
+    # the default weights: the cpu recipe at half width from the second stage on, about 1.9x faster to run
+    # (36 min to train here)
     "cpu-half": InpainterTrainConfig(name="cpu-half", widths=(4, 8, 16, 32, 48, 48, 48, 48), bottleneck=48),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
@@ -479,7 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
                        "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
                        several=True)
-    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu", help="cpu (default), cpu-half, paper, or smoke")
+    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-half",
+                   help="cpu-half (default: the default weights), cpu (full width), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
