@@ -190,5 +190,5 @@ def test_the_committed_inpainters_and_their_cards_match():
         assert len(model.encoder) == 8 and len(model.gates) == 8 and len(model.decoder) == 8
         card = path.with_suffix(".md").read_text()
         assert f"**Configuration: `{config}`**" in card and "wall time" in card
-        assert f"keyservo train inpainter {'--config cpu-half ' if config == 'cpu-half' else ''}--data" in card
+        assert f"keyservo train inpainter --config {config} --data" in card
         assert path.stat().st_size < 5 * 2**20
