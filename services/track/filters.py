@@ -21,11 +21,12 @@ elapsed time with ``max_coast_s``. A stamp that is missing, not after the previo
 than ``stamp_tolerance``× from n_seq·dt (n_seq the ``seq`` step) is replaced by n_seq·dt and counted
 (:func:`frame_interval`; the track stage does this). With h = dt every rule is the fixed-rate one.
 
-Three filters share that model: ``ukf`` (default; filterpy ``UnscentedKalmanFilter`` with
-``MerweScaledSigmaPoints``), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman
-filter whose Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is
-linear the three agree to rounding; the UKF is the paper's choice and the default. A fourth mode,
-``hold``, has no model (below).
+Three filters share that model: ``ukf`` (default; :class:`services.track.ukf.UnscentedFilter`, the math
+of filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints``, vectorised over the sigma
+points), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman filter whose
+Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is linear the
+three agree to rounding; the UKF is the paper's choice and the default. A fourth mode, ``hold``, has no
+model (below).
 
 A detection counts when it is flagged visible, finite and confident, c ≥ ``min_confidence`` (every
 mode; an unknown, NaN confidence counts only when ``min_confidence`` is 0). Any other detection is
@@ -125,10 +126,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
 from common.checks import InvalidTimestep, check_timestep, finite_number, positive_number  # noqa: F401 (one of its errors)
 from common.messages import KP_GATED, KP_MEASURED, KP_MISSING, KP_PREDICTED
+from services.track.ukf import UnscentedFilter
 
 KALMAN_FILTERS = ("ukf", "kf", "ekf")
 FILTERS = (*KALMAN_FILTERS, "hold")
@@ -254,7 +256,7 @@ def transition_matrix(dt: float) -> np.ndarray:
 
 
 def transition(s: np.ndarray, dt: float) -> np.ndarray:
-    """f(s, Δt): the constant-acceleration step, written out as in the paper."""
+    """f(s, Δt): the constant-acceleration step, written out as in the paper (s (6,), or (6, N): one state a column)."""
     x, y, vx, vy, ax, ay = s
     return np.array([x + vx * dt + 0.5 * ax * dt * dt, y + vy * dt + 0.5 * ay * dt * dt,
                      vx + ax * dt, vy + ay * dt, ax, ay])
@@ -264,7 +266,7 @@ MEASUREMENT_MATRIX = np.hstack([np.eye(DIM_Z), np.zeros((DIM_Z, DIM_X - DIM_Z))]
 
 
 def measurement(s: np.ndarray) -> np.ndarray:
-    """h(s) = [x, y, vx, vy]."""
+    """h(s) = [x, y, vx, vy] (s (6,), or (6, N): one state a column)."""
     return np.asarray(s)[:DIM_Z].copy()
 
 
@@ -283,8 +285,8 @@ class KeypointFilter:
         dt = settings.dt
         f: Any
         if self.kind == "ukf":
-            pts = MerweScaledSigmaPoints(DIM_X, alpha=settings.alpha, beta=settings.beta, kappa=settings.kappa)
-            f = UnscentedKalmanFilter(DIM_X, DIM_Z, dt, hx=measurement, fx=transition, points=pts)
+            f = UnscentedFilter(DIM_X, DIM_Z, fx=transition, hx=measurement,
+                                alpha=settings.alpha, beta=settings.beta, kappa=settings.kappa)
         elif self.kind == "kf":
             f = KalmanFilter(dim_x=DIM_X, dim_z=DIM_Z)
             f.F, f.H = transition_matrix(dt), MEASUREMENT_MATRIX.copy()
