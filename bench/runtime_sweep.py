@@ -1,7 +1,8 @@
 """Per-network latency and accuracy parity of each inference runtime, eager torch in the same run.
 
     python bench/runtime_sweep.py [--profile panda-3j5kp] [--calls 30] [--threads 1] [--frames 100]
-                                  [--inpaint-frames 24] [--runtimes torch,onnx,openvino,openvino-bf16] [--json]
+                                  [--inpaint-frames 24] [--runtimes torch,onnx,openvino,openvino-bf16]
+                                  [--detector PATH] [--inpainter PATH] [--json]
 
 Latency: the detector and the occlusion inpainter, each built once per runtime as its service builds it
 (:class:`services.detect.learned.LearnedBackend`, :class:`services.inpaint.inpainter.OcclusionInpainter`),
@@ -29,6 +30,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -91,9 +93,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     k = len(get_profile(args.profile).markers)
     with torch_threads(args.threads):
         t0 = time.perf_counter()
-        dets = {r: LearnedBackend(k, default_model_path(args.profile), LearnedSettings(runtime=r, threads=args.threads))
+        det_path = args.detector or default_model_path(args.profile)
+        dets = {r: LearnedBackend(k, det_path, LearnedSettings(runtime=r, threads=args.threads)) for r in runtimes}
+        inps = {r: OcclusionInpainter(args.inpainter or None, InpainterSettings(runtime=r, threads=args.threads))
                 for r in runtimes}
-        inps = {r: OcclusionInpainter(None, InpainterSettings(runtime=r, threads=args.threads)) for r in runtimes}
         startup_s = time.perf_counter() - t0
         ran = {"detector": {r: d.runtime for r, d in dets.items()},
                "inpainter": {r: i.runtime for r, i in inps.items()}}
@@ -135,7 +138,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         ii["passes"] = ii["psnr_drop_db"] <= PSNR_DROP_DB and ran["inpainter"][r] == r
     best = {net: min((r for r in runtimes if table[r]["passes"]), key=lambda r: latency[f"{net} net"][r]["p50"])
             for net, table in (("detector", detector), ("inpainter", inpainter))}
-    return {"profile": args.profile, "threads": args.threads, "calls": args.calls, "frames": args.frames,
+    return {"profile": args.profile, "detector_weights": Path(det_path).name,
+            "inpainter_weights": inps["torch"].weights.name, "threads": args.threads, "calls": args.calls,
+            "frames": args.frames,
             "inpaint_frames": args.inpaint_frames, "startup_s": startup_s, "ran": ran, "latency_ms": latency,
             "detector": detector, "inpainter": inpainter, "inpainter_input_psnr_db": input_psnr,
             "fastest_passing": best, "load_avg": os.getloadavg()[0]}
@@ -144,7 +149,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def format_report(r: dict[str, Any]) -> str:
     runtimes = list(r["detector"])
     lines = [f"runtime sweep: {r['profile']}, {r['threads']} thread(s), median (p95) of {r['calls']} interleaved calls "
-             f"on one 480x480 frame, load average {r['load_avg']:.1f} at the end", "",
+             f"on one 480x480 frame, load average {r['load_avg']:.1f} at the end",
+             f"weights: {r['detector_weights']}, {r['inpainter_weights']}", "",
              "| ms | " + " | ".join(runtimes) + " |", "|---|" + "---:|" * len(runtimes)]
     for name, row in r["latency_ms"].items():
         base = row["torch"]["p50"]
@@ -184,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=100, help="detector evaluation frames")
     p.add_argument("--inpaint-frames", type=int, default=24, help="occluded renders for the inpainter's PSNR")
     p.add_argument("--runtimes", default=",".join(RUNTIMES), help=f"comma-separated, of {', '.join(RUNTIMES)}")
+    p.add_argument("--detector", default="", metavar="PATH", help="detector weights (default: the profile's)")
+    p.add_argument("--inpainter", default="", metavar="PATH", help="occlusion inpainter weights (default: the default)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:

@@ -64,6 +64,29 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
+def set_process_threads(n: int) -> None:
+    """Set the process-wide thread pools of torch and OpenCV to ``n`` threads (a service's start-up, once).
+
+    On a shared 2-core host a second thread costs more than it gains: a parallel op waits at its barrier for
+    whole scheduler slices whenever another process holds the other core. OpenCV's pool (its resizes and
+    blurs) defaults to every core: the per-frame ``cv2.INTER_AREA`` resize of 480² to 256² took 2.0 ms with
+    2 threads against 1.3 ms with 1 on the idle 2-core VM (``bench/stage_breakdown.py --threads 2`` and 1).
+    """
+    import cv2
+    import torch
+
+    torch.set_num_threads(n)
+    cv2.setNumThreads(n)
+
+
+def process_threads() -> str:
+    """The process's thread pools as a service logs them: ``"torch N, OpenCV M"``."""
+    import cv2
+    import torch
+
+    return f"torch {torch.get_num_threads()}, OpenCV {cv2.getNumThreads()}"
+
+
 class Net(Protocol):
     """``net(*inputs) -> outputs``: numpy arrays in, a tuple of numpy arrays out; ``runtime`` names what runs."""
 

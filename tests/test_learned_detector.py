@@ -51,10 +51,27 @@ def test_decode_recovers_a_subcell_peak_from_consistent_offsets():
     jj, ii = torch.meshgrid(torch.arange(w).float(), torch.arange(h).float(), indexing="xy")
     logits = torch.stack([-((jj - x) ** 2 + (ii - y) ** 2) for x, y in truth])[None]
     offsets = torch.stack([t for x, y in truth for t in (x - jj, y - ii)])[None]
-    cells, conf = decode(logits, offsets)
-    np.testing.assert_allclose(cells[0].numpy(), truth.numpy(), atol=1e-5)
+    cells, conf = decode(logits.numpy(), offsets.numpy())
+    np.testing.assert_allclose(cells[0], truth.numpy(), atol=1e-5)
     peak = torch.sigmoid(logits.amax(dim=(-1, -2)))
-    np.testing.assert_allclose(conf.numpy(), peak.numpy(), atol=1e-6)
+    np.testing.assert_allclose(conf, peak.numpy(), atol=1e-6)
+
+
+def test_decode_weights_the_votes_of_the_3x3_cells_around_the_peak_by_their_heat():
+    """A peak on the grid's edge (the 3x3 clipped) and uneven heat: cx = Σ H_n (j_n + ox_n) / Σ H_n."""
+    logits = np.full((1, 1, 4, 5), -20.0, np.float32)
+    logits[0, 0, 0, 4] = 2.0                                      # the peak, in a corner
+    logits[0, 0, 1, 3] = 0.0                                      # one neighbour, H = 0.5
+    offsets = np.zeros((1, 2, 4, 5), np.float32)
+    offsets[0, 0, 0, 4], offsets[0, 1, 1, 3] = 0.25, -0.5
+    cells, conf = decode(logits, offsets)
+    h = 1 / (1 + np.exp(-np.array([2.0, 0.0, -20.0])))
+    # the clipped 3x3 repeats the edge cells: (0, 4) counts 4 times, (1, 4) twice, (0, 3) twice, (1, 3) once
+    wts = np.array([4 * h[0], 2 * h[2], 2 * h[2], h[1]])
+    vx = np.array([4.25, 4.0, 3.0, 3.0])
+    vy = np.array([0.0, 1.0, 0.0, 0.5])
+    np.testing.assert_allclose(cells[0, 0], [wts @ vx / wts.sum(), wts @ vy / wts.sum()], rtol=1e-6)
+    np.testing.assert_allclose(conf[0, 0], h[0], rtol=1e-6)
 
 
 def test_heatmap_model_output_shapes_and_macs():

@@ -289,5 +289,9 @@ def test_detect_and_inpaint_services_run_on_their_default_runtimes(rig_net, fram
     assert kp.visible.sum() >= 4
     assert np.linalg.norm(kp.xy[kp.visible] - truth[kp.visible], axis=1).max() < 5.0
     pipe.stop()
-    assert f"runtime {DETECTOR_RUNTIME} (asked: {DETECTOR_RUNTIME})" in (tmp_path / "detect.log").read_text()
-    assert f"runtime {INPAINTER_RUNTIME} (asked: {INPAINTER_RUNTIME})" in (tmp_path / "inpaint.log").read_text()
+    detect_log, inpaint_log = (tmp_path / "detect.log").read_text(), (tmp_path / "inpaint.log").read_text()
+    assert f"runtime {DETECTOR_RUNTIME} (asked: {DETECTOR_RUNTIME})" in detect_log
+    assert f"runtime {INPAINTER_RUNTIME} (asked: {INPAINTER_RUNTIME})" in inpaint_log
+    # one thread in every pool of each process (OpenCV's own default is every core: its resizes would wait at
+    # their barrier whenever another process holds the other core)
+    assert "process: torch 1, OpenCV 1" in detect_log and "process: torch 1, OpenCV 1" in inpaint_log

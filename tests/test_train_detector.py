@@ -227,9 +227,9 @@ def test_targets_decode_back_to_the_labels():
     jj, ii = torch.meshgrid(torch.arange(g).float(), torch.arange(g).float(), indexing="xy")
     offsets = torch.stack([t for c in centre[0] for t in (c[0] - jj, c[1] - ii)])[None]
     logits = torch.logit(heat.clamp(1e-6, 1 - 1e-6))
-    cells, _ = decode(logits, offsets)
+    cells, _ = decode(logits.numpy(), offsets.numpy())
     from services.detect.learned import cells_to_frame
-    np.testing.assert_allclose(cells_to_frame(cells[0, :2].double().numpy(), cfg, wh), xy[0, :2], atol=1e-3)
+    np.testing.assert_allclose(cells_to_frame(cells[0, :2], cfg, wh), xy[0, :2], atol=1e-3)
 
 
 def test_missing_model_or_data_is_a_one_line_error(capsys, tmp_path):

@@ -52,7 +52,8 @@ class BenchSettings:
     json: bool = False
     secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
     runtime: str = ""             # torch, onnx, openvino, openvino-bf16 for detect and inpaint; "": each default
-    inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_half.pt
+    model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
+    inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
 
     def __post_init__(self) -> None:
@@ -113,7 +114,7 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
     """``secure``: a secure folder; every stage is then a TLS client of a router with its policy."""
     up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
                     background=b.background, camera_offset=b.camera_offset, camera_hz=b.rate_hz, seed=0, quiet=True,
-                    runtime=b.runtime, inpainter=b.inpainter)
+                    runtime=b.runtime, model=b.model, inpainter=b.inpainter)
     network = LocalNetwork(hub_port=free_port(), secure=secure)
     col = Collector()
     with HubRouter(network), open_session(network.launcher()) as session, \
@@ -136,7 +137,7 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
         ordered = [commands[k] for k in sorted(commands)]
         third = max(1, len(ordered) // 3)
         result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "runtime": b.runtime or "default",
-                  "occluder": b.occluder,
+                  "model": b.model or "default", "inpainter": b.inpainter or "default", "occluder": b.occluder,
                   "background": b.background, "camera_offset": b.camera_offset, "rate_hz": b.rate_hz,
                   "frames": len(frames), "dropped_frames": len(frames - set(commands)),
                   "latency_ms": latency_ms(ordered),

@@ -203,8 +203,8 @@ def batch_loss(net: HeatmapModel, batch: np.ndarray, labels: np.ndarray, known: 
     lh = focal_loss(logits, heat, mask.float(), present.sum().float())
     lo = offset_loss(offsets, centre, near, present)
     with torch.no_grad():
-        cells, _ = decode(logits.detach(), offsets.detach())
-        err = np.linalg.norm(cells_to_frame(cells.double().numpy(), config, image_wh) - labels, axis=-1)
+        cells, _ = decode(logits.detach().numpy(), offsets.detach().numpy())
+        err = np.linalg.norm(cells_to_frame(cells, config, image_wh) - labels, axis=-1)
         pres = present.numpy()
     return lh + offset_weight * lo, lh.item(), lo.item(), err[pres]
 

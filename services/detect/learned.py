@@ -211,29 +211,28 @@ def cells_to_frame(c: np.ndarray, config: ModelConfig, image_wh: tuple[int, int]
     return plan_views(image_wh, config.input_size, "letterbox")[0].cells_to_frame(c, config.stride)
 
 
-def decode(logits: torch.Tensor, offsets: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def decode(logits: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel peaks: (B, K, h, w) logits, (B, 2K, h, w) offsets → cells (B, K, 2) as (cx, cy), confidence (B, K).
 
     See :class:`HeatmapModel`: the H-weighted mean of the 3x3 votes (j_n + ox_n, i_n + oy_n) around the
-    argmax, H = σ(logits); confidence = H at the argmax.
+    argmax, H = σ(logits); confidence = H at the argmax. σ is monotonic, so the argmax is taken on the
+    logits and σ is evaluated on the 9 cells only (numpy: a frame's decode costs tens of µs).
     """
+    logits, offsets = np.asarray(logits), np.asarray(offsets)
     b, k, h, w = logits.shape
-    heat = torch.sigmoid(logits)
-    flat = heat.reshape(b, k, h * w)
-    conf, idx = flat.max(dim=-1)
-    pi, pj = idx // w, idx % w
-    d = torch.arange(-1, 2, device=logits.device)
-    ii = (pi[..., None, None] + d[:, None]).clamp(0, h - 1)                 # (B, K, 3, 1)
-    jj = (pj[..., None, None] + d[None, :]).clamp(0, w - 1)                 # (B, K, 1, 3)
-    lin = (ii * w + jj).reshape(b, k, 9)
-    wts = flat.gather(-1, lin)
+    flat = logits.reshape(b, k, h * w)
+    idx = flat.argmax(axis=-1)
+    d = np.arange(-1, 2)
+    ii = np.clip((idx // w)[..., None, None] + d[:, None], 0, h - 1)         # (B, K, 3, 1)
+    jj = np.clip((idx % w)[..., None, None] + d[None, :], 0, w - 1)          # (B, K, 1, 3)
+    lin = (ii * w + jj).reshape(b, k, 9)                                     # lin[..., 4] is the argmax
+    wts = 1.0 / (1.0 + np.exp(-np.take_along_axis(flat, lin, axis=-1).astype(np.float64)))
     off = offsets.reshape(b, k, 2, h * w)
-    vx = (lin % w).to(heat.dtype) + off[:, :, 0].gather(-1, lin)
-    vy = (lin // w).to(heat.dtype) + off[:, :, 1].gather(-1, lin)
-    norm = wts.sum(-1).clamp_min(1e-12)
-    cx = (wts * vx).sum(-1) / norm
-    cy = (wts * vy).sum(-1) / norm
-    return torch.stack([cx, cy], dim=-1), conf
+    vx = lin % w + np.take_along_axis(off[:, :, 0], lin, axis=-1)
+    vy = lin // w + np.take_along_axis(off[:, :, 1], lin, axis=-1)
+    norm = np.maximum(wts.sum(axis=-1), 1e-12)
+    cells = np.stack([(wts * vx).sum(axis=-1) / norm, (wts * vy).sum(axis=-1) / norm], axis=-1)
+    return cells, wts[..., 4].astype(np.float32)
 
 
 def resize_input(image_bgr: np.ndarray, size: int, pad: tuple[int, int, int] | int = 0) -> np.ndarray:
@@ -357,7 +356,7 @@ class LearnedBackend:
 
     The network runs in ``settings.runtime`` (:mod:`common.inference`: ONNX Runtime by default, about
     twice eager torch's speed on this CPU at the same accuracy; torch when the runtime cannot start, with a
-    warning; :attr:`runtime` says which) as :class:`DetectorGraph`; decoding stays in torch (a few small ops).
+    warning; :attr:`runtime` says which) as :class:`DetectorGraph`; decoding is numpy (:func:`decode`).
     The runtime gets ``settings.threads`` threads; torch's (process-wide) count is left to the process's
     entry point: the detect service sets one thread (``services.detect.__main__``). One thread is the right
     count there: the model needs ~12 ms a frame on one core, and with two threads OpenMP's barriers stall for whole
@@ -399,11 +398,9 @@ class LearnedBackend:
         scaled = resize_frame(image_bgr, views[0])
         xys, confs = [], []
         for view in views:
-            logits, offsets = self._net(np.ascontiguousarray(view.take(scaled, self._pad))[None])
-            with torch.inference_mode():
-                cells, conf = decode(torch.from_numpy(logits), torch.from_numpy(offsets))
-            xys.append(view.cells_to_frame(cells[0].double().numpy(), self.config.stride))
-            confs.append(np.clip(conf[0].numpy(), 0.0, 1.0).astype(np.float32))
+            cells, conf = decode(*self._net(np.ascontiguousarray(view.take(scaled, self._pad))[None]))
+            xys.append(view.cells_to_frame(cells[0], self.config.stride))
+            confs.append(np.clip(conf[0], 0.0, 1.0))
         if len(views) == 1:
             return xys[0], confs[0]
         return merge_views(views, np.stack(xys), np.stack(confs))

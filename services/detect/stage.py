@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 
 from common import keys
-from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime
+from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime, process_threads
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
@@ -214,8 +214,8 @@ class DetectStage:
     def attach(self, service: Service) -> None:
         """Subscribe to the rig's inputs on ``service`` and set its fallback timer (its run loop then serves them)."""
         if self.settings.backend == "learned":
-            service.log.info("learned detector: runtime %s (asked: %s), %d thread(s)", self.backend.runtime,
-                             self.settings.runtime, self.settings.threads)
+            service.log.info("learned detector: runtime %s (asked: %s), %d thread(s); process: %s",
+                             self.backend.runtime, self.settings.runtime, self.settings.threads, process_threads())
         if self.settings.input == "camera":
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))

@@ -7,11 +7,11 @@ from services.inpaint.stage import InpaintSettings, InpaintStage
 
 
 def start(settings: InpaintSettings) -> InpaintStage:
-    """Set the process's torch threads (``--threads``; process-wide, so once, here), then build the stage."""
+    """Set the process's torch and OpenCV threads (``--threads``; process-wide, so once, here), then build the stage."""
     if settings.backend == "net":
-        import torch
+        from common.inference import set_process_threads
 
-        torch.set_num_threads(settings.threads)
+        set_process_threads(settings.threads)
     return InpaintStage(settings)
 
 

@@ -1,7 +1,7 @@
 """The inpaint service: ``camera/image`` → ``inpaint/image``, occluders repainted out of the arm.
 
 Backends: ``net`` (default) runs the mask-free occlusion inpainter
-(:class:`services.inpaint.inpainter.OcclusionInpainter`; ``--model`` or the default ``occlusion_inpainter_half.pt``,
+(:class:`services.inpaint.inpainter.OcclusionInpainter`; ``--model`` or the default ``occlusion_inpainter_fast.pt``,
 found by :mod:`common.model_paths`);
 ``copy`` forwards the frame unchanged (the topology and its latency without the network).
 
@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common import keys
-from common.inference import INPAINTER_RUNTIME, RUNTIMES, check_runtime
+from common.inference import INPAINTER_RUNTIME, RUNTIMES, check_runtime, process_threads
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
 
@@ -45,7 +45,7 @@ INPAINT_POLICIES = ("always", "auto")
 @dataclass
 class InpaintSettings:
     backend: str = "net"
-    model: str = ""                # weights; default occlusion_inpainter_half.pt ($KEYSERVO_MODELS, then the package)
+    model: str = ""                # weights; default occlusion_inpainter_fast.pt ($KEYSERVO_MODELS, then the package)
     policy: str = "always"         # always, or auto: only while the detector is unsure
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
@@ -96,6 +96,11 @@ class InpaintStage:
 
             self._inpainter = OcclusionInpainter(settings.model or None, InpainterSettings(
                 device=settings.device, runtime=settings.runtime, threads=settings.threads))
+
+    @property
+    def network(self) -> OcclusionInpainter | None:
+        """The loaded inpainter (None with the ``copy`` backend)."""
+        return self._inpainter
 
     def for_rig(self) -> InpaintStage:
         """Another rig's stage: its own gate and goal state, this stage's network."""
@@ -149,9 +154,9 @@ class InpaintStage:
     def attach(self, service: Service) -> None:
         """Subscribe to the rig's inputs on ``service`` (its run loop then serves them)."""
         if self._inpainter is not None:
-            service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s)",
+            service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s); process: %s",
                              self._inpainter.runtime, self.settings.runtime, self._inpainter.settings.device,
-                             self.settings.threads)
+                             self.settings.threads, process_threads())
 
         def publish_goal(out: Frame | None) -> None:
             if out is not None:
