@@ -39,9 +39,11 @@ import numpy as np
 RUNTIMES = ("torch", "onnx", "openvino", "openvino-bf16")
 PACKAGES = MappingProxyType({"onnx": "onnxruntime", "openvino": "openvino", "openvino-bf16": "openvino"})
 # The defaults, by measurement (bench/runtime_sweep.py): the fastest runtime per network that keeps torch's
-# accuracy (the issue-14 parity bounds). Both f32; bf16 is an option for AMX hosts, not a default.
+# accuracy (the issue-14 parity bounds), on the 2-core AVX2 VM the project runs on (for the default inpainter
+# onnx takes 8.95 ms against openvino's 11.61; an AVX-512 host favoured openvino for the full width, so rerun
+# the sweep on yours). Both f32; bf16 is an option for AMX hosts, not a default.
 DETECTOR_RUNTIME = "onnx"
-INPAINTER_RUNTIME = "openvino"
+INPAINTER_RUNTIME = "onnx"
 OPSET = 18                      # the torch.export-based exporter's lowest native opset
 CACHE_ENV = "KEYSERVO_CACHE"    # folder of exported files; default $XDG_CACHE_HOME/keyservo, ~/.cache/keyservo
 LOG = logging.getLogger("keyservo.inference")

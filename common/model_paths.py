@@ -24,7 +24,8 @@ ENV = "KEYSERVO_MODELS"
 PACKAGE = "keyservo_models"
 SOURCES = ("explicit", ENV, "package")
 
-OCCLUSION_INPAINTER = "occlusion_inpainter_half.pt"   # the default: half width, sustains 20 Hz (its model card)
+OCCLUSION_INPAINTER = "occlusion_inpainter_fast.pt"   # the default: no full-resolution stage (its model card)
+OCCLUSION_INPAINTER_HALF = "occlusion_inpainter_half.pt"   # the half width, the default before it
 OCCLUSION_INPAINTER_FULL = "occlusion_inpainter.pt"   # the full-width one (--inpainter models/occlusion_inpainter.pt)
 MARKER_INPAINTER = "marker_inpainter.pt"
 

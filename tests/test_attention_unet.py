@@ -70,6 +70,31 @@ def test_eight_stages_each_gated_at_its_own_resolution(tiny: AttentionUNet) -> N
         assert skip == gated == (1, 2, side, side), k                      # e_k at S / 2^k, gated in place
 
 
+def test_a_stride_2_stem_runs_the_stages_from_half_resolution_and_paints_at_full() -> None:
+    torch.manual_seed(0)
+    model = AttentionUNet(GeneratorConfig(widths=(2,) * 7, bottleneck=2, stem=2)).eval()
+    assert len(model.encoder) == len(model.gates) == 7
+    seen: dict[int, tuple[int, ...]] = {}
+    hooks = [g.register_forward_hook(lambda m, args, out, k=k: seen.__setitem__(k, tuple(args[0].shape)))
+             for k, g in enumerate(model.gates)]
+    try:
+        with torch.no_grad():
+            out = model(_image(1))
+    finally:
+        for h in hooks:
+            h.remove()
+    assert {k: s[-1] for k, s in seen.items()} == {k: 128 >> k for k in range(7)}   # e_k at S / 2^(k+1)
+    assert out.shape == (1, 3, 256, 256)
+    assert model.out.in_channels == 2 + 3                     # the upsampled stage-1 feature and the image itself
+    # the long skip works at full resolution: at the identity start, fine detail of the input reaches the output
+    x = _image(1, seed=3)
+    with torch.no_grad():
+        model.out.weight[:, :2].zero_()
+        model.out.bias.zero_()
+        torch.testing.assert_close(model(x), torch.tanh(2.0 * x))
+    assert GeneratorConfig().stem == 1 and AttentionUNet(TINY).stem is None     # old weights files load as before
+
+
 def test_the_output_layer_sees_the_input_and_starts_near_identity() -> None:
     model = AttentionUNet(GeneratorConfig(widths=(3, 3, 3, 3, 3, 3, 3, 3), bottleneck=3))
     assert model.out.in_channels == 3 + 3
@@ -92,13 +117,16 @@ def test_attention_gate_coefficients_are_soft_masks() -> None:
 
 
 @pytest.mark.parametrize("kwargs, words", [
-    (dict(widths=(2,) * 7), "8 positive entries"),
-    (dict(widths=(2,) * 9), "8 positive entries"),
-    (dict(widths=(2, 2, 2, 0, 2, 2, 2, 2)), "8 positive entries"),
+    (dict(widths=()), "1 to 8 positive entries"),
+    (dict(widths=(2,) * 9), "1 to 8 positive entries"),
+    (dict(widths=(2, 2, 2, 0, 2, 2, 2, 2)), "1 to 8 positive entries"),
     (dict(bottleneck=0), "positive"),
     (dict(input_size=200), "multiple of 256"),
     (dict(input_size=128), "multiple of 256"),
     (dict(input_size=256.0), "multiple of 256"),
+    (dict(stem=3), "stem must be 1"),
+    (dict(stem=2), "multiple of 512"),                       # eight poolings after the stem need S ≥ 512
+    (dict(widths=(2,) * 7, stem=2, input_size=384), "multiple of 256"),
 ])
 def test_generator_config_is_validated(kwargs: dict[str, object], words: str) -> None:
     with pytest.raises(InpainterModelError, match=words):

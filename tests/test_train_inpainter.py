@@ -158,7 +158,7 @@ def test_data_folder_errors(occ_data, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs", [dict(steps=-1), dict(batch=0), dict(p_fresh=0.8, p_identity=0.5),
-                                    dict(widths=(2,) * 7), dict(input_size=200), dict(threads=0)])
+                                    dict(widths=(2,) * 9), dict(stem=2), dict(input_size=200), dict(threads=0)])
 def test_train_config_is_validated(kwargs):
     with pytest.raises(ValueError):
         InpainterTrainConfig(**kwargs)  # type: ignore[arg-type]
@@ -177,17 +177,20 @@ def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
 
 
 def test_the_committed_inpainters_and_their_cards_match():
-    """The default (half width) and the full-width inpainter load, say which configuration made them, and their
-    cards quote the command that makes them."""
-    from common.model_paths import OCCLUSION_INPAINTER_FULL, resolve
+    """The default (no full-resolution stage), the half-width and the full-width inpainter load, say which
+    configuration made them, and their cards quote the command that makes them."""
+    from common.model_paths import OCCLUSION_INPAINTER_FULL, OCCLUSION_INPAINTER_HALF, resolve
     from services.inpaint.inpainter import DEFAULT_INPAINTER
 
-    assert DEFAULT_INPAINTER.name == "occlusion_inpainter_half.pt"
-    for path, config in ((DEFAULT_INPAINTER, "cpu-half"), (resolve(OCCLUSION_INPAINTER_FULL), "cpu")):
+    assert DEFAULT_INPAINTER.name == "occlusion_inpainter_fast.pt"
+    for path, config in ((DEFAULT_INPAINTER, "cpu-fast"), (resolve(OCCLUSION_INPAINTER_HALF), "cpu-half"),
+                         (resolve(OCCLUSION_INPAINTER_FULL), "cpu")):
         model, meta = load_generator(path)
         assert meta["train_config"]["name"] == config
         assert tuple(meta["train_config"]["widths"]) == CONFIGS[config].widths == model.config.widths
-        assert len(model.encoder) == 8 and len(model.gates) == 8 and len(model.decoder) == 8
+        assert model.config.stem == CONFIGS[config].stem == meta["train_config"].get("stem", 1)
+        n = len(CONFIGS[config].widths)
+        assert len(model.encoder) == n and len(model.gates) == n and len(model.decoder) == n
         card = path.with_suffix(".md").read_text()
         assert f"**Configuration: `{config}`**" in card and "wall time" in card
         assert f"keyservo train inpainter --config {config} --data" in card

@@ -63,7 +63,7 @@ class UpSettings:
     detector: str = "aruco"
     model: str = ""               # learned detector weights; default models/<profile>/detector.pt
     inpaint: str = "auto"         # off | on | auto (see `perception`); learned detector only
-    inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_half.pt
+    inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_fast.pt
     runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
     track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH

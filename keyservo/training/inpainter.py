@@ -78,6 +78,7 @@ class InpainterTrainConfig:
     input_size: int = 256
     widths: tuple[int, ...] = GeneratorConfig().widths
     bottleneck: int = GeneratorConfig().bottleneck
+    stem: int = 1                   # 2: a stride-2 conv first, the stages at S/2 (GeneratorConfig.stem)
     critic_widths: tuple[int, ...] = CriticConfig().widths
     steps: int = 5000               # generator steps
     l1_steps: int = 4500            # of which the first ones use the L1 terms only
@@ -107,7 +108,8 @@ class InpainterTrainConfig:
         CriticConfig(tuple(self.critic_widths))
 
     def generator_config(self) -> GeneratorConfig:
-        return GeneratorConfig(input_size=self.input_size, widths=tuple(self.widths), bottleneck=self.bottleneck)
+        return GeneratorConfig(input_size=self.input_size, widths=tuple(self.widths), bottleneck=self.bottleneck,
+                               stem=self.stem)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -122,9 +124,12 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
                                   checkpoint_every=1000, threads=2),
     # models/occlusion_inpainter.pt, the full width: about 40 minutes on this 2-core CPU
     "cpu": InpainterTrainConfig(),
-    # the default weights: the cpu recipe at half width from the second stage on, about 1.9x faster to run
-    # (36 min to train here)
+    # models/occlusion_inpainter_half.pt: the cpu recipe at half width from the second stage on, about 1.9x faster
+    # to run (36 min to train here)
     "cpu-half": InpainterTrainConfig(name="cpu-half", widths=(4, 8, 16, 32, 48, 48, 48, 48), bottleneck=48),
+    # the default weights: cpu-half without its full-resolution stage (a stride-2 stem, seven stages from S/2,
+    # the output conv at S), 1.4x faster to run than cpu-half (21 min to train here)
+    "cpu-fast": InpainterTrainConfig(name="cpu-fast", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48, stem=2),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
                                   critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,
@@ -443,7 +448,8 @@ def write_model_card(weights: Path, meta: dict[str, Any], folders: Sequence[Path
         "",
         "## Networks",
         "",
-        f"- generator: Attention U-Net, 8 stages of widths {cfg['widths']}, bottleneck {cfg['bottleneck']}, "
+        f"- generator: Attention U-Net, {len(cfg['widths'])} stages of widths {cfg['widths']}"
+        + (" after a stride-2 stem" if cfg.get("stem", 1) == 2 else "") + f", bottleneck {cfg['bottleneck']}, "
         f"{meta['params']:,} parameters (stored float16)",
         f"- critic: 5 spectral-norm downsampling blocks {cfg['critic_widths']}, padded conv, instance norm, linear; "
         f"{meta['critic_params']:,} parameters (not stored)",
@@ -480,8 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
                        "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
                        several=True)
-    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-half",
-                   help="cpu-half (default: the default weights), cpu (full width), paper, or smoke")
+    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-fast",
+                   help="cpu-fast (default: the default weights, no full-resolution stage), cpu-half (half width), "
+                        "cpu (full width), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")

@@ -1,10 +1,10 @@
 """The mask-free occlusion inpainter: the Attention U-Net generator (its training critic: keyservo.training.critic).
 
-Generator (the paper's "Attention U-Net", after Oktay et al.). Eight encoder stages, each two
-3x3 conv-BN-ReLU at its resolution (its output e_k is the skip) followed by 2x2 max pooling;
-a bottleneck conv-BN-ReLU at S/256; eight decoder stages that mirror them. Decoder stage k
-upsamples the deeper decoder feature with a 2x2 transposed convolution to g_k (c_k channels),
-gates the skip with the attention coefficient of the paper::
+Generator (the paper's "Attention U-Net", after Oktay et al.). Eight encoder stages (n ≤ 8 in
+general), each two 3x3 conv-BN-ReLU at its resolution (its output e_k is the skip) followed by 2x2
+max pooling; a bottleneck conv-BN-ReLU at S/2ⁿ (S/2ⁿ⁺¹ with the stem below); n decoder stages that
+mirror them. Decoder stage k upsamples the deeper decoder feature with a 2x2 transposed
+convolution to g_k (c_k channels), gates the skip with the attention coefficient of the paper::
 
     α(i, j) = σ(wᵀ [e_k(i, j); g_k(i, j)] + b),      e'_k = α · e_k
 
@@ -12,8 +12,10 @@ gates the skip with the attention coefficient of the paper::
 conv-BN-ReLU on [e'_k; g_k]. A final 1x1 convolution and tanh give the RGB image in [−1, 1];
 that convolution also sees the input image itself, ``out = tanh(W [d_1; x] + b)``, a long skip
 that makes the identity (an unoccluded pixel stays as it is) cheap to learn, so the stages spend
-their width on what to paint. The input x is the occluded image in [−1, 1] (BGR, S x S); no mask
-is given: the coefficients α act as learned soft masks.
+their width on what to paint. With ``stem=2`` a stride-2 3x3 conv-BN-ReLU comes first, so
+stage 1 runs at S/2 (a quarter of the pixels), and d_1 is upsampled back to S x S (bilinear) for
+that output convolution, which still sees x at full resolution. The input x is the occluded image in
+[−1, 1] (BGR, S x S); no mask is given: the coefficients α act as learned soft masks.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 CHECKPOINT_FORMAT = "keyservo.OcclusionInpainter/1"   # the weights file: {"format", "config", "state_dict", "meta"}
@@ -40,16 +43,21 @@ class GeneratorConfig:
     """Architecture of :class:`AttentionUNet` (saved in every weights file)."""
 
     input_size: int = 256                                   # S: frames are resized to S x S
-    widths: tuple[int, ...] = (4, 16, 32, 64, 96, 96, 96, 96)  # channels c_1..c_8 of the eight stages
+    widths: tuple[int, ...] = (4, 16, 32, 64, 96, 96, 96, 96)  # channels c_1..c_n of the n stages (n ≤ 8)
     bottleneck: int = 96
+    stem: int = 1                 # 1: stage 1 runs at S x S; 2: a stride-2 conv first, stage 1 at S/2 x S/2
 
     def __post_init__(self) -> None:
-        if len(self.widths) != STAGES or min(self.widths) < 1 or self.bottleneck < 1:
-            raise InpainterModelError(f"widths needs {STAGES} positive entries (one per stage), got {self.widths}")
-        if not (isinstance(self.input_size, int) and self.input_size >= 2 ** STAGES
-                and self.input_size % 2 ** STAGES == 0):
-            raise InpainterModelError(f"input_size must be a multiple of {2 ** STAGES} (eight 2x2 poolings), "
-                                      f"got {self.input_size!r}")
+        if not 1 <= len(self.widths) <= STAGES or min(self.widths) < 1 or self.bottleneck < 1:
+            raise InpainterModelError(f"widths needs 1 to {STAGES} positive entries (one per stage), "
+                                      f"got {self.widths}")
+        if self.stem not in (1, 2):
+            raise InpainterModelError(f"stem must be 1 (full resolution) or 2 (a stride-2 conv first), "
+                                      f"got {self.stem!r}")
+        reach = self.stem * 2 ** len(self.widths)
+        if not (isinstance(self.input_size, int) and self.input_size >= reach and self.input_size % reach == 0):
+            raise InpainterModelError(f"input_size must be a multiple of {reach} (stem {self.stem}, then "
+                                      f"{len(self.widths)} 2x2 poolings), got {self.input_size!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -93,28 +101,33 @@ class AttentionUNet(nn.Module):
     def __init__(self, config: GeneratorConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or GeneratorConfig()
-        w = config.widths
-        self.encoder = nn.ModuleList(_double_conv(3 if k == 0 else w[k - 1], w[k]) for k in range(STAGES))
+        w, n = config.widths, len(config.widths)
+        self.stem = (nn.Sequential(nn.Conv2d(3, w[0], 3, 2, 1, bias=False), nn.BatchNorm2d(w[0]), nn.ReLU(inplace=True))
+                     if config.stem == 2 else None)
+        first = 3 if self.stem is None else w[0]
+        self.encoder = nn.ModuleList(_double_conv(first if k == 0 else w[k - 1], w[k]) for k in range(n))
         self.pool = nn.MaxPool2d(2)
         self.bottleneck = nn.Sequential(*_conv_bn_relu(w[-1], config.bottleneck))
         deeper = [*w[1:], config.bottleneck]
-        self.up = nn.ModuleList(nn.ConvTranspose2d(deeper[k], w[k], 2, 2) for k in range(STAGES))
-        self.gates = nn.ModuleList(AttentionGate(w[k]) for k in range(STAGES))
-        self.decoder = nn.ModuleList(_double_conv(2 * w[k], w[k]) for k in range(STAGES))
+        self.up = nn.ModuleList(nn.ConvTranspose2d(deeper[k], w[k], 2, 2) for k in range(n))
+        self.gates = nn.ModuleList(AttentionGate(w[k]) for k in range(n))
+        self.decoder = nn.ModuleList(_double_conv(2 * w[k], w[k]) for k in range(n))
         self.out = nn.Conv2d(w[0] + 3, 3, 1)
         with torch.no_grad():                 # start near the identity: out ≈ tanh(2 x)
             self.out.weight[:, w[0]:, 0, 0] = 2.0 * torch.eye(3)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        x, skips = image, []
+        x, skips = (image if self.stem is None else self.stem(image)), []
         for stage in self.encoder:
             x = stage(x)
             skips.append(x)
             x = self.pool(x)
         x = self.bottleneck(x)
-        for k in reversed(range(STAGES)):
+        for k in reversed(range(len(self.encoder))):
             g = self.up[k](x)
             x = self.decoder[k](torch.cat([self.gates[k](skips[k], g), g], dim=1))
+        if self.stem is not None:
+            x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
         return torch.tanh(self.out(torch.cat([x, image], dim=1)))
 
 

@@ -16,7 +16,7 @@ are dropped before dilating. ``changed_share`` is the mean of m:
 how much of the frame the network repainted. A square frame has one view that owns all of it: g = G(x).
 
 G runs, with its input and output scaling, as :class:`GeneratorGraph` in ``InpainterSettings.runtime``
-(:mod:`common.inference`; OpenVINO f32 by default on a CPU, torch on a CUDA device or when the runtime
+(:mod:`common.inference`; ONNX Runtime by default on a CPU, torch on a CUDA device or when the runtime
 cannot start); the mask and the composite are OpenCV calls on uint8 images.
 """
 
@@ -42,7 +42,7 @@ TRAIN_HINT = "keyservo train inpainter --data DIR"
 
 
 def inpainter_path(weights: Path | str | None = None) -> Path:
-    """The occlusion inpainter to load: ``weights`` when given, else ``occlusion_inpainter_half.pt`` from
+    """The occlusion inpainter to load: ``weights`` when given, else ``occlusion_inpainter_fast.pt`` from
     ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
     :class:`~common.model_paths.ModelNotFoundError` naming where it looked."""
     return resolve(OCCLUSION_INPAINTER, weights or None, what="occlusion inpainter", flag="--model", train=TRAIN_HINT)
