@@ -90,6 +90,9 @@ RECIPES: dict[str, Recipe] = {
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
     # randomised scenes (datagen --background room): a camera's own effects on top of the scene's variety
     "room": Recipe(epochs=10, channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
+    # `room` on a narrower, shallower net: 145 M multiply-accumulates at 256² against 328 M (half the time a frame)
+    "room-fast": Recipe(widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=24, epochs=10,
+                        channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
 }
 
 
