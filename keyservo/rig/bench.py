@@ -11,7 +11,9 @@ stage a mutual-TLS client of a router enforcing the access policy) and reports b
 ``--runtime`` runs the detect and inpaint networks with that inference runtime (default: each service's
 own default, :mod:`common.inference`). ``--sweep`` benches the chain once per runtime in
 :data:`SWEEP_RUNTIMES` (eager torch first: the baseline in the same run) and, with the learned detector,
-with the inpainter off and on, each over the ladder 10, 20, 30 Hz, and prints one table.
+with the inpainter off and on, each over the ladder 10, 20, 30 Hz, and prints one table: a row per run and
+rate, with the per-stage latency of that rate's ladder step (a stage that idles longer between frames, at a
+lower rate, runs slower on a VM whose idle cores lose their caches and clock).
 """
 
 from __future__ import annotations
@@ -162,7 +164,9 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
             delivered = len(frames & set(commands)) / max(1, len(frames))
             ok = delivered >= 0.99 and achieved >= 0.95 * rate
             ladder.append({"rate_hz": rate, "camera_fps": round(achieved, 1),
-                           "delivered_pct": round(100 * delivered, 1), "sustained": ok})
+                           "delivered_pct": round(100 * delivered, 1), "sustained": ok,
+                           # the step's own latency: a stage idles between frames for longer at a lower rate
+                           "latency_ms": latency_ms([commands[k] for k in sorted(frames & set(commands))])})
             if not ok:
                 break
         result["ladder"] = ladder
@@ -201,18 +205,22 @@ def run_sweep(b: BenchSettings) -> dict:
 
 
 def format_sweep(r: dict) -> str:
-    """One row per run: per-stage p50/p95, end to end, and the share of frames delivered at each rate."""
+    """One row per run and camera rate: per-stage p50/p95 and end to end over that ladder step, and the share of
+    its frames delivered."""
     stages = list(dict.fromkeys(s for run in r["runs"] for s in run["latency_ms"]))
-    rates = [f"{x:g} Hz %" for x in SWEEP_LADDER]
-    lines = [f"keyservo bench --sweep: {r['profile']} detector={r['detector']} (p50/p95 ms; delivered % per rate)",
-             "| runtime | inpaint | " + " | ".join(stages) + " | " + " | ".join(rates) + " |",
-             "|---|---|" + "---:|" * (len(stages) + len(rates))]
+    lines = [f"keyservo bench --sweep: {r['profile']} detector={r['detector']} model={r['runs'][0]['model']} "
+             f"(p50/p95 ms over each rate's ladder step; delivered %)",
+             "| runtime | inpaint | camera Hz | " + " | ".join(stages) + " | delivered % |",
+             "|---|---|---:|" + "---:|" * (len(stages) + 1)]
     for run in r["runs"]:
-        lat = run["latency_ms"]
-        cells = [f"{lat[s]['p50']:.1f}/{lat[s]['p95']:.1f}" if s in lat else "-" for s in stages]
-        delivered = {row["rate_hz"]: row["delivered_pct"] for row in run["ladder"]}
-        cells += [f"{delivered[x]:.1f}" if x in delivered else "-" for x in SWEEP_LADDER]
-        lines.append(f"| {run['runtime']} | {run['inpaint']} | " + " | ".join(cells) + " |")
+        steps = {row["rate_hz"]: row for row in run["ladder"]}
+        for rate in SWEEP_LADDER:
+            row = steps.get(rate)
+            lat = row.get("latency_ms", {}) if row else {}
+            cells = [f"{lat[s]['p50']:.1f}/{lat[s]['p95']:.1f}" if lat.get(s, {}).get("p50") is not None else "-"
+                     for s in stages]
+            cells.append(f"{row['delivered_pct']:.1f}" if row else "-")
+            lines.append(f"| {run['runtime']} | {run['inpaint']} | {rate:g} | " + " | ".join(cells) + " |")
     lines.append("runtime 'default': each service's own (the detector's and the inpainter's, common.inference); "
                  "a '-' rate was not reached (the ladder stops at the first rate not sustained)")
     return "\n".join(lines)
@@ -227,10 +235,11 @@ def format_table(r: dict) -> str:
         lines.append(f"{stage:<12}{v['p50']:>9.2f}{v['p95']:>9.2f}")
     lines.append(f"end to end p50, first third {r['end_to_end_first_third_ms']:.2f} ms, "
                  f"last third {r['end_to_end_last_third_ms']:.2f} ms (a growing queue would raise it)")
-    lines.append(f"{'rate Hz':<12}{'camera fps':>11}{'delivered %':>13}  sustained")
+    lines.append(f"{'rate Hz':<12}{'camera fps':>11}{'delivered %':>13}{'e2e p50 ms':>12}  sustained")
     for row in r["ladder"]:
+        e2e = row.get("latency_ms", {}).get("end_to_end", {}).get("p50")
         lines.append(f"{row['rate_hz']:<12g}{row['camera_fps']:>11.1f}{row['delivered_pct']:>13.1f}"
-                     f"  {row['sustained']}")
+                     f"{'-' if e2e is None else f'{e2e:.2f}':>12}  {row['sustained']}")
     lines.append(f"max sustained frame rate: {r['max_fps']:g} Hz")
     if "secure" in r:
         lines += format_secure(r)
