@@ -128,7 +128,7 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
     # to run (36 min to train here)
     "cpu-half": InpainterTrainConfig(name="cpu-half", widths=(4, 8, 16, 32, 48, 48, 48, 48), bottleneck=48),
     # the default weights: cpu-half without its full-resolution stage (a stride-2 stem, seven stages from S/2,
-    # the output conv at S), 1.4x faster to run than cpu-half (21 min to train here)
+    # the output conv at S), its network 1.6x faster than cpu-half's (21 min to train here)
     "cpu-fast": InpainterTrainConfig(name="cpu-fast", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48, stem=2),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
