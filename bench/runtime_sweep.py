@@ -43,14 +43,17 @@ DETECTOR_BOUNDS = {"mean_px": 0.05, "within5_pct": 0.2}
 PSNR_DROP_DB = 0.2
 
 
-def interleaved(fns: dict[str, Callable[[], Any]], calls: int) -> dict[str, dict[str, float]]:
-    """Median and p95 ms of each function over ``calls`` rounds, one call of each per round (after 3 warm-ups)."""
+def interleaved(fns: dict[str, Callable[[], Any]], calls: int, gap_s: float = 0.0) -> dict[str, dict[str, float]]:
+    """Median and p95 ms of each function over ``calls`` rounds, one call of each per round (after 3 warm-ups);
+    ``gap_s``: idle before each call (as a stage idles between a camera's frames)."""
     for f in fns.values():
         for _ in range(3):
             f()
     ms: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(calls):
         for k, f in fns.items():
+            if gap_s:
+                time.sleep(gap_s)
             t0 = time.perf_counter()
             f()
             ms[k].append((time.perf_counter() - t0) * 1e3)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -31,23 +30,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from runtime_sweep import occluded_pairs  # noqa: E402
-
-
-def timed(fns: dict[str, Callable[[], Any]], calls: int, gap_s: float) -> dict[str, dict[str, float]]:
-    """Median and p95 ms of each function over ``calls`` rounds, one call of each per round (3 warm-up rounds)."""
-    for f in fns.values():
-        for _ in range(3):
-            f()
-    ms: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(calls):
-        for k, f in fns.items():
-            if gap_s:
-                time.sleep(gap_s)
-            t0 = time.perf_counter()
-            f()
-            ms[k].append((time.perf_counter() - t0) * 1e3)
-    return {k: {"p50": statistics.median(v), "p95": float(np.percentile(v, 95))} for k, v in ms.items()}
+from runtime_sweep import interleaved, occluded_pairs  # noqa: E402
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -101,7 +84,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
     return {"profile": args.profile, "threads": args.threads, "cv2_default_threads": cv2_default,
             "calls": args.calls, "gap_ms": args.gap_ms, "detectors": models, "inpainters": inpainters,
-            "latency_ms": timed(fns, args.calls, args.gap_ms / 1e3)}
+            "latency_ms": interleaved(fns, args.calls, args.gap_ms / 1e3)}
 
 
 def format_report(r: dict[str, Any]) -> str:
