@@ -1,7 +1,7 @@
 """Where weight files are found: one search order for every model that a default uses.
 
 A weights file has a *name* relative to a models folder (``panda-3j5kp/detector.pt``,
-``occlusion_inpainter_half.pt``). It is looked for, in this order:
+``occlusion_inpainter_fast.pt``). It is looked for, in this order:
 
 1. an explicit path (``--model``/``--inpainter``); when one is given it is the only place looked at;
 2. ``$KEYSERVO_MODELS/<name>``, when the environment variable names a folder;

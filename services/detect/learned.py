@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.special import expit
 from torch import nn
 
 from common.fuse import fuse_batchnorm
@@ -226,7 +227,7 @@ def decode(logits: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndar
     ii = np.clip((idx // w)[..., None, None] + d[:, None], 0, h - 1)         # (B, K, 3, 1)
     jj = np.clip((idx % w)[..., None, None] + d[None, :], 0, w - 1)          # (B, K, 1, 3)
     lin = (ii * w + jj).reshape(b, k, 9)                                     # lin[..., 4] is the argmax
-    wts = 1.0 / (1.0 + np.exp(-np.take_along_axis(flat, lin, axis=-1).astype(np.float64)))
+    wts = expit(np.take_along_axis(flat, lin, axis=-1).astype(np.float64))   # σ, without exp's overflow
     off = offsets.reshape(b, k, 2, h * w)
     vx = lin % w + np.take_along_axis(off[:, :, 0], lin, axis=-1)
     vy = lin // w + np.take_along_axis(off[:, :, 1], lin, axis=-1)
@@ -400,7 +401,7 @@ class LearnedBackend:
         for view in views:
             cells, conf = decode(*self._net(np.ascontiguousarray(view.take(scaled, self._pad))[None]))
             xys.append(view.cells_to_frame(cells[0], self.config.stride))
-            confs.append(np.clip(conf[0], 0.0, 1.0))
+            confs.append(conf[0])                                            # σ: in [0, 1]
         if len(views) == 1:
             return xys[0], confs[0]
         return merge_views(views, np.stack(xys), np.stack(confs))
