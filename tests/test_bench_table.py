@@ -20,14 +20,24 @@ def _run(runtime: str, e2es: list[float]) -> dict:
             "max_fps": SWEEP_LADDER[len(e2es) - 1]}
 
 
+def _inpainted(run: dict) -> dict:
+    for lat in (run["latency_ms"], *(row["latency_ms"] for row in run["ladder"])):
+        lat["inpaint"] = {"p50": 15.0, "p95": 18.0}
+    return {**run, "inpaint": "on"}
+
+
 def test_the_sweep_has_a_row_per_rate_with_its_own_latency():
     table = format_sweep({"profile": "panda-3j5kp", "detector": "learned",
-                          "runs": [_run("torch", [41.0, 37.0, 35.0]), _run("default", [29.5, 25.5])]})
+                          "runs": [_run("torch", [41.0, 37.0, 35.0]), _run("default", [29.5, 25.5]),
+                                   _inpainted(_run("default", [45.0, 40.0, 39.0]))]})
+    header = next(line for line in table.splitlines() if line.startswith("| runtime"))
+    assert header.split(" | ")[3:-1] == ["camera", "inpaint", "detect", "track", "servo", "end_to_end"]  # chain order
     rows = [line for line in table.splitlines() if line.startswith("| torch") or line.startswith("| default")]
-    assert len(rows) == 2 * len(SWEEP_LADDER)
+    assert len(rows) == 3 * len(SWEEP_LADDER)
+    assert rows[0].split(" | ")[4] == "–" and rows[6].split(" | ")[4] == "15.0/18.0"   # not in the chain / in it
     assert rows[1].startswith("| torch | off | 20 |") and "37.0/41.0" in rows[1]   # that step's end to end
     assert "25.5/29.5" in rows[4] and rows[4].endswith("| 100.0 |")
-    assert rows[5].startswith("| default | off | 30 |") and rows[5].count("| - ") == 6   # not reached
+    assert rows[5].startswith("| default | off | 30 |") and rows[5].count("| - ") == 7   # not reached
 
 
 def test_the_plain_table_quotes_each_ladder_steps_end_to_end():

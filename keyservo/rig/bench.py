@@ -29,7 +29,7 @@ from pathlib import Path
 from common import keys
 from common.inference import check_runtime
 from common.messages import JointCommand, Keypoints
-from common.metrics import latency_ms
+from common.metrics import STAGE_ORDER, latency_ms
 from common.settings import parse_settings
 from common.zenoh_session import LocalNetwork, free_port, open_session
 from keyservo.deploy.secure import rig_folder
@@ -207,7 +207,8 @@ def run_sweep(b: BenchSettings) -> dict:
 def format_sweep(r: dict) -> str:
     """One row per run and camera rate: per-stage p50/p95 and end to end over that ladder step, and the share of
     its frames delivered."""
-    stages = list(dict.fromkeys(s for run in r["runs"] for s in run["latency_ms"]))
+    seen = {s for run in r["runs"] for s in run["latency_ms"]}
+    stages = [s for s in (*STAGE_ORDER, "end_to_end") if s in seen]     # in the pipeline's order
     lines = [f"keyservo bench --sweep: {r['profile']} detector={r['detector']} model={r['runs'][0]['model']} "
              f"(p50/p95 ms over each rate's ladder step; delivered %)",
              "| runtime | inpaint | camera Hz | " + " | ".join(stages) + " | delivered % |",
@@ -217,12 +218,13 @@ def format_sweep(r: dict) -> str:
         for rate in SWEEP_LADDER:
             row = steps.get(rate)
             lat = row.get("latency_ms", {}) if row else {}
-            cells = [f"{lat[s]['p50']:.1f}/{lat[s]['p95']:.1f}" if lat.get(s, {}).get("p50") is not None else "-"
-                     for s in stages]
+            cells = [f"{lat[s]['p50']:.1f}/{lat[s]['p95']:.1f}" if lat.get(s, {}).get("p50") is not None
+                     else ("-" if row is None else "–") for s in stages]
             cells.append(f"{row['delivered_pct']:.1f}" if row else "-")
             lines.append(f"| {run['runtime']} | {run['inpaint']} | {rate:g} | " + " | ".join(cells) + " |")
     lines.append("runtime 'default': each service's own (the detector's and the inpainter's, common.inference); "
-                 "a '-' rate was not reached (the ladder stops at the first rate not sustained)")
+                 "'–': the stage is not in that chain; a row of '-': the rate was not reached (the ladder stops at "
+                 "the first rate not sustained)")
     return "\n".join(lines)
 
 
