@@ -7,7 +7,9 @@ The frame is a panda-3j5kp render (room background, markers off) embedded as tes
 resized to H x H (``cv2.INTER_LINEAR``) and centred in a W x H black canvas. The stage's time per frame is
 what the pipeline's ``detect`` stamp measures from the frame's arrival: ``Frame.decode`` of the payload,
 ``DetectStage.process`` and ``Keypoints.encode``. p50/p95 over ``--calls`` calls after 3 warm-up calls, one
-thread. The inpainter row times ``OcclusionInpainter.__call__`` alone.
+thread for torch, OpenCV and the runtime (as the services run). The detector's views are its centred tiles
+(``plan_views(..., centred=True)``: three at 4:3 and 16:9). The inpainter row times
+``OcclusionInpainter.__call__`` alone.
 """
 
 from __future__ import annotations
@@ -21,9 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
-from common.inference import DETECTOR_RUNTIME, INPAINTER_RUNTIME  # noqa: E402
+from common.inference import DETECTOR_RUNTIME, INPAINTER_RUNTIME, set_process_threads  # noqa: E402
 from common.messages import Frame  # noqa: E402
 from common.scene import Scene, SceneSettings  # noqa: E402
 from common.views import plan_views  # noqa: E402
@@ -57,7 +58,7 @@ def main() -> None:
     ap.add_argument("--fit", default="tiles", choices=("tiles", "letterbox"))
     ap.add_argument("--inpaint", action="store_true", help="also time the occlusion inpainter per size")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    set_process_threads(1)                      # torch and OpenCV, as the detect service sets them
     with Scene(SceneSettings(profile="panda-3j5kp", markers=False, background="room")) as scene:
         base = scene.render().copy()
     payloads = {(w, h): Frame(seq=1, image=embed(base, w, h), source="bench").encode() for w, h in SIZES}
@@ -69,7 +70,7 @@ def main() -> None:
         stage.backend.settings = dataclasses.replace(stage.backend.settings, fit=args.fit)
         for (w, h), payload in payloads.items():
             p50, p95 = timed(lambda p=payload, st=stage: st.process(Frame.decode(p)).encode(), args.calls)
-            n = len(plan_views((w, h), stage.backend.config.input_size, args.fit))
+            n = len(plan_views((w, h), stage.backend.config.input_size, args.fit, centred=True))
             print(f"{'detect':8} {stage.backend.runtime:10} {f'{w}x{h}':>10} {n:>5} {p50:7.1f} {p95:7.1f}")
         if args.inpaint:
             from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter

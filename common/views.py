@@ -90,7 +90,7 @@ class InputView:
         return u0 + ox, u1 + ox, v0 + oy, v1 + oy
 
 
-def plan_views(frame_wh: tuple[int, int], size: int, fit: str = FIT) -> tuple[InputView, ...]:
+def plan_views(frame_wh: tuple[int, int], size: int, fit: str = FIT, *, centred: bool = False) -> tuple[InputView, ...]:
     """The S x S inputs that cover a W x H frame (L = max(W, H), l = min(W, H)).
 
     * ``letterbox``: one view, resized by S/L (the whole frame; the arm shrinks by l/L against a square
@@ -98,6 +98,9 @@ def plan_views(frame_wh: tuple[int, int], size: int, fit: str = FIT) -> tuple[In
     * ``tiles``: resized by S/l (the scale a square frame of side l gets: the arm as large as in training),
       covered along the long side by n = ⌈L'/S⌉ tiles starting at round(i·(L' − S)/(n − 1)) (L' the resized
       long side), each owning the resized frame up to the middle of its overlaps with its neighbours.
+      ``centred`` adds the tile at round((L' − S)/2) where n is even (an odd n has it already): a camera is
+      aimed at its workspace, so the arm is most often whole in the middle tile, while the cover's tiles cut
+      it at 4:3 and 16:9 (two tiles, neither holding the middle).
 
     Sizes: w' = max(1, round(W·k)), h' = max(1, round(H·k)), k the scale. A square frame gives one plain view
     under either fit.
@@ -114,8 +117,9 @@ def plan_views(frame_wh: tuple[int, int], size: int, fit: str = FIT) -> tuple[In
     along_x = sw > size
     long = sw if along_x else sh
     n = -(-long // size)
-    starts = [round(i * (long - size) / (n - 1)) for i in range(n)]
-    cuts = [0] + [(starts[i] + size + starts[i + 1]) // 2 for i in range(n - 1)] + [long]
+    starts = sorted({round(i * (long - size) / (n - 1)) for i in range(n)}
+                    | ({round((long - size) / 2)} if centred else set()))
+    cuts = [0] + [(a + size + b) // 2 for a, b in zip(starts, starts[1:])] + [long]
     views = []
     for i, t0 in enumerate(starts):
         if along_x:

@@ -5,13 +5,13 @@ The frames are sim renders (panda-3j5kp, room background, markers off) embedded 
 detect stage. The reference is the 480x480 frame's own detection mapped to the canvas:
 x_c = (x + 0.5)·k − 0.5 + o_x, y_c = (y + 0.5)·k − 0.5 (k = H/480, o_x = (W − 480k)/2).
 
-The bound. The network is not shift-equivariant below its stride: the same 256² input moved by 1-3 whole
-pixels moves its keypoints by 0.5-0.7 px on average (up to 2.0 px, in 480-frame px), and an embedded frame
-lands at a sub-stride offset in the network's input (80 px → 42.67 input px at 640x480). It is sensitive to
-context too: the frame 60 px (32 input px, a whole stride) into a 600x480 canvas agrees only within 0.8 px,
-each tile seeing 32 columns of the canvas's black where the 480 frame had room. So the check is the mean error
-within 1.25 px and the worst within 2.6 px, in 480-frame px (the detector's own worst error against the truth
-on these frames is 2.4 px); where a tile sees the 480 frame pixel for pixel, the keypoints are the same to 1e-6.
+The bounds. A centred frame is whole in the detector's centred tile, which sees it as the 480 frame's own
+input does up to a sub-pixel shift and the resampling, so its keypoints must agree within 1 camera px on
+average (the issue's bar; measured 0.33-0.57 px over 13 poses on two seeds). Elsewhere the network's own
+shift sensitivity sets the bound: it is not shift-equivariant below its stride (the same 256² input moved by
+1-3 whole pixels moves its keypoints by 0.5-0.7 px on average, up to 2.0 px, in 480-frame px), so an
+off-centre frame is held to 1 px mean and 3 px worst in 480-frame px (measured 0.53-0.80 mean); where a tile
+sees the 480 frame pixel for pixel, the keypoints are the same to 1e-6.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from services.detect.learned import (  # noqa: E402
     ModelConfig,
     cells_to_frame,
     frame_to_cells,
+    merge_views,
     plan_views,
     resize_input,
 )
@@ -43,16 +44,17 @@ from services.detect.stage import DetectSettings, DetectStage  # noqa: E402
 
 PROFILE = "panda-3j5kp"
 SIZES = ((640, 480), (1280, 720))
-MEAN_PX, MAX_PX = 1.25, 2.6           # in 480-frame px; see the module docstring
+CENTRED_MEAN, CENTRED_MAX = 1.0, 3.0   # camera px, a centred frame; see the module docstring
+OFF_MEAN, OFF_MAX = 1.0, 3.0           # 480-frame px, an off-centre frame
 
 
-def embed(frame: np.ndarray, size: tuple[int, int], pad: int = 0) -> tuple[np.ndarray, float, int]:
-    """A square frame in a W x H canvas: resized to H x H (``cv2.INTER_LINEAR``; k = H/side), centred
-    horizontally at o_x = (W − H)//2, the rest ``pad``. Returns (canvas, k, o_x)."""
+def embed(frame: np.ndarray, size: tuple[int, int], pad: int = 0, shift: int = 0) -> tuple[np.ndarray, float, int]:
+    """A square frame in a W x H canvas: resized to H x H (``cv2.INTER_LINEAR``; k = H/side), placed
+    horizontally at o_x = (W − H)//2 + ``shift`` (centred by default), the rest ``pad``. Returns (canvas, k, o_x)."""
     w, h = size
     side = frame.shape[0]
     big = frame if h == side else cv2.resize(frame, (h, h), interpolation=cv2.INTER_LINEAR)
-    ox = (w - h) // 2
+    ox = (w - h) // 2 + shift
     canvas = np.full((h, w, 3), pad, np.uint8)
     canvas[:, ox:ox + h] = big
     return canvas, h / side, ox
@@ -90,10 +92,10 @@ def write_sequence(folder, images) -> str:
 # --------------------------------------------------------------------------------------------- geometry
 
 
-@pytest.mark.parametrize("wh", [(480, 480), (640, 480), (1280, 720), (480, 640), (333, 200), (1, 700)])
-@pytest.mark.parametrize("fit", ["tiles", "letterbox"])
-def test_views_cover_the_frame_and_their_maps_are_inverse(wh, fit):
-    views = plan_views(wh, 256, fit)
+@pytest.mark.parametrize("wh", [(480, 480), (640, 480), (1280, 720), (480, 640), (333, 200), (1, 700), (1600, 480)])
+@pytest.mark.parametrize("fit,centred", [("tiles", False), ("tiles", True), ("letterbox", False)])
+def test_views_cover_the_frame_and_their_maps_are_inverse(wh, fit, centred):
+    views = plan_views(wh, 256, fit, centred=centred)
     sw, sh = views[0].scaled_wh
     owned = np.zeros((sh, sw), int)
     for v in views:
@@ -114,6 +116,12 @@ def test_sizes_of_the_camera_resolutions():
     t640, t720 = plan_views((640, 480), 256), plan_views((1280, 720), 256)
     assert [v.offset_xy for v in t640] == [(0, 0), (-85, 0)] and t640[0].scaled_wh == (341, 256)
     assert [v.offset_xy for v in t720] == [(0, 0), (-199, 0)] and t720[0].scaled_wh == (455, 256)
+    # the detector's plan adds the centred tile where the cover has an even count, and cuts the overlaps anew
+    c640, c720 = plan_views((640, 480), 256, centred=True), plan_views((1280, 720), 256, centred=True)
+    assert [v.offset_xy for v in c640] == [(0, 0), (-42, 0), (-85, 0)]
+    assert [v.owned[:2] for v in c720] == [(0, 178), (178, 277), (277, 455)]
+    assert plan_views((1400, 480), 256, centred=True) == plan_views((1400, 480), 256)      # n = 3: it is there
+    assert [v.offset_xy for v in plan_views((480, 640), 256, centred=True)] == [(0, 0), (0, -42), (0, -85)]
     (lb,) = plan_views((1280, 720), 256, "letterbox")
     assert lb.scaled_wh == (256, 144) and lb.offset_xy == (0, 56)
     # the letterbox: x_in = (x + 0.5)·s − 0.5 + p, s = 0.2: the frame's corners are the content's corners
@@ -183,10 +191,52 @@ def test_video_frames_of_a_camera_size_give_the_480_keypoints_in_camera_pixels(f
         assert frame is not None and frame.image.shape == (size[1], size[0], 3)
         kp = stage.process(frame)
         assert kp.image_size == size and kp.visible.all()
-        errs.append(np.linalg.norm(kp.xy - to_canvas(r, k, ox), axis=1) / k)    # in 480-frame px
+        errs.append(np.linalg.norm(kp.xy - to_canvas(r, k, ox), axis=1))         # camera px
     assert cam.capture() is None
     errs = np.concatenate(errs)
-    assert errs.mean() <= MEAN_PX and errs.max() <= MAX_PX, (errs.mean(), errs.max())
+    assert errs.mean() <= CENTRED_MEAN and errs.max() <= CENTRED_MAX, (errs.mean(), errs.max())
+
+
+@pytest.mark.parametrize("size,shift", [((1280, 720), -150), ((1280, 720), 60), ((640, 480), -40)])
+def test_an_off_centre_frame_keeps_the_480_keypoints_within_the_networks_shift_sensitivity(frames, stage, size,
+                                                                                         shift):
+    """The arm nearer one side: no tile sees it as the 480 frame does, but the framing tile holds it whole."""
+    errs = []
+    for f, r in zip(frames, _reference(stage, frames)):
+        canvas, k, ox = embed(f, size, shift=shift)
+        kp = stage.process(Frame(seq=1, image=canvas, source="x"))
+        assert kp.visible.all()
+        errs.append(np.linalg.norm(kp.xy - to_canvas(r, k, ox), axis=1) / k)     # 480-frame px
+    errs = np.concatenate(errs)
+    assert errs.mean() <= OFF_MEAN and errs.max() <= OFF_MAX, (errs.mean(), errs.max())
+
+
+def _views(offsets: list[int]) -> tuple[InputView, ...]:
+    """Tiles along x of a 455x256 resized 1280x720 frame, each owning up to the middles of its overlaps."""
+    cuts = [0] + [(a + 256 + b) // 2 for a, b in zip(offsets, offsets[1:])] + [455]
+    return tuple(InputView((1280, 720), 256, (455, 256), (-o, 0), (cuts[i], cuts[i + 1], 0, 256))
+                 for i, o in enumerate(offsets))
+
+
+def test_merge_takes_the_tile_that_frames_the_arm_and_ignores_faint_peaks_in_a_tiles_own_part():
+    views = _views([0, 100, 199])
+    px = lambda view, x_in: view.to_frame(np.array([[x_in, 128.0]]))[0]     # noqa: E731
+    truth = [px(views[1], x) for x in (40.0, 120.0, 200.0)]
+    xy = np.array([[truth[0] + 1.0, truth[1] + 1.0, px(views[0], 250.0)],   # tile 0: the third cut at its edge
+                   [truth[0], truth[1], truth[2]],                          # tile 1: the arm whole
+                   [px(views[2], 10.0), truth[1] - 1.0, truth[2] + 1.0]])   # tile 2: the first cut at its edge
+    conf = np.array([[0.9, 0.9, 0.6], [0.8, 0.8, 0.8], [0.5, 0.9, 0.9]])
+    merged, c = merge_views(views, xy, conf)
+    np.testing.assert_allclose(merged, np.array(truth))        # all three confident in tile 1: the framing tile
+    assert np.allclose(c, 0.8)
+    # the middle tile misses keypoint 0; tile 2 has a faint peak for it inside its own part, far off
+    xy2, conf2 = xy.copy(), conf.copy()
+    conf2[1, 0] = 0.05
+    xy2[2, 0], conf2[2, 0] = px(views[2], 200.0), 0.2
+    merged, c = merge_views(views, xy2, conf2)
+    np.testing.assert_allclose(merged[0], xy2[0, 0])           # the confident estimate wins over the faint owned one
+    np.testing.assert_allclose(merged[1:], np.array(truth[1:]))
+    assert c[0] == pytest.approx(0.9)
 
 
 def test_camera_video_process_to_detect_process_over_zenoh(frames, stage, rig_net, tmp_path):

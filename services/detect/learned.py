@@ -297,17 +297,36 @@ def load_model(path: str | Path, n_keypoints: int | None = None) -> HeatmapModel
     return model.eval()
 
 
-def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tiles' estimates (V, K, 2) frame px and confidences (V, K) → one per keypoint: the most confident of the
-    tiles whose owned part holds their own estimate (away from their cut edges), else the most confident tile."""
+TILE_CONFIDENCE = 0.3   # a tile's estimate counts as seen at σ ≥ this (the default visibility threshold)
+
+
+def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray,
+                threshold: float = TILE_CONFIDENCE) -> tuple[np.ndarray, np.ndarray]:
+    """Tiles' estimates (V, K, 2) frame px and confidences (V, K) → one per keypoint.
+
+    Confident: c_vk ≥ ``threshold``. First, per keypoint, the tile with the largest c_vk + 2·[c_vk ≥
+    threshold and v owns the estimate] (its owned part holds it, away from its cut edges; a faint peak in a
+    tile's own part is no better than any other: a cut arm gives such peaks hundreds of px off). Those
+    estimates r_k place the arm: the *framing* tile f is the one whose input holds every confident r_k with
+    the largest least margin to its edges. It sees the arm whole, with every keypoint's context, as the training
+    frames did, so each keypoint confident in f comes from f, and the rest keep their first pick.
+    """
+    s = views[0].size
+    confident = conf >= threshold
     owns = np.zeros(conf.shape, bool)
     for i, view in enumerate(views):
         u0, u1, v0, v1 = view.owned
         uv = view.to_input(xy[i]) - np.array(view.offset_xy, np.float64)     # resized-frame px
         owns[i] = (uv[:, 0] >= u0 - 0.5) & (uv[:, 0] < u1 - 0.5) & (uv[:, 1] >= v0 - 0.5) & (uv[:, 1] < v1 - 0.5)
-    score = np.where(owns, conf.astype(np.float64) + 2.0, conf.astype(np.float64))
-    pick = np.argmax(score, axis=0)
+    score = np.where(owns & confident, conf.astype(np.float64) + 2.0, conf.astype(np.float64))
     k = np.arange(conf.shape[1])
+    pick = np.argmax(score, axis=0)
+    placed = confident[pick, k]
+    if placed.any():
+        ref = xy[pick, k][placed]
+        margins = [np.minimum(v.to_input(ref) + 0.5, s - 0.5 - v.to_input(ref)).min() for v in views]
+        framing = int(np.argmax(margins))
+        pick = np.where(confident[framing], framing, pick)
     return xy[pick, k], conf[pick, k]
 
 
@@ -395,7 +414,7 @@ class LearnedBackend:
         h, w = image_bgr.shape[:2]
         if h < 1 or w < 1:
             raise ValueError(f"detect needs a non-empty image, got {image_bgr.shape}")
-        views = plan_views((w, h), self.config.input_size, self.settings.fit)
+        views = plan_views((w, h), self.config.input_size, self.settings.fit, centred=True)
         scaled = resize_frame(image_bgr, views[0])
         xys, confs = [], []
         for view in views:
