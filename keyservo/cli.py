@@ -31,6 +31,7 @@ COMMANDS = {
     "check": "check driver: the conformance check a real arm driver must pass",
     "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
+    "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -136,6 +137,7 @@ HANDLERS = {
     "check": _module_main("keyservo.deploy.check"),
     "export": _sub("export", EXPORTERS),
     "view": _module_main("keyservo.rig.view"),
+    "keep-awake": _module_main("keyservo.rig.keep_awake"),
 }
 
 

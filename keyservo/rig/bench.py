@@ -23,6 +23,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from common.settings import parse_settings
 from common.zenoh_session import LocalNetwork, free_port, open_session
 from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import GoalClient
+from keyservo.rig.keep_awake import KeepAwake
 from keyservo.rig.pipeline import Pipeline
 from keyservo.rig.router import HubRouter
 from keyservo.rig.up import UpSettings, camera_args, find_goal, start_chain, start_loop
@@ -57,6 +59,7 @@ class BenchSettings:
     model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
     inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
+    keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
         if self.frames < 10:
@@ -255,11 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"keyservo bench: error: {exc}", file=sys.stderr)
         return 2
-    if b.sweep:
-        result = run_sweep(b)
-        print(json.dumps(result, indent=2) if b.json else format_sweep(result))
-        return 0
-    result = run_plain_and_secure(b) if b.secure else run_bench(b)
+    with KeepAwake() if b.keep_awake else nullcontext():
+        if b.sweep:
+            result = run_sweep(b)
+            print(json.dumps(result, indent=2) if b.json else format_sweep(result))
+            return 0
+        result = run_plain_and_secure(b) if b.secure else run_bench(b)
     print(json.dumps(result, indent=2) if b.json else format_table(result))
     return 0
 

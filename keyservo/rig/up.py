@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from functools import cached_property
@@ -45,6 +46,7 @@ from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
+from keyservo.rig.keep_awake import KeepAwake
 from keyservo.rig.pipeline import Pipeline
 from keyservo.rig.router import HubRouter
 from services.detect.backends import BACKENDS
@@ -85,6 +87,7 @@ class UpSettings:
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
     driver: str = ""              # a module run in robot_sim's place with its options (README: driver contract)
+    keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -355,7 +358,8 @@ def run_up(s: UpSettings) -> Path:
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if main else None
     try:
-        return _run_up(s)
+        with KeepAwake() if s.keep_awake else nullcontext():
+            return _run_up(s)
     finally:
         if main:
             signal.signal(signal.SIGTERM, previous)
