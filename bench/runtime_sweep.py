@@ -43,16 +43,22 @@ DETECTOR_BOUNDS = {"mean_px": 0.05, "within5_pct": 0.2}
 PSNR_DROP_DB = 0.2
 
 
-def interleaved(fns: dict[str, Callable[[], Any]], calls: int, gap_s: float = 0.0) -> dict[str, dict[str, float]]:
+def interleaved(fns: dict[str, Callable[[], Any]], calls: int, gap_s: float = 0.0,
+                spin: bool = False) -> dict[str, dict[str, float]]:
     """Median and p95 ms of each function over ``calls`` rounds, one call of each per round (after 3 warm-ups);
-    ``gap_s``: idle before each call (as a stage idles between a camera's frames)."""
+    ``gap_s``: idle before each call (as a stage idles between a camera's frames), asleep or, with ``spin``,
+    busy (the CPU kept from halting, as ``keyservo keep-awake`` keeps it)."""
     for f in fns.values():
         for _ in range(3):
             f()
     ms: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(calls):
         for k, f in fns.items():
-            if gap_s:
+            if gap_s and spin:
+                until = time.perf_counter() + gap_s
+                while time.perf_counter() < until:
+                    pass
+            elif gap_s:
                 time.sleep(gap_s)
             t0 = time.perf_counter()
             f()

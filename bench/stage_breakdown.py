@@ -1,6 +1,6 @@
 """Where the detect and inpaint stages spend a frame: each step of their per-frame work, timed in-process.
 
-    python bench/stage_breakdown.py [--profile panda-3j5kp] [--calls 40] [--threads 1] [--gap-ms 0]
+    python bench/stage_breakdown.py [--profile panda-3j5kp] [--calls 40] [--threads 1] [--gap-ms 0] [--spin]
                                     [--detector PATH ...] [--inpainter PATH ...] [--json]
 
 On one occluded 480x480 render, as the services run it (default runtimes, ``--threads`` for torch, the
@@ -8,7 +8,8 @@ runtime and OpenCV): the camera message's ``Frame.decode``, the ``cv2.INTER_AREA
 input, the network, the detector's peak decoding, the inpainter's change mask and composite, and each
 stage's whole ``process`` with the encode of its output. Every step is timed ``--calls`` times, one call of
 each per round (interleaved, so that a busy neighbour slows them alike), median and p95 in ms. ``--gap-ms``
-idles between rounds, as a stage does between frames at a camera's rate (a cold cache costs time too).
+idles between rounds, as a stage does between frames at a camera's rate (a halted vCPU resumes slower);
+``--spin`` spends that gap busy instead, so the CPU never halts (what ``keyservo keep-awake`` does).
 Each ``--detector`` and ``--inpainter`` (weights files; default: the defaults) gets its own rows, so two
 networks compare in one run. The difference between a stage's ``process`` here and its p50 in
 ``keyservo bench`` is what the chain adds: transport, wake-up, and the other processes on the same cores.
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         }
     return {"profile": args.profile, "threads": args.threads, "cv2_default_threads": cv2_default,
             "calls": args.calls, "gap_ms": args.gap_ms, "detectors": models, "inpainters": inpainters,
-            "latency_ms": interleaved(fns, args.calls, args.gap_ms / 1e3)}
+            "spin": args.spin, "latency_ms": interleaved(fns, args.calls, args.gap_ms / 1e3, args.spin)}
 
 
 def format_report(r: dict[str, Any]) -> str:
@@ -92,7 +93,8 @@ def format_report(r: dict[str, Any]) -> str:
     inps = ", ".join(f"{k} ({v['runtime']}, {v['changed_pct']:g} % of the frame repainted)"
                      for k, v in r["inpainters"].items())
     lines = [f"stage breakdown: {r['profile']}, {r['threads']} thread(s) (OpenCV's default here: "
-             f"{r['cv2_default_threads']}), {r['calls']} rounds, {r['gap_ms']:g} ms idle between rounds",
+             f"{r['cv2_default_threads']}), {r['calls']} rounds, {r['gap_ms']:g} ms "
+             f"{'spinning' if r.get('spin') else 'idle'} between rounds",
              f"detectors: {dets}", f"inpainters: {inps}",
              f"| {'step':<56} | p50 ms | p95 ms |", f"|{'-' * 58}|-------:|-------:|"]
     lines += [f"| {k:<56} | {v['p50']:6.2f} | {v['p95']:6.2f} |" for k, v in r["latency_ms"].items()]
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=40, help="timed rounds (>= 10)")
     p.add_argument("--threads", type=int, default=1, help="torch, runtime and OpenCV threads, as the services set")
     p.add_argument("--gap-ms", type=float, default=0.0, help="idle between rounds (100 ≈ a stage at 10 Hz)")
+    p.add_argument("--spin", action="store_true", help="spend the gap spinning, not asleep (the CPU never halts)")
     p.add_argument("--detector", action="append", metavar="PATH", help="detector weights (repeat to compare)")
     p.add_argument("--inpainter", action="append", metavar="PATH",
                    help="occlusion inpainter weights (repeat to compare; default: the default inpainter)")

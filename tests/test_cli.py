@@ -29,6 +29,7 @@ def run(*args):
     (["score", "/no/such/file.mcap"], "file"),
     (["replay", "/no/such/file.mcap"], "no such file"),
     (["frobnicate"], "choose one of"),
+    (["keep-awake", "--cpus", "4096"], "may run on CPUs"),
 ])
 def test_bad_arguments_get_one_line(args, hint):
     out = run(*args)
@@ -41,7 +42,7 @@ def test_bad_arguments_get_one_line(args, hint):
 def test_help_lists_every_command():
     out = run("--help")
     assert out.returncode == 0
-    for cmd in ("up", "demo", "run", "router", "record", "replay", "score", "report", "goal", "bench"):
+    for cmd in ("up", "demo", "run", "router", "record", "replay", "score", "report", "goal", "bench", "keep-awake"):
         assert cmd in out.stdout
 
 

@@ -309,7 +309,14 @@ def test_two_rigs_share_one_inpaint_detect_and_track_process(tmp_path):
             # a real share of the rig's frames, and (the point) only the rig's own
             assert len(got) >= max(10, 0.2 * len(own)), (rig, stream, len(got), len(own))
             assert not [g for g in got if g in theirs], f"{other}'s frames on {rig}'s {stream}"
-            assert all(g in own for g in got), f"{rig}'s {stream} carries frames its camera never sent"
+            # every frame is one its camera sent: recorded with the same capture stamp, or one the recorder
+            # missed (publishers drop a frame on a congested link by design, so a loaded host's recorder can
+            # lose a camera frame that inpaint got): then its seq is absent from the recorded camera stream
+            own_seqs = {seq for seq, _ in own}
+            unrecorded = [g for g in got if g not in own]
+            contradicted = [g for g in unrecorded if g[0] in own_seqs]
+            assert not contradicted, f"{rig}'s {stream} carries frames its camera never sent: {contradicted}"
+            assert len(unrecorded) <= max(2, 0.02 * len(own)), (rig, stream, unrecorded, len(own))
         inpainted = [("inpaint" in m["stamps"]) for m in rec[keys.DETECT_KEYPOINTS]]
         assert np.mean(inpainted) >= 0.5, f"{rig}: detect mostly on raw frames: the shared inpainter fell behind"
         answers = {m["seq"] for m in rec.get(keys.SERVO_GOAL, []) if m["kind"] == "goal"}

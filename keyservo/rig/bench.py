@@ -13,7 +13,7 @@ own default, :mod:`common.inference`). ``--sweep`` benches the chain once per ru
 :data:`SWEEP_RUNTIMES` (eager torch first: the baseline in the same run) and, with the learned detector,
 with the inpainter off and on, each over the ladder 10, 20, 30 Hz, and prints one table: a row per run and
 rate, with the per-stage latency of that rate's ladder step (a stage that idles longer between frames, at a
-lower rate, runs slower on a VM whose idle cores lose their caches and clock).
+lower rate, runs slower on a VM whose idle vCPUs halt between frames: ``--keep-awake``, keep_awake.py).
 """
 
 from __future__ import annotations
