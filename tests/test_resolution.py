@@ -237,6 +237,12 @@ def test_merge_takes_the_tile_that_frames_the_arm_and_ignores_faint_peaks_in_a_t
     np.testing.assert_allclose(merged[0], xy2[0, 0])           # the confident estimate wins over the faint owned one
     np.testing.assert_allclose(merged[1:], np.array(truth[1:]))
     assert c[0] == pytest.approx(0.9)
+    # an arm wider than a tile: none holds every keypoint, so each keeps its own pick (the owning tile's)
+    wide = np.array([px(views[0], 20.0), px(views[1], 128.0), px(views[2], 236.0)])
+    xy3 = np.stack([wide + 0.5 * i for i in range(3)])
+    conf3 = np.full((3, 3), 0.9)
+    merged, _ = merge_views(views, xy3, conf3)
+    np.testing.assert_allclose(merged, np.array([xy3[0, 0], xy3[1, 1], xy3[2, 2]]))
 
 
 def test_camera_video_process_to_detect_process_over_zenoh(frames, stage, rig_net, tmp_path):

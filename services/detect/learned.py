@@ -309,7 +309,8 @@ def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray,
     tile's own part is no better than any other: a cut arm gives such peaks hundreds of px off). Those
     estimates r_k place the arm: the *framing* tile f is the one whose input holds every confident r_k with
     the largest least margin to its edges. It sees the arm whole, with every keypoint's context, as the training
-    frames did, so each keypoint confident in f comes from f, and the rest keep their first pick.
+    frames did, so each keypoint confident in f comes from f, and the rest keep their first pick (all of them
+    do where no tile holds every r_k).
     """
     s = views[0].size
     confident = conf >= threshold
@@ -326,7 +327,8 @@ def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray,
         ref = xy[pick, k][placed]
         margins = [np.minimum(v.to_input(ref) + 0.5, s - 0.5 - v.to_input(ref)).min() for v in views]
         framing = int(np.argmax(margins))
-        pick = np.where(confident[framing], framing, pick)
+        if margins[framing] > 0:                            # no tile holds the whole arm: the first picks stand
+            pick = np.where(confident[framing], framing, pick)
     return xy[pick, k], conf[pick, k]
 
 
