@@ -98,3 +98,28 @@ def test_a_bad_cpu_list_is_one_line_that_says_what_to_give(cpus, say, capsys):
     assert main(["--cpus", cpus]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("keyservo keep-awake: error:") and say in err and "\n" not in err
+
+
+def test_a_spinner_that_cannot_start_is_one_error_and_leaves_none_behind(monkeypatch):
+    monkeypatch.setattr(sys, "executable", "/bin/false")          # every spinner exits at once
+    keeper = KeepAwake()
+    with pytest.raises(RuntimeError, match="exited at start"):
+        keeper.__enter__()
+    assert not keeper.spinners
+
+
+def test_the_command_runs_until_sigterm_and_takes_its_spinners_along():
+    cli = subprocess.Popen([sys.executable, "-m", "keyservo.cli", "keep-awake"], stdout=subprocess.PIPE, text=True,
+                           cwd="/")                                # any folder: the spinners still import keyservo
+    try:
+        assert "kept awake" in cli.stdout.readline()
+        kids = [int(p) for p in subprocess.run(["pgrep", "-P", str(cli.pid)], capture_output=True,
+                                               text=True).stdout.split()]
+        assert len(kids) == len(os.sched_getaffinity(0))
+        assert all(_policy(pid) == os.SCHED_IDLE for pid in kids)
+        cli.send_signal(signal.SIGTERM)
+        assert cli.wait(timeout=10) == 0
+        assert not any(_alive(pid) for pid in kids)
+    finally:
+        cli.kill()
+        cli.wait()

@@ -26,6 +26,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
 
@@ -69,18 +70,45 @@ class KeepAwake:
         self.spinners: list[subprocess.Popen] = []
 
     def __enter__(self) -> KeepAwake:
-        env = dict(os.environ, KEYSERVO_SPIN_PARENT=str(os.getpid()))
+        package_root = str(Path(__file__).resolve().parents[2])     # importable from any folder, installed or not
+        path = os.pathsep.join(p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)
+        env = dict(os.environ, KEYSERVO_SPIN_PARENT=str(os.getpid()), PYTHONPATH=path)
         for cpu in self.cpus:
             self.spinners.append(subprocess.Popen(
                 [sys.executable, "-c", f"from keyservo.rig.keep_awake import spin; spin({cpu})"],
-                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+        try:
+            self._wait_armed()
+        except BaseException:
+            self.__exit__()
+            raise
         return self
+
+    def _wait_armed(self, timeout_s: float = 10.0) -> None:
+        """Until every spinner runs at ``SCHED_IDLE`` (its last step before spinning); one that exits instead
+        is a RuntimeError with its last line of stderr."""
+        deadline = time.monotonic() + timeout_s
+        for cpu, p in zip(self.cpus, self.spinners):
+            while True:
+                if p.poll() is not None:
+                    err = (p.stderr.read().decode(errors="replace").strip().splitlines() or ["no output"])[-1]
+                    raise RuntimeError(f"the spinner for CPU {cpu} exited at start ({err})")
+                try:
+                    if os.sched_getscheduler(p.pid) == os.SCHED_IDLE:
+                        break
+                except ProcessLookupError:
+                    continue
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the spinner for CPU {cpu} did not start within {timeout_s:g} s")
+                time.sleep(0.01)
 
     def __exit__(self, *exc: object) -> None:
         for p in self.spinners:
             p.kill()
         for p in self.spinners:
             p.wait()
+            if p.stderr:
+                p.stderr.close()
         self.spinners.clear()
 
 
@@ -94,14 +122,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"keyservo keep-awake: error: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    with keeper:
+    try:
+        keeper.__enter__()
+    except RuntimeError as exc:
+        print(f"keyservo keep-awake: error: {exc}", file=sys.stderr)
+        return 1
+    try:
         print(f"keyservo keep-awake: CPUs {','.join(map(str, keeper.cpus))} kept awake (SCHED_IDLE spinners); "
               "Ctrl-C stops", flush=True)
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        keeper.__exit__()
     return 0
 
 
