@@ -185,46 +185,61 @@ def test_inpainter_keeps_shape_and_dtype(inpainter, h, w):
     np.testing.assert_array_equal(img, _texture(h, w))          # the input is not modified in place
 
 
-def _painted_rects(h: int, w: int, s: int, fit: str, box=(60, 100, 120, 156)) -> list[tuple[float, ...]]:
-    """Where a generator that paints the input box (x0, y0, x1, y1) of every view lands in the frame: per view,
-    the box within the part of the input it owns, in frame px (x0, y0, x1, y1), and the frame px per input px."""
-    rects = []
-    for v in plan_views((w, h), s, fit):
-        ox0, ox1, oy0, oy1 = v.owned_in_input()
-        x0, y0, x1, y1 = max(box[0], ox0), max(box[1], oy0), min(box[2], ox1), min(box[3], oy1)
-        if x0 < x1 and y0 < y1:
-            (fx0, fy0), (fx1, fy1) = v.to_frame(np.array([[x0 - 0.5, y0 - 0.5], [x1 - 0.5, y1 - 0.5]])) + 0.5
-            rects.append((fx0, fy0, fx1, fy1, w / v.scaled_wh[0], h / v.scaled_wh[1]))
-    return rects
+MAGENTA = (255, 0, 255)
 
 
 @pytest.mark.parametrize("h, w, fit", [(480, 480, "tiles"), (240, 320, "tiles"), (480, 640, "tiles"),
                                        (720, 1280, "tiles"), (480, 640, "letterbox"), (320, 240, "letterbox")])
-def test_composite_keeps_every_pixel_the_network_reproduced(weights, h, w, fit, monkeypatch):
-    """A generator that repaints one square green: outside it (and its soft edge) the frame is untouched."""
+def test_composite_repaints_what_every_view_repaints_and_keeps_the_rest(weights, h, w, fit, monkeypatch):
+    """A generator that repaints a magenta square green wherever a view sees it (as G treats an occluder): the
+    square comes back green, and outside it (and its soft edge) the frame is untouched."""
     inpainter = OcclusionInpainter(weights, InpainterSettings(runtime="torch", fit=fit))
-    s = inpainter.size
 
-    def paint_square(small):
-        assert small.shape == (s, s, 3)
+    def paint_magenta(small):
         out = small.copy()
-        out[100:156, 60:120] = (0, 255, 0)
+        out[(small == MAGENTA).all(axis=2)] = (0, 255, 0)
         return out
 
-    monkeypatch.setattr(inpainter, "generate", paint_square)
+    monkeypatch.setattr(inpainter, "generate", paint_magenta)
     img = _texture(h, w)
+    x0, y0, x1, y1 = w * 3 // 8, h * 3 // 8, w * 5 // 8, h * 5 // 8
+    img[y0:y1, x0:x1] = MAGENTA
     out = inpainter(img)
     assert out.shape == img.shape and out.dtype == np.uint8
+    sw, sh = plan_views((w, h), inpainter.size, fit)[0].scaled_wh
+    mx, my = 8 * w / sw, 8 * h / sh                              # dilate 2 + blur 2 + resize, at S x S
     ys, xs = np.mgrid[:h, :w]
-    margin = 8                                                   # dilate 2 + blur 2 + resize, at S x S
-    near, inner = np.zeros((h, w), bool), np.zeros((h, w), bool)
-    for x0, y0, x1, y1, sx, sy in _painted_rects(h, w, s, fit):
-        near |= (ys >= y0 - margin * sy) & (ys < y1 + margin * sy) & (xs >= x0 - margin * sx) & (xs < x1 + margin * sx)
-        inner |= (ys >= y0 + margin * sy) & (ys < y1 - margin * sy) & (xs >= x0 + margin * sx) & (xs < x1 - margin * sx)
+    near = (ys >= y0 - my) & (ys < y1 + my) & (xs >= x0 - mx) & (xs < x1 + mx)
+    inner = (ys >= y0 + my) & (ys < y1 - my) & (xs >= x0 + mx) & (xs < x1 - mx)
     np.testing.assert_array_equal(out[~near], img[~near])
     assert inner.any()
     assert np.abs(out[inner].astype(int) - (0, 255, 0)).max() <= 1
     assert 0.0 < inpainter.changed_share < 0.2
+
+
+def test_tiles_repaint_only_where_every_tile_that_sees_a_pixel_repaints_it(weights, monkeypatch):
+    """1280x720: tiles at 0, 100 and 199 of the 455 px resized frame. The first tile alone paints two boxes:
+    one where it is the only tile (kept), one that the centred tile sees unchanged (dropped)."""
+    inpainter = OcclusionInpainter(weights, InpainterSettings(runtime="torch"))
+    calls = []
+
+    def first_tile_paints(small):
+        calls.append(1)
+        out = small.copy()
+        if len(calls) == 1:
+            out[100:150, 20:60] = (0, 255, 0)                    # resized-frame x 20..60: tile 0's alone
+            out[100:150, 150:200] = (0, 255, 0)                  # x 150..200: the centred tile sees it too
+        return out
+
+    monkeypatch.setattr(inpainter, "generate", first_tile_paints)
+    img = _texture(720, 1280)
+    out = inpainter(img)
+    assert len(calls) == 3
+    k = 720 / 256
+    alone = out[round(110 * k):round(140 * k), round(30 * k):round(50 * k)]
+    seen_twice = (slice(round(95 * k), round(155 * k)), slice(round(145 * k), round(205 * k)))
+    assert np.abs(alone.astype(int) - (0, 255, 0)).max() <= 1
+    np.testing.assert_array_equal(out[seen_twice], img[seen_twice])
 
 
 def test_a_letterbox_pad_the_network_repaints_is_not_composited(weights, monkeypatch):
@@ -246,7 +261,7 @@ def test_tiles_run_the_network_on_each_tile(weights, monkeypatch):
     seen = []
     monkeypatch.setattr(inpainter, "generate", lambda small: seen.append(small.shape) or small.copy())
     inpainter(_texture(720, 1280))
-    assert seen == [(256, 256, 3)] * 2
+    assert seen == [(256, 256, 3)] * 3                           # the cover's two and the centred one
 
 
 def test_an_unchanged_frame_comes_back_as_it_is(identity_weights):

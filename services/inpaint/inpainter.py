@@ -7,13 +7,19 @@ each. The network is mask-free; the composite keeps the frame's own pixels where
 unoccluded arm keeps its full resolution::
 
     c_v = mean over channels |G(x_v) − x_v| · 127.5               (grey levels, at S x S)
-    m_v = blur(dilate(c_v > τ, r px))                             (soft, in [0, 1])
-    g, m = the views' G(x_v), m_v, each on the part of the resized frame it owns (w' x h')
+    b_v = dilate(c_v > τ, r px)                                   (binary)
+    g = the views' G(x_v), each on the part of the resized frame it owns (w' x h')
+    m = blur(b), b = ∧ over the views that see a pixel of b_v     (soft, in [0, 1])
     out = I · (1 − M) + up(g) · M,     M = up(m),  up = resize to W x H (``cv2.INTER_LINEAR``)
 
 with τ = ``change_level`` grey levels and r = ``dilate_px``; a letterbox's pad is not the frame: its changes
-are dropped before dilating. ``changed_share`` is the mean of m:
-how much of the frame the network repainted. A square frame has one view that owns all of it: g = G(x).
+are dropped before dilating. ``changed_share`` is the mean of m: how much of the frame the network
+repainted. A square frame has one view that owns all of it: g = G(x), m = blur(b). Tiles follow the
+detector's centred plan, and a pixel is repainted only where every tile that sees it repaints it: G is not
+shift-equivariant (it was trained on the fixed camera's frames only), and a tile that sees the arm away from
+where the training frames had it erases parts of it, while an occluder is repainted in every tile that sees
+it (a sim frame with an occluder centred in 640 x 480 and 1280 x 720 canvases: the detector's keypoints 38.7
+and 76.5 px from the 480 result's with each tile's own mask, 3.6 and 1.6 px with the agreement).
 
 G runs, with its input and output scaling, as :class:`GeneratorGraph` in ``InpainterSettings.runtime``
 (:mod:`common.inference`; ONNX Runtime by default on a CPU, torch on a CUDA device or when the runtime
@@ -178,23 +184,31 @@ class OcclusionInpainter:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8 or 0 in image_bgr.shape:
             raise ValueError(f"inpaint needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
         h, w = image_bgr.shape[:2]
-        views = plan_views((w, h), self.size, self.settings.fit)
+        views = plan_views((w, h), self.size, self.settings.fit, centred=True)
         if views[0].plain:
             small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
             gen = self.generate(small)
             mask, soft = self._view_masks(small, gen)
-        else:   # each view's G and mask on the part of the resized frame (w' x h') it owns
+        elif len(views) == 1:   # a letterbox: one view, its pad dropped
+            scaled = resize_frame(image_bgr, views[0])
+            small = views[0].take(scaled, self.settings.pad)
+            g = self.generate(small)
+            m, sm = self._view_masks(small, g, views[0].frame_in_input())
+            (u0, u1, v0, v1), (x0, x1, y0, y1) = views[0].owned, views[0].owned_in_input()
+            gen, mask, soft = g[y0:y1, x0:x1], m[y0:y1, x0:x1], sm[y0:y1, x0:x1]
+        else:   # tiles: G's values from the view that owns a pixel, the repaint where every view seeing it agrees
             scaled = resize_frame(image_bgr, views[0])
             gen = np.empty_like(scaled)
-            sw, sh = views[0].scaled_wh
-            mask, soft = np.empty((sh, sw), np.uint8), np.empty((sh, sw), np.float32)
+            mask = np.ones(scaled.shape[:2], np.uint8)
             for view in views:
                 small = view.take(scaled, self.settings.pad)
                 g = self.generate(small)
-                m, sm = self._view_masks(small, g, view.frame_in_input())
+                m, _ = self._view_masks(small, g, view.frame_in_input())
                 (u0, u1, v0, v1), (x0, x1, y0, y1) = view.owned, view.owned_in_input()
-                gen[v0:v1, u0:u1], mask[v0:v1, u0:u1], soft[v0:v1, u0:u1] = \
-                    g[y0:y1, x0:x1], m[y0:y1, x0:x1], sm[y0:y1, x0:x1]
+                gen[v0:v1, u0:u1] = g[y0:y1, x0:x1]
+                (x0, x1, y0, y1), (ox, oy) = view.frame_in_input(), view.offset_xy
+                mask[y0 - oy:y1 - oy, x0 - ox:x1 - ox] &= m[y0:y1, x0:x1]
+            soft = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
         self.changed_share = float(soft.mean())
         if self.changed_share == 0.0:
             return image_bgr
