@@ -27,6 +27,7 @@ SOURCES = ("explicit", ENV, "package")
 OCCLUSION_INPAINTER = "occlusion_inpainter_fast.pt"   # the default: no full-resolution stage (its model card)
 OCCLUSION_INPAINTER_HALF = "occlusion_inpainter_half.pt"   # the half width, the default before it
 OCCLUSION_INPAINTER_FULL = "occlusion_inpainter.pt"   # the full-width one (--inpainter models/occlusion_inpainter.pt)
+OCCLUSION_INPAINTER_SHIFT = "occlusion_inpainter_shift.pt"   # the default's recipe on moved samples (a moved camera)
 MARKER_INPAINTER = "marker_inpainter.pt"
 
 

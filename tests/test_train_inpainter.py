@@ -158,7 +158,8 @@ def test_data_folder_errors(occ_data, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs", [dict(steps=-1), dict(batch=0), dict(p_fresh=0.8, p_identity=0.5),
-                                    dict(widths=(2,) * 9), dict(stem=2), dict(input_size=200), dict(threads=0)])
+                                    dict(widths=(2,) * 9), dict(stem=2), dict(input_size=200), dict(threads=0),
+                                    dict(shift_px=256), dict(shift_px=-1), dict(p_shift=1.5)])
 def test_train_config_is_validated(kwargs):
     with pytest.raises(ValueError):
         InpainterTrainConfig(**kwargs)  # type: ignore[arg-type]
@@ -179,12 +180,18 @@ def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
 def test_the_committed_inpainters_and_their_cards_match():
     """The default (no full-resolution stage), the half-width and the full-width inpainter load, say which
     configuration made them, and their cards quote the command that makes them."""
-    from common.model_paths import OCCLUSION_INPAINTER_FULL, OCCLUSION_INPAINTER_HALF, resolve
+    from common.model_paths import (
+        OCCLUSION_INPAINTER_FULL,
+        OCCLUSION_INPAINTER_HALF,
+        OCCLUSION_INPAINTER_SHIFT,
+        resolve,
+    )
     from services.inpaint.inpainter import DEFAULT_INPAINTER
 
     assert DEFAULT_INPAINTER.name == "occlusion_inpainter_fast.pt"
     for path, config in ((DEFAULT_INPAINTER, "cpu-fast"), (resolve(OCCLUSION_INPAINTER_HALF), "cpu-half"),
-                         (resolve(OCCLUSION_INPAINTER_FULL), "cpu")):
+                         (resolve(OCCLUSION_INPAINTER_FULL), "cpu"),
+                         (resolve(OCCLUSION_INPAINTER_SHIFT), "cpu-fast-shift")):
         model, meta = load_generator(path)
         assert meta["train_config"]["name"] == config
         assert tuple(meta["train_config"]["widths"]) == CONFIGS[config].widths == model.config.widths
@@ -195,3 +202,31 @@ def test_the_committed_inpainters_and_their_cards_match():
         assert f"**Configuration: `{config}`**" in card and "wall time" in card
         assert f"keyservo train inpainter --config {config} --data" in card
         assert path.stat().st_size < 5 * 2**20
+        assert meta["train_config"].get("shift_px", 0) == CONFIGS[config].shift_px
+
+
+def test_a_shifted_sample_moves_input_target_and_mask_together():
+    """cpu-fast-shift's augmentation: occluded input, clean target and mask moved by one (dx, dy), black fill."""
+    from keyservo.training.inpainter import PairSet, sample_batch
+
+    rng = np.random.default_rng(0)
+    clean = rng.integers(1, 256, (3, 256, 256, 3), dtype=np.uint8)          # no black pixel of its own
+    occluded, masks = clean.copy(), np.zeros((3, 256, 256), bool)
+    occluded[:, 100:140, 90:130], masks[:, 100:140, 90:130] = (0, 0, 255), True
+    pairs = PairSet(occluded=occluded, clean=clean, masks=masks)
+    cfg = replace(CONFIGS["cpu-fast-shift"], batch=64, p_fresh=0.0, p_identity=0.0)
+    assert cfg.shift_px == 96 and cfg.p_shift == 0.5
+    x, y, m = sample_batch(pairs, np.random.default_rng(1), cfg)
+    moved = 0
+    for xi, yi, mi in zip(x, y, m):
+        black = (yi == -1.0).all(dim=0)                                      # filled in from outside
+        assert torch.equal(black, (xi == -1.0).all(dim=0))                   # the same move for input and target
+        assert not mi[0][black].any()
+        hole = mi[0].bool()
+        assert 0 < hole.sum() <= 1600 and (hole.sum() == 1600 or black.any())  # part of the box may leave
+        assert torch.allclose(xi[:, hole], torch.tensor([-1.0, -1.0, 1.0])[:, None])   # the occluder moved with it
+        moved += bool(black.any())
+    assert 20 <= moved <= 44                                                 # about half of 64
+    unmoved = replace(cfg, p_shift=0.0)
+    x, y, m = sample_batch(pairs, np.random.default_rng(1), unmoved)
+    assert not (y == -1.0).all(dim=1).any()

@@ -47,6 +47,7 @@ from keyservo.torch_io import save_generator
 from keyservo.torch_threads import torch_threads
 from keyservo.training import card
 from keyservo.training.critic import Critic, CriticConfig
+from keyservo.training.detector_data import shift_image
 from keyservo.training.skeleton import (
     Checkpoint,
     Progress,
@@ -92,6 +93,8 @@ class InpainterTrainConfig:
     w_hole: float = 100.0
     p_fresh: float = 0.3
     p_identity: float = 0.1
+    shift_px: int = 0               # a sample moved by |dx|, |dy| ≤ shift_px input px (black fill), chance p_shift
+    p_shift: float = 0.0
     max_frames: int = 0             # 0: every frame
     checkpoint_every: int = 100
     val_frames: int = 100
@@ -104,6 +107,8 @@ class InpainterTrainConfig:
             raise TrainInpainterError("need lr > 0, gp_lambda >= 0 and p_fresh + p_identity in [0, 1]")
         if not 1 <= self.threads <= 64:
             raise TrainInpainterError(f"threads must be positive, got {self.threads}")
+        if not (0 <= self.shift_px < self.input_size and 0.0 <= self.p_shift <= 1.0):
+            raise TrainInpainterError("need 0 <= shift_px < input_size and p_shift in [0, 1]")
         self.generator_config()
         CriticConfig(tuple(self.critic_widths))
 
@@ -130,6 +135,10 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
     # the default weights: cpu-half without its full-resolution stage (a stride-2 stem, seven stages from S/2,
     # the output conv at S), its network 1.6x faster than cpu-half's (21 min to train here)
     "cpu-fast": InpainterTrainConfig(name="cpu-fast", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48, stem=2),
+    # cpu-fast on samples moved by up to 96 px (half of them): G then keeps an arm away from the fixed camera's
+    # place (a wide frame's tiles, a moved camera)
+    "cpu-fast-shift": InpainterTrainConfig(name="cpu-fast-shift", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48,
+                                           stem=2, shift_px=96, p_shift=0.5),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
                                   critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,
@@ -205,6 +214,9 @@ def sample_batch(pairs: PairSet, rng: np.random.Generator, cfg: InpainterTrainCo
             occ, mask, _ = occlude(clean, rng, anchors.astype(float), OverlaySettings())
         else:
             occ, mask = pairs.occluded[i], pairs.masks[i]
+        if cfg.shift_px and rng.random() < cfg.p_shift:
+            dx, dy = (int(v) for v in rng.integers(-cfg.shift_px, cfg.shift_px + 1, size=2))
+            occ, clean, mask = (shift_image(a, dx, dy) for a in (occ, clean, mask))
         xs.append(occ)
         ys.append(clean)
         ms.append(mask)
@@ -444,7 +456,9 @@ def write_model_card(weights: Path, meta: dict[str, Any], folders: Sequence[Path
         f"(every {VAL_EVERY}th); loaded at {cfg['input_size']} x {cfg['input_size']} in {meta['load_s']} s",
         *recipes,
         f"- per step: the stored pair, or (p {cfg['p_fresh']}) a fresh 2D overlay, or (p {cfg['p_identity']}) the "
-        "clean frame as its own target",
+        "clean frame as its own target"
+        + (f"; then (p {cfg['p_shift']}) all three moved by up to {cfg['shift_px']} px in x and y (black fill)"
+           if cfg.get("shift_px") else ""),
         "",
         "## Networks",
         "",
@@ -487,8 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
                        several=True)
     p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-fast",
-                   help="cpu-fast (default: the default weights, no full-resolution stage), cpu-half (half width), "
-                        "cpu (full width), paper, or smoke")
+                   help="cpu-fast (default: the default weights, no full-resolution stage), cpu-fast-shift "
+                        "(cpu-fast on moved samples), cpu-half (half width), cpu (full width), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
