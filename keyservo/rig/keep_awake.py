@@ -3,8 +3,8 @@
 Why. Between two frames every stage sleeps. On a VM an idle vCPU halts, the hypervisor lends its core
 out, and the next frame waits for the vCPU to resume on a cold core: each stage's work takes longer after an
 idle gap than back to back, and each hop's wake-up is slower. On the 2-core VM this was written on, the
-10 Hz chain's end to end fell from 30.2 to 23.4 ms (detect 16.5 → 12.8 ms, camera 9.0 → 6.9 ms) with two
-spinners running; the numbers in the README's Speed section are measured both ways.
+10 Hz chain's end to end fell from 27.3 to 24.0 ms (detect 15.0 → 13.3 ms, camera 8.7 → 6.8 ms; medians of
+three runs each way, alternating), and with the inpainter from 47.4 to 39.8 ms (README, Speed).
 
 How. Each spinner is a process pinned to one CPU under ``SCHED_IDLE``: it runs only when nothing else on
 that CPU wants to, and the kernel preempts it at once when a normal task wakes there (wake-up preemption
@@ -19,16 +19,25 @@ you own the host's kernel). Spinners die with the process that started them (``P
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
-PR_SET_PDEATHSIG = 1
+# A spinner: standard library only (``python -I``: no site, no environment), so it starts in tens of ms from any
+# folder. argv: the parent's pid, the CPU.
+SPINNER = """
+import ctypes, os, signal, sys
+ctypes.CDLL(None).prctl(1, signal.SIGKILL)                    # PR_SET_PDEATHSIG: killed with its parent
+if os.getppid() != int(sys.argv[1]):                          # the parent died before that was armed
+    sys.exit(0)
+os.sched_setaffinity(0, {int(sys.argv[2])})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))    # last: KeepAwake reads it as armed
+while True:
+    pass
+"""
 
 
 @dataclass(frozen=True)
@@ -50,33 +59,18 @@ class KeepAwakeSettings:
         return cpus
 
 
-def spin(cpu: int) -> None:
-    """The spinner's body: killed with its parent, pinned to ``cpu``, ``SCHED_IDLE``; spins until killed."""
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    parent = int(os.environ.get("KEYSERVO_SPIN_PARENT", "0"))
-    if parent and os.getppid() != parent:       # the parent died before the death signal was armed
-        return
-    os.sched_setaffinity(0, {cpu})
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # last: the tests read it as "armed"
-    while True:
-        pass
-
-
 class KeepAwake:
-    """Context manager: one :func:`spin` process per CPU of ``settings`` while the block runs."""
+    """Context manager: one :data:`SPINNER` process per CPU of ``settings`` while the block runs."""
 
     def __init__(self, settings: KeepAwakeSettings | None = None) -> None:
         self.cpus = (settings or KeepAwakeSettings()).cpu_set()
         self.spinners: list[subprocess.Popen] = []
 
     def __enter__(self) -> KeepAwake:
-        package_root = str(Path(__file__).resolve().parents[2])     # importable from any folder, installed or not
-        path = os.pathsep.join(p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)
-        env = dict(os.environ, KEYSERVO_SPIN_PARENT=str(os.getpid()), PYTHONPATH=path)
         for cpu in self.cpus:
             self.spinners.append(subprocess.Popen(
-                [sys.executable, "-c", f"from keyservo.rig.keep_awake import spin; spin({cpu})"],
-                env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
+                [sys.executable, "-I", "-c", SPINNER, str(os.getpid()), str(cpu)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
         try:
             self._wait_armed()
         except BaseException:
