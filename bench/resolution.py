@@ -8,7 +8,7 @@ resized to H x H (``cv2.INTER_LINEAR``) and centred in a W x H black canvas. The
 what the pipeline's ``detect`` stamp measures from the frame's arrival: ``Frame.decode`` of the payload,
 ``DetectStage.process`` and ``Keypoints.encode``. p50/p95 over ``--calls`` calls after 3 warm-up calls, one
 thread for torch, OpenCV and the runtime (as the services run). The detector's views are its centred tiles
-(``plan_views(..., centred=True)``: three at 4:3 and 16:9). The inpainter row times
+(``plan_views(..., centred=True)``: three at 4:3 and 16:9), and so are the inpainter's. The inpainter row times
 ``OcclusionInpainter.__call__`` alone.
 """
 
@@ -80,7 +80,7 @@ def main() -> None:
             for (w, h), payload in payloads.items():
                 img = Frame.decode(payload).image
                 p50, p95 = timed(lambda i=img, f=inp: f(i), args.calls)
-                n = len(plan_views((w, h), inp.size, args.fit))
+                n = len(plan_views((w, h), inp.size, args.fit, centred=True))
                 print(f"{'inpaint':8} {inp.runtime:10} {f'{w}x{h}':>10} {n:>5} {p50:7.1f} {p95:7.1f}")
 
 
