@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from services.detect.backends import default_model_path
     from services.detect.learned import decode
     from services.detect.stage import DetectSettings, DetectStage
+    from services.inpaint.inpainter import soften
     from services.inpaint.stage import InpaintSettings, InpaintStage
 
     cv2_default = cv2.getNumThreads()
@@ -80,7 +81,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         fns |= {
             f"inpaint {name}: resize": lambda n=net: cv2.resize(frame, (n.size, n.size), interpolation=cv2.INTER_AREA),
             f"inpaint {name}: network": lambda n=net, x=small[None]: n.net(x),
-            f"inpaint {name}: change mask": lambda n=net, x=small, g=gen: n._view_masks(x, g),
+            f"inpaint {name}: change mask": lambda n=net, x=small, g=gen: soften(n._change_mask(x, g)),
             f"inpaint {name}: process + encode": lambda st=inpaint, f=live: st.process(f).encode(),
         }
     return {"profile": args.profile, "threads": args.threads, "cv2_default_threads": cv2_default,

@@ -90,8 +90,8 @@ class KeepAwake:
                 try:
                     if os.sched_getscheduler(p.pid) == os.SCHED_IDLE:
                         break
-                except ProcessLookupError:
-                    continue
+                except ProcessLookupError:   # it just exited: poll() says so on the next round
+                    pass
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the spinner for CPU {cpu} did not start within {timeout_s:g} s")
                 time.sleep(0.01)
@@ -117,19 +117,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
-        keeper.__enter__()
-    except RuntimeError as exc:
+        with keeper:
+            print(f"keyservo keep-awake: CPUs {','.join(map(str, keeper.cpus))} kept awake (SCHED_IDLE spinners); "
+                  "Ctrl-C stops", flush=True)
+            while True:
+                time.sleep(3600)
+    except RuntimeError as exc:                  # a spinner that did not start
         print(f"keyservo keep-awake: error: {exc}", file=sys.stderr)
         return 1
-    try:
-        print(f"keyservo keep-awake: CPUs {','.join(map(str, keeper.cpus))} kept awake (SCHED_IDLE spinners); "
-              "Ctrl-C stops", flush=True)
-        while True:
-            time.sleep(3600)
     except KeyboardInterrupt:
         pass
-    finally:
-        keeper.__exit__()
     return 0
 
 

@@ -325,7 +325,7 @@ def merge_views(views: tuple[InputView, ...], xy: np.ndarray, conf: np.ndarray,
     placed = confident[pick, k]
     if placed.any():
         ref = xy[pick, k][placed]
-        margins = [np.minimum(v.to_input(ref) + 0.5, s - 0.5 - v.to_input(ref)).min() for v in views]
+        margins = [np.minimum(xin + 0.5, s - 0.5 - xin).min() for xin in (v.to_input(ref) for v in views)]
         framing = int(np.argmax(margins))
         if margins[framing] > 0:                            # no tile holds the whole arm: the first picks stand
             pick = np.where(confident[framing], framing, pick)

@@ -125,6 +125,11 @@ class InpainterSettings:
         object.__setattr__(self, "device", resolve_device(self.device))
 
 
+def soften(mask: np.ndarray) -> np.ndarray:
+    """m = blur(b): the binary change mask as float32 in [0, 1], a 5x5 Gaussian (its soft edge)."""
+    return cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+
+
 class OcclusionInpainter:
     """``inpainter(image_bgr) -> image_bgr``; see the module docstring."""
 
@@ -161,9 +166,9 @@ class OcclusionInpainter:
             y = self._net(x)[0][0]
         return y.astype(np.uint8)
 
-    def _view_masks(self, small: np.ndarray, gen: np.ndarray,
-                    frame_box: tuple[int, int, int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(dilated binary mask, its soft version) of one view's S x S input and output; changes outside
+    def _change_mask(self, small: np.ndarray, gen: np.ndarray,
+                     frame_box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """b_v: the dilated binary change mask of one view's S x S input and output; changes outside
         ``frame_box`` (x0, x1, y0, y1: the input px that hold the frame) are dropped before dilating."""
         s = self.settings
         # mean over channels |G(x) − x| > τ, as the channel sum > 3τ (integers: no float pass over the image)
@@ -178,7 +183,7 @@ class OcclusionInpainter:
         if s.dilate_px:
             k = 2 * s.dilate_px + 1
             mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
-        return mask, cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+        return mask
 
     def __call__(self, image_bgr: np.ndarray) -> np.ndarray:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8 or 0 in image_bgr.shape:
@@ -188,27 +193,20 @@ class OcclusionInpainter:
         if views[0].plain:
             small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
             gen = self.generate(small)
-            mask, soft = self._view_masks(small, gen)
-        elif len(views) == 1:   # a letterbox: one view, its pad dropped
-            scaled = resize_frame(image_bgr, views[0])
-            small = views[0].take(scaled, self.settings.pad)
-            g = self.generate(small)
-            m, sm = self._view_masks(small, g, views[0].frame_in_input())
-            (u0, u1, v0, v1), (x0, x1, y0, y1) = views[0].owned, views[0].owned_in_input()
-            gen, mask, soft = g[y0:y1, x0:x1], m[y0:y1, x0:x1], sm[y0:y1, x0:x1]
-        else:   # tiles: G's values from the view that owns a pixel, the repaint where every view seeing it agrees
+            mask = self._change_mask(small, gen)
+        else:   # tiles or a letterbox: G from the view that owns a pixel, b where every view that sees it agrees
             scaled = resize_frame(image_bgr, views[0])
             gen = np.empty_like(scaled)
             mask = np.ones(scaled.shape[:2], np.uint8)
             for view in views:
                 small = view.take(scaled, self.settings.pad)
                 g = self.generate(small)
-                m, _ = self._view_masks(small, g, view.frame_in_input())
+                b = self._change_mask(small, g, view.frame_in_input())
                 (u0, u1, v0, v1), (x0, x1, y0, y1) = view.owned, view.owned_in_input()
                 gen[v0:v1, u0:u1] = g[y0:y1, x0:x1]
                 (x0, x1, y0, y1), (ox, oy) = view.frame_in_input(), view.offset_xy
-                mask[y0 - oy:y1 - oy, x0 - ox:x1 - ox] &= m[y0:y1, x0:x1]
-            soft = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
+                mask[y0 - oy:y1 - oy, x0 - ox:x1 - ox] &= b[y0:y1, x0:x1]
+        soft = soften(mask)
         self.changed_share = float(soft.mean())
         if self.changed_share == 0.0:
             return image_bgr
