@@ -1,14 +1,15 @@
 """Where the detect and inpaint stages spend a frame: each step of their per-frame work, timed in-process.
 
-    python bench/stage_breakdown.py [--profile panda-3j5kp] [--calls 40] [--threads 1] [--gap-ms 0] [--spin]
+    python bench/stage_breakdown.py [--profile panda-3j5kp] [--calls 40] [--threads 0] [--gap-ms 0] [--spin]
                                     [--detector PATH ...] [--inpainter PATH ...] [--json]
 
-On one occluded 480x480 render, as the services run it (default runtimes, ``--threads`` for torch, the
-runtime and OpenCV): the camera message's ``Frame.decode``, the ``cv2.INTER_AREA`` resize to the network's
-input, the network, the detector's peak decoding, the inpainter's change mask and composite, and each
-stage's whole ``process`` with the encode of its output. Every step is timed ``--calls`` times, one call of
-each per round (interleaved, so that a busy neighbour slows them alike), median and p95 in ms. ``--gap-ms``
-idles between rounds, as a stage does between frames at a camera's rate (a halted vCPU resumes slower);
+On one occluded 480x480 render, as the services run it (default runtimes; ``--threads`` as the services' own,
+0: two for the runtimes and the resizes, one for torch and OpenCV): the camera message's ``Frame.decode``, the
+``cv2.INTER_AREA`` resize to the network's input, the network, the detector's peak decoding, the inpainter's
+change mask and composite, and each stage's whole ``process`` with the encode of its output. Every step is
+timed ``--calls`` times, one call of each per round (interleaved, so that a busy neighbour slows them alike),
+median and p95 in ms. ``--gap-ms`` idles between rounds, as a stage does between frames at a camera's rate (a
+halted vCPU resumes slower);
 ``--spin`` spends that gap busy instead, so the CPU never halts (what ``keyservo keep-awake`` does).
 Each ``--detector`` and ``--inpainter`` (weights files; default: the defaults) gets its own rows, so two
 networks compare in one run. The difference between a stage's ``process`` here and its p50 in
@@ -37,7 +38,7 @@ from runtime_sweep import interleaved, occluded_pairs  # noqa: E402
 def run(args: argparse.Namespace) -> dict[str, Any]:
     import cv2
 
-    from common.inference import set_process_threads
+    from common.inference import network_threads, set_process_threads
     from common.messages import Frame
     from common.views import plan_views, resize_frame
     from services.detect.backends import default_model_path
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from services.inpaint.stage import InpaintSettings, InpaintStage
 
     cv2_default = cv2.getNumThreads()
-    set_process_threads(args.threads)
+    set_process_threads(network_threads(args.threads, "torch"))
     frame = occluded_pairs(args.profile, 1, 0)[0][0]
     h, w = frame.shape[:2]
     message = Frame(seq=1, stamps={"capture": time.time_ns()}, image=frame, source="sim").encode()
@@ -57,12 +58,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         stage = DetectStage(DetectSettings(profile=args.profile, backend="learned", model=path, threads=args.threads))
         backend, name = stage.backend, Path(path).name
         view = plan_views((w, h), backend.config.input_size, "tiles")[0]
-        small = np.ascontiguousarray(view.take(resize_frame(frame, view), 0))[None]
+        small = np.ascontiguousarray(view.take(resize_frame(frame, view, backend.resize), 0))[None]
         logits, offsets = backend.net(small)
         models[name] = {"runtime": backend.runtime, "input": backend.config.input_size}
         live = Frame(seq=1, stamps={"capture": 1, "camera": 2}, image=frame, source="sim")
         fns |= {
-            f"detect {name}: resize": lambda view=view: resize_frame(frame, view),
+            f"detect {name}: resize": lambda view=view, b=backend: resize_frame(frame, view, b.resize),
             f"detect {name}: network": lambda b=backend, x=small: b.net(x),
             f"detect {name}: decode peaks": lambda lo=logits, of=offsets: decode(lo, of),
             f"detect {name}: process + encode": lambda s=stage, f=live: s.process(f).encode(),
@@ -79,7 +80,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         inpainters[name] = {"runtime": net.runtime, "changed_pct": round(100 * net.changed_share, 1)}
         live = Frame(seq=1, stamps={"capture": 1, "camera": 2}, image=frame, source="sim")
         fns |= {
-            f"inpaint {name}: resize": lambda n=net: cv2.resize(frame, (n.size, n.size), interpolation=cv2.INTER_AREA),
+            f"inpaint {name}: resize": lambda n=net: n.resize(frame, (n.size, n.size)),
             f"inpaint {name}: network": lambda n=net, x=small[None]: n.net(x),
             f"inpaint {name}: change mask": lambda n=net, x=small, g=gen: soften(n._change_mask(x, g)),
             f"inpaint {name}: process + encode": lambda st=inpaint, f=live: st.process(f).encode(),
@@ -106,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench/stage_breakdown.py", description=__doc__.splitlines()[0])
     p.add_argument("--profile", default="panda-3j5kp")
     p.add_argument("--calls", type=int, default=40, help="timed rounds (>= 10)")
-    p.add_argument("--threads", type=int, default=1, help="torch, runtime and OpenCV threads, as the services set")
+    p.add_argument("--threads", type=int, default=0,
+                   help="the networks' threads, as the services' --threads (0: their default, common.inference)")
     p.add_argument("--gap-ms", type=float, default=0.0, help="idle between rounds (100 ≈ a stage at 10 Hz)")
     p.add_argument("--spin", action="store_true", help="spend the gap spinning, not asleep (the CPU never halts)")
     p.add_argument("--detector", action="append", metavar="PATH", help="detector weights (repeat to compare)")
@@ -114,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="occlusion inpainter weights (repeat to compare; default: the default inpainter)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    if args.calls < 10 or args.threads < 1 or args.gap_ms < 0:
-        p.error("--calls must be >= 10, --threads >= 1 and --gap-ms >= 0")
+    if args.calls < 10 or args.threads < 0 or args.gap_ms < 0:
+        p.error("--calls must be >= 10, --threads >= 0 and --gap-ms >= 0")
     r = run(args)
     print(json.dumps(r, indent=1) if args.json else format_report(r))
     return 0

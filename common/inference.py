@@ -66,19 +66,46 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def set_process_threads(n: int) -> None:
-    """Set the process-wide thread pools of torch and OpenCV to ``n`` threads (a service's start-up, once).
+AUTO_THREADS = 0   # ``--threads 0``: :func:`network_threads` picks
+MAX_AUTO_THREADS = 2
 
-    On a shared 2-core host a second thread costs more than it gains: a parallel op waits at its barrier for
-    whole scheduler slices whenever another process holds the other core. OpenCV's pool (its resizes and
-    blurs) defaults to every core: the per-frame ``cv2.INTER_AREA`` resize of 480² to 256² took 2.0 ms with
-    2 threads against 1.3 ms with 1 on the idle 2-core VM (``bench/stage_breakdown.py --threads 2`` and 1).
+
+def check_threads(threads: int, flag: str = "--threads") -> int:
+    """``threads`` when it is a count or :data:`AUTO_THREADS`; a one-line ValueError otherwise."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+        raise ValueError(f"{flag} {threads!r}: use a positive count, or 0 for the default")
+    return threads
+
+
+def network_threads(threads: int, runtime: str) -> int:
+    """A network's threads for ``--threads``: a positive count as given; :data:`AUTO_THREADS` (the default):
+    min(2, CPUs) for an inference runtime, 1 for eager torch.
+
+    Two threads for ONNX Runtime and OpenVINO: the chain's stages work one after another on a frame, so a
+    stage's second thread finds the second core free, and a parallel loop of either runtime hands its blocks
+    out on demand, so a busy second core costs the loop its share, not a barrier wait (with a CPU hog on the
+    other core the detector's network took 7.9 ms with two threads and 7.8 with one; alone 4.0 against 7.9).
+    Torch's OpenMP waits at its barriers for whole scheduler slices while another process holds the second
+    core (0.5-0.7 s a frame under load on this 2-core VM), so torch keeps one thread unless told otherwise.
+    """
+    if check_threads(threads) != AUTO_THREADS:
+        return threads
+    return 1 if runtime == "torch" else max(1, min(MAX_AUTO_THREADS, os.cpu_count() or 1))
+
+
+def set_process_threads(n: int) -> None:
+    """Set torch's process-wide thread pool to ``n`` threads and OpenCV's to one (a service's start-up, once).
+
+    OpenCV's pool (its resizes and blurs) defaults to every core, and a second thread costs more than it
+    gains on a shared 2-core host: the per-frame ``cv2.INTER_AREA`` resize of 480² to 256² took 2.0 ms with
+    2 threads against 1.3 ms with 1 on the idle 2-core VM. The resizes that feed the networks run their own
+    bands in parallel instead (:class:`common.views.AreaResize`: 0.72 ms with two).
     """
     import cv2
     import torch
 
     torch.set_num_threads(n)
-    cv2.setNumThreads(n)
+    cv2.setNumThreads(1)
 
 
 def process_threads() -> str:

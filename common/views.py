@@ -8,7 +8,9 @@ coordinate maps (the half-pixel convention: pixel centres at integer + 0.5 scale
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from math import gcd
 
 import cv2
 import numpy as np
@@ -135,8 +137,61 @@ def pad_colour(mean: tuple[float, float, float]) -> tuple[int, int, int]:
     return tuple(int(round(255.0 * m)) for m in mean)  # type: ignore[return-value]
 
 
-def resize_frame(image_bgr: np.ndarray, view: InputView) -> np.ndarray:
-    """The frame resized to the views' (w', h') with ``cv2.INTER_AREA`` (the training images' resize)."""
+class AreaResize:
+    """``cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)``, a downscale split over ``workers`` threads.
+
+    INTER_AREA gives output row y the input rows [y·s, (y + 1)·s), s = H/h = p/q in lowest terms (g = H/p
+    blocks of p input rows to q output rows). A band of whole blocks, output rows [b·q, e·q), is the resize of
+    its own input rows [b·p, e·p) to the same width at the same scale, so the bands resized apart are the
+    whole resize, bit for bit. The bands run at once (OpenCV releases the GIL; its own pool does not speed
+    INTER_AREA up here), and a band whose worker has not started it when this thread is done with its own is
+    done here, so a busy second core costs no wait; an upscale, or a height with fewer blocks than workers, is
+    one call.
+    """
+
+    def __init__(self, workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"AreaResize needs at least one worker, got {workers}")
+        self.workers = workers
+        self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="area-resize") if workers > 1 else None
+
+    def bands(self, in_h: int, out_h: int) -> list[tuple[int, int, int, int]]:
+        """(in0, in1, out0, out1) row bands whose resizes tile the whole one (one band when it cannot split)."""
+        g = gcd(in_h, out_h)
+        n = min(self.workers, g) if in_h >= out_h else 1
+        p, q = in_h // g, out_h // g
+        cuts = [round(i * g / n) for i in range(n + 1)]
+        return [(b * p, e * p, b * q, e * q) for b, e in zip(cuts, cuts[1:])]
+
+    def __call__(self, image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+        w, h = size_wh
+        bands = self.bands(image.shape[0], h) if image.shape[1] >= w else [(0, image.shape[0], 0, h)]
+        if len(bands) == 1 or self._pool is None:
+            return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        out = np.empty((h, w) + image.shape[2:], image.dtype)
+        parts = [(image[i0:i1], out[o0:o1]) for i0, i1, o0, o1 in bands]
+        jobs = [self._pool.submit(_resize_into, *part) for part in parts[1:]]
+        _resize_into(*parts[0])
+        for job, part in zip(jobs, parts[1:]):
+            if job.cancel():          # its worker has not started it (the other core is busy): do it here
+                _resize_into(*part)
+            else:
+                job.result()
+        return out
+
+
+def _resize_into(src: np.ndarray, dst: np.ndarray) -> None:
+    """INTER_AREA of ``src`` into the (contiguous) array ``dst``, in place."""
+    got = cv2.resize(src, (dst.shape[1], dst.shape[0]), dst, interpolation=cv2.INTER_AREA)
+    if got is not dst and got.ctypes.data != dst.ctypes.data:   # OpenCV wrote a new array: copy it over
+        dst[...] = got
+
+
+def resize_frame(image_bgr: np.ndarray, view: InputView, resize: AreaResize | None = None) -> np.ndarray:
+    """The frame resized to the views' (w', h') with ``cv2.INTER_AREA`` (the training images' resize), by
+    ``resize`` when given (its bands run in parallel; the same pixels)."""
     if image_bgr.shape[1::-1] == view.scaled_wh:
         return image_bgr
+    if resize is not None:
+        return resize(image_bgr, view.scaled_wh)
     return cv2.resize(image_bgr, view.scaled_wh, interpolation=cv2.INTER_AREA)

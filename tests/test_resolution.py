@@ -28,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from common.messages import Frame, Keypoints  # noqa: E402
 from common.model_paths import detector_name, resolve  # noqa: E402
 from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
+from common.views import AreaResize  # noqa: E402
 from services.camera.stage import CameraSettings, VideoCamera  # noqa: E402
 from services.detect.learned import (  # noqa: E402
     InputView,
@@ -139,6 +140,34 @@ def test_square_frames_take_todays_path_bit_for_bit():
                           (xy + 0.5) * np.array([cfg.input_size / (480 * cfg.stride)] * 2) - 0.5)
     img = np.random.default_rng(2).integers(0, 256, (480, 480, 3), np.uint8)
     assert np.array_equal(resize_input(img, 256), cv2.resize(img, (256, 256), interpolation=cv2.INTER_AREA))
+
+
+@pytest.mark.parametrize("in_hw, out_wh", [((480, 480), (256, 256)), ((480, 640), (341, 256)),
+                                           ((720, 1280), (455, 256)), ((480, 480), (240, 240)),
+                                           ((480, 480), (256, 255)), ((1080, 1920), (455, 256)),
+                                           ((77, 101), (50, 40)), ((200, 300), (256, 256)), ((240, 300), (320, 200))])
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_the_banded_area_resize_is_opencvs_bit_for_bit(in_hw, out_wh, workers):
+    """Bands of whole blocks (p input rows → q output rows) are the whole INTER_AREA resize exactly; sizes with
+    one block, upscales and a wider output take the one call."""
+    resize = AreaResize(workers)
+    rng = np.random.default_rng(sum(in_hw) + workers)
+    for image in (rng.integers(0, 256, in_hw + (3,), np.uint8), rng.integers(0, 256, in_hw, np.uint8),
+                  rng.random(in_hw + (3,), np.float32)):
+        want = cv2.resize(image, out_wh, interpolation=cv2.INTER_AREA)
+        got = resize(image, out_wh)
+        assert got.dtype == want.dtype and got.shape == want.shape and np.array_equal(got, want)
+    bands = resize.bands(in_hw[0], out_wh[1])
+    assert bands[0][::2] == (0, 0) and bands[-1][1::2] == (in_hw[0], out_wh[1])
+    assert all(a[1] == b[0] and a[3] == b[2] for a, b in zip(bands, bands[1:]))   # they tile both images
+    assert all(i1 - i0 == (o1 - o0) * in_hw[0] // out_wh[1] for i0, i1, o0, o1 in bands)
+
+
+def test_the_area_resize_splits_the_sizes_the_networks_see():
+    assert len(AreaResize(2).bands(480, 256)) == 2 and len(AreaResize(2).bands(720, 256)) == 2
+    assert len(AreaResize(2).bands(77, 40)) == 1 and len(AreaResize(2).bands(200, 256)) == 1   # gcd 1; an upscale
+    with pytest.raises(ValueError, match="at least one worker"):
+        AreaResize(0)
 
 
 def test_letterbox_pads_the_short_side():

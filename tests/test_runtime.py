@@ -10,6 +10,7 @@ and PSNR inside the occluder masks within 0.2 dB of torch's (the issue-14 bound)
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 
@@ -17,11 +18,13 @@ import numpy as np
 import pytest
 
 from common import inference, keys
-from common.inference import DETECTOR_RUNTIME, INPAINTER_RUNTIME, RUNTIMES, ExportCache, check_runtime
+from common.inference import DETECTOR_RUNTIME, INPAINTER_RUNTIME, RUNTIMES, ExportCache, check_runtime, network_threads
 from common.messages import Frame, Keypoints
 from common.model_paths import OCCLUSION_INPAINTER, detector_name, resolve
 from services.detect.learned import LearnedBackend, LearnedSettings
+from services.detect.stage import DetectSettings
 from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
+from services.inpaint.stage import InpaintSettings
 from tests.conftest import Tap
 
 PROFILE = "panda-3j5kp"
@@ -187,6 +190,18 @@ def test_a_bad_runtime_is_one_line_naming_the_choices():
             build()
 
 
+def test_threads_default_to_two_for_a_runtime_and_one_for_torch(monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 16)
+    assert network_threads(0, "onnx") == network_threads(0, "openvino") == 2 and network_threads(0, "torch") == 1
+    assert network_threads(3, "torch") == 3 and network_threads(1, "onnx") == 1    # a count given is kept
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert network_threads(0, "onnx") == 1
+    for build in (lambda: LearnedSettings(threads=-1), lambda: InpainterSettings(threads=-1),
+                  lambda: DetectSettings(threads=-1), lambda: InpaintSettings(threads=-2)):
+        with pytest.raises(ValueError, match="--threads"):
+            build()
+
+
 @pytest.mark.parametrize("module", ["services.detect.__main__", "services.inpaint.__main__"])
 def test_a_bad_runtime_flag_exits_2_with_one_line(module, capsys):
     import importlib
@@ -292,6 +307,8 @@ def test_detect_and_inpaint_services_run_on_their_default_runtimes(rig_net, fram
     detect_log, inpaint_log = (tmp_path / "detect.log").read_text(), (tmp_path / "inpaint.log").read_text()
     assert f"runtime {DETECTOR_RUNTIME} (asked: {DETECTOR_RUNTIME})" in detect_log
     assert f"runtime {INPAINTER_RUNTIME} (asked: {INPAINTER_RUNTIME})" in inpaint_log
-    # one thread in every pool of each process (OpenCV's own default is every core: its resizes would wait at
-    # their barrier whenever another process holds the other core)
-    assert "process: torch 1, OpenCV 1" in detect_log and "process: torch 1, OpenCV 1" in inpaint_log
+    # two threads for each network's runtime and resize (on a host with two cores or more), one in the process's
+    # pools: torch's OpenMP and OpenCV's would wait at their barriers whenever another process holds the other core
+    threads = min(2, os.cpu_count() or 1)
+    assert f"{threads} thread(s); process: torch 1, OpenCV 1" in detect_log
+    assert f"{threads} thread(s); process: torch 1, OpenCV 1" in inpaint_log

@@ -28,7 +28,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from common import keys
-from common.inference import check_runtime
+from common.inference import check_runtime, check_threads
 from common.messages import JointCommand, Keypoints
 from common.metrics import STAGE_ORDER, latency_ms
 from common.settings import parse_settings
@@ -56,6 +56,7 @@ class BenchSettings:
     json: bool = False
     secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
     runtime: str = ""             # torch, onnx, openvino, openvino-bf16 for detect and inpaint; "": each default
+    threads: int = 0              # detect's and inpaint's network threads, as on `up`; 0: each default
     model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
     inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
@@ -66,6 +67,7 @@ class BenchSettings:
             raise ValueError("--frames must be at least 10")
         if self.runtime:
             check_runtime(self.runtime)
+        check_threads(self.threads)
         if self.inpaint not in ("off", "on"):
             raise ValueError("--inpaint: choose off or on")
         from common.scene import OCCLUDERS, check_background, parse_camera_offset
@@ -119,7 +121,7 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
     """``secure``: a secure folder; every stage is then a TLS client of a router with its policy."""
     up = UpSettings(profile=b.profile, detector=b.detector, inpaint=b.inpaint, occluder=b.occluder,
                     background=b.background, camera_offset=b.camera_offset, camera_hz=b.rate_hz, seed=0, quiet=True,
-                    runtime=b.runtime, model=b.model, inpainter=b.inpainter)
+                    runtime=b.runtime, threads=b.threads, model=b.model, inpainter=b.inpainter)
     network = LocalNetwork(hub_port=free_port(), secure=secure)
     col = Collector()
     with HubRouter(network), open_session(network.launcher()) as session, \
@@ -142,7 +144,8 @@ def run_bench(b: BenchSettings, secure: str | None = None) -> dict:
         ordered = [commands[k] for k in sorted(commands)]
         third = max(1, len(ordered) // 3)
         result = {"profile": b.profile, "detector": b.detector, "inpaint": b.inpaint, "runtime": b.runtime or "default",
-                  "model": b.model or "default", "inpainter": b.inpainter or "default", "occluder": b.occluder,
+                  "threads": b.threads or "default", "model": b.model or "default",
+                  "inpainter": b.inpainter or "default", "occluder": b.occluder,
                   "background": b.background, "camera_offset": b.camera_offset, "rate_hz": b.rate_hz,
                   "frames": len(frames), "dropped_frames": len(frames - set(commands)),
                   "latency_ms": latency_ms(ordered),
@@ -233,7 +236,8 @@ def format_sweep(r: dict) -> str:
 
 def format_table(r: dict) -> str:
     lines = [f"keyservo bench: {r['profile']} detector={r['detector']} inpaint={r['inpaint']} "
-             f"runtime={r.get('runtime', 'default')} occluder={r['occluder']} at {r['rate_hz']:g} Hz, "
+             f"runtime={r.get('runtime', 'default')} threads={r.get('threads', 'default')} "
+             f"occluder={r['occluder']} at {r['rate_hz']:g} Hz, "
              f"{r['frames']} frames, {r['dropped_frames']} dropped",
              f"{'stage':<12}{'p50 ms':>9}{'p95 ms':>9}"]
     for stage, v in r["latency_ms"].items():

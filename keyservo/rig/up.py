@@ -39,7 +39,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.inference import check_runtime
+from common.inference import check_runtime, check_threads
 from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
@@ -67,6 +67,7 @@ class UpSettings:
     inpaint: str = "auto"         # off | on | auto (see `perception`); learned detector only
     inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_fast.pt
     runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
+    threads: int = 0              # detect's and inpaint's network threads (common.inference.network_threads); 0: theirs
     track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
     camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose
@@ -101,6 +102,7 @@ class UpSettings:
         parse_camera_offset(self.camera_offset)
         if self.runtime:
             check_runtime(self.runtime)
+        check_threads(self.threads)
         if self.inpaint == "on" and self.detector != "learned":
             raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
@@ -244,7 +246,7 @@ def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
 def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
     """Start robot_sim and the perception chain (inpaint, detect, track): what answers a goal frame."""
     prof = ["--profile", s.profile]
-    runtime = ["--runtime", s.runtime] if s.runtime else []
+    runtime = (["--runtime", s.runtime] if s.runtime else []) + (["--threads", str(s.threads)] if s.threads else [])
     pipe.start("robot_sim", prof, module=s.driver or None)
     inpainting = s.inpaint_mode != "off"
     if inpainting:

@@ -37,8 +37,18 @@ from scipy.special import expit
 from torch import nn
 
 from common.fuse import fuse_batchnorm
-from common.inference import DETECTOR_RUNTIME, ExportCache, Net, Tolerance, check_runtime, compile_net, file_sha256
-from common.views import FIT, FITS, PAD_VALUE, InputView, pad_colour, plan_views, resize_frame
+from common.inference import (
+    AUTO_THREADS,
+    DETECTOR_RUNTIME,
+    ExportCache,
+    Net,
+    Tolerance,
+    check_runtime,
+    compile_net,
+    file_sha256,
+    network_threads,
+)
+from common.views import FIT, FITS, PAD_VALUE, AreaResize, InputView, pad_colour, plan_views, resize_frame
 from services.detect.backends import Detection
 
 CHECKPOINT_FORMAT = "keyservo.HeatmapDetector/1"   # the weights file; written by keyservo.torch_io.save_detector
@@ -345,7 +355,8 @@ class LearnedSettings:
     fuse: bool = True          # fold each BatchNorm into its convolution (same outputs, faster)
     warmup: int = 2            # frames run at start-up so the first real frame is not slow
     runtime: str = DETECTOR_RUNTIME  # common.inference.RUNTIMES; the fastest that keeps the accuracy (torch: fallback)
-    threads: int = 1           # the runtime's threads (torch's own count is the process's: its entry point sets it)
+    threads: int = AUTO_THREADS  # the runtime's and the resize's threads (network_threads; torch's own count is
+    #                              the process's: its entry point sets it)
     cache_dir: str = ""        # exported graphs; default common.inference.ExportCache's folder
     fit: str = FIT             # non-square frames: "tiles" (the training scale) or "letterbox" (plan_views)
     pad: str | int = PAD_VALUE  # a letterbox's pad: "mean" (255·mean, normalised 0) or a grey level 0..255
@@ -361,6 +372,7 @@ class LearnedSettings:
         if not 0.0 < self.weak_floor <= 1.0:
             raise ModelError(f"weak_floor must be in (0, 1], got {self.weak_floor}")
         check_runtime(self.runtime)
+        network_threads(self.threads, self.runtime)
 
 
 class LearnedBackend:
@@ -379,11 +391,10 @@ class LearnedBackend:
     The network runs in ``settings.runtime`` (:mod:`common.inference`: ONNX Runtime by default, about
     twice eager torch's speed on this CPU at the same accuracy; torch when the runtime cannot start, with a
     warning; :attr:`runtime` says which) as :class:`DetectorGraph`; decoding is numpy (:func:`decode`).
-    The runtime gets ``settings.threads`` threads; torch's (process-wide) count is left to the process's
-    entry point: the detect service sets one thread (``services.detect.__main__``). One thread is the right
-    count there: the model needs ~12 ms a frame on one core, and with two threads OpenMP's barriers stall for whole
-    scheduler slices whenever another process holds the second core (measured: 0.5-0.7 s a frame on
-    this 2-core machine under load, against 12-17 ms with one).
+    The runtime and the frame's resize (:class:`~common.views.AreaResize`) get
+    :func:`~common.inference.network_threads` threads (two by default); torch's (process-wide) count is left
+    to the process's entry point: the detect service gives torch one thread unless ``--threads`` names more
+    (``services.detect.__main__``), as its OpenMP stalls at barriers while another process holds the second core.
     """
 
     def __init__(self, n_keypoints: int, model_path: str | Path, settings: LearnedSettings | None = None) -> None:
@@ -394,7 +405,9 @@ class LearnedBackend:
         graph = DetectorGraph(fuse_batchnorm(self.model) if settings.fuse else self.model, cfg).eval()
         s = cfg.input_size
         example = np.random.default_rng(0).integers(0, 256, (1, s, s, 3), dtype=np.uint8)
-        self._net = compile_net(graph, [example], settings.runtime, threads=settings.threads,
+        self.threads = network_threads(settings.threads, settings.runtime)   # the runtime's and the resize's
+        self.resize = AreaResize(self.threads)
+        self._net = compile_net(graph, [example], settings.runtime, threads=self.threads,
                                 weights_sha256=file_sha256(model_path), tag=f"DetectorGraph/1 fuse={settings.fuse}",
                                 cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
                                 what=f"detector {Path(model_path).name}")
@@ -417,7 +430,7 @@ class LearnedBackend:
         if h < 1 or w < 1:
             raise ValueError(f"detect needs a non-empty image, got {image_bgr.shape}")
         views = plan_views((w, h), self.config.input_size, self.settings.fit, centred=True)
-        scaled = resize_frame(image_bgr, views[0])
+        scaled = resize_frame(image_bgr, views[0], self.resize)
         xys, confs = [], []
         for view in views:
             cells, conf = decode(*self._net(np.ascontiguousarray(view.take(scaled, self._pad))[None]))

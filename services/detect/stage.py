@@ -31,7 +31,7 @@ import time
 from dataclasses import dataclass, field
 
 from common import keys
-from common.inference import DETECTOR_RUNTIME, RUNTIMES, check_runtime, process_threads
+from common.inference import AUTO_THREADS, DETECTOR_RUNTIME, RUNTIMES, check_runtime, check_threads, process_threads
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
@@ -49,7 +49,7 @@ class DetectSettings:
     model: str = ""          # weights for learned backends
     fallback_s: float = 0.5  # inpaint input: use camera/image after this long without inpaint/image
     goal_wait_s: float = 2.0  # inpaint input: answer a goal frame from goal/image after this long without inpaint/goal
-    threads: int = 1          # torch threads of the process (learned backends); its start-up sets them
+    threads: int = AUTO_THREADS  # the learned network's threads; 0: 2 for a runtime, 1 for torch (network_threads)
     runtime: str = field(default=DETECTOR_RUNTIME, metadata={   # the learned detector's inference runtime
         "help": f"{'|'.join(RUNTIMES)}: what runs the learned detector's network (torch: the fallback)"})
 
@@ -66,8 +66,7 @@ class DetectSettings:
             raise ValueError("--fallback-s must be a positive number of seconds")
         if not self.goal_wait_s > 0:
             raise ValueError("--goal-wait-s must be a positive number of seconds")
-        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 1:
-            raise ValueError(f"--threads {self.threads!r}: use a positive integer (1 on a shared 2-core host)")
+        check_threads(self.threads)
         check_runtime(self.runtime)
 
 
@@ -215,7 +214,7 @@ class DetectStage:
         """Subscribe to the rig's inputs on ``service`` and set its fallback timer (its run loop then serves them)."""
         if self.settings.backend == "learned":
             service.log.info("learned detector: runtime %s (asked: %s), %d thread(s); process: %s",
-                             self.backend.runtime, self.settings.runtime, self.settings.threads, process_threads())
+                             self.backend.runtime, self.settings.runtime, self.backend.threads, process_threads())
         if self.settings.input == "camera":
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))

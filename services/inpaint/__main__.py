@@ -7,11 +7,12 @@ from services.inpaint.stage import InpaintSettings, InpaintStage
 
 
 def start(settings: InpaintSettings) -> InpaintStage:
-    """Set the process's torch and OpenCV threads (``--threads``; process-wide, so once, here), then build the stage."""
+    """Set the process's torch and OpenCV threads (process-wide, so once, here: torch ``--threads`` when given,
+    else 1; OpenCV 1), then build the stage."""
     if settings.backend == "net":
-        from common.inference import set_process_threads
+        from common.inference import network_threads, set_process_threads
 
-        set_process_threads(settings.threads)
+        set_process_threads(network_threads(settings.threads, "torch"))
     return InpaintStage(settings)
 
 

@@ -38,9 +38,18 @@ import torch
 from torch import nn
 
 from common.fuse import fuse_batchnorm
-from common.inference import INPAINTER_RUNTIME, ExportCache, Tolerance, check_runtime, compile_net, file_sha256
+from common.inference import (
+    AUTO_THREADS,
+    INPAINTER_RUNTIME,
+    ExportCache,
+    Tolerance,
+    check_runtime,
+    compile_net,
+    file_sha256,
+    network_threads,
+)
 from common.model_paths import OCCLUSION_INPAINTER, resolve
-from common.views import FIT, FITS, plan_views, resize_frame
+from common.views import FIT, FITS, AreaResize, plan_views, resize_frame
 from services.inpaint.attention_unet import load_generator
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -109,7 +118,8 @@ class InpainterSettings:
     dilate_px: int = 2           # r, at the network's resolution
     device: str = "cpu"          # auto, cpu or cuda[:N]; stored resolved (auto → cuda when torch sees one)
     runtime: str = INPAINTER_RUNTIME  # common.inference.RUNTIMES (CPU); a CUDA device always runs torch
-    threads: int = 1             # the runtime's threads (torch's own count is the process's: its entry point sets it)
+    threads: int = AUTO_THREADS  # the runtime's and the resize's threads (network_threads; torch's own count is
+    #                              the process's: its entry point sets it)
     cache_dir: str = ""          # exported graphs; default common.inference.ExportCache's folder
     fit: str = FIT               # non-square frames: "tiles" (the training scale) or "letterbox" (plan_views)
     pad: int = 0                 # a letterbox's pad (grey level; G's changes there are dropped)
@@ -122,6 +132,7 @@ class InpainterSettings:
         if isinstance(self.pad, bool) or not isinstance(self.pad, int) or not 0 <= self.pad <= 255:
             raise ValueError(f"pad must be a grey level 0..255, got {self.pad!r}")
         check_runtime(self.runtime)
+        network_threads(self.threads, self.runtime)
         object.__setattr__(self, "device", resolve_device(self.device))
 
 
@@ -139,11 +150,14 @@ class OcclusionInpainter:
         model, self.meta = load_generator(self.weights)
         self.size = s = model.config.input_size
         graph = GeneratorGraph(fuse_batchnorm(model)).eval()
+        self.threads = network_threads(settings.threads, settings.runtime)   # the runtime's and the resize's
+        self.resize = AreaResize(self.threads)
         if settings.device != "cpu":
             self._net, self.runtime = graph.to(settings.device), "torch"
         else:
             example = np.random.default_rng(0).integers(0, 256, (1, s, s, 3), dtype=np.uint8)
-            self._net = compile_net(graph, [example], settings.runtime, threads=settings.threads,
+            self._net = compile_net(graph, [example], settings.runtime,
+                                    threads=self.threads,
                                     weights_sha256=file_sha256(self.weights), tag="GeneratorGraph/1",
                                     cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
                                     what=f"inpainter {self.weights.name}")
@@ -191,11 +205,11 @@ class OcclusionInpainter:
         h, w = image_bgr.shape[:2]
         views = plan_views((w, h), self.size, self.settings.fit, centred=True)
         if views[0].plain:
-            small = cv2.resize(image_bgr, (self.size, self.size), interpolation=cv2.INTER_AREA)
+            small = self.resize(image_bgr, (self.size, self.size))
             gen = self.generate(small)
             mask = self._change_mask(small, gen)
         else:   # tiles or a letterbox: G from the view that owns a pixel, b where every view that sees it agrees
-            scaled = resize_frame(image_bgr, views[0])
+            scaled = resize_frame(image_bgr, views[0], self.resize)
             gen = np.empty_like(scaled)
             mask = np.ones(scaled.shape[:2], np.uint8)
             for view in views:

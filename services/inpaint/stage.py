@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common import keys
-from common.inference import INPAINTER_RUNTIME, RUNTIMES, check_runtime, process_threads
+from common.inference import AUTO_THREADS, INPAINTER_RUNTIME, RUNTIMES, check_runtime, check_threads, process_threads
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
 
@@ -49,7 +49,7 @@ class InpaintSettings:
     policy: str = "always"         # always, or auto: only while the detector is unsure
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
-    threads: int = 1
+    threads: int = AUTO_THREADS    # the network's threads; 0: 2 for a runtime, 1 for torch (network_threads)
     device: str = field(default="auto", metadata={   # torch's device for the network
         "help": "auto (cuda when this torch sees a GPU, else cpu), cpu, or cuda[:N] (needs a CUDA build of torch)"})
     runtime: str = field(default=INPAINTER_RUNTIME, metadata={   # the network's inference runtime on the CPU
@@ -64,6 +64,7 @@ class InpaintSettings:
             raise ValueError("--auto-confidence must be in [0, 1] and --auto-hold-s >= 0")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
             raise ValueError(f"--device {self.device!r}: choose auto, cpu or cuda (cuda:N)")
+        check_threads(self.threads)
         check_runtime(self.runtime)
 
 
@@ -156,7 +157,7 @@ class InpaintStage:
         if self._inpainter is not None:
             service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s); process: %s",
                              self._inpainter.runtime, self.settings.runtime, self._inpainter.settings.device,
-                             self.settings.threads, process_threads())
+                             self._inpainter.threads, process_threads())
 
         def publish_goal(out: Frame | None) -> None:
             if out is not None:
