@@ -58,11 +58,12 @@ def main() -> None:
     ap.add_argument("--fit", default="tiles", choices=("tiles", "letterbox"))
     ap.add_argument("--inpaint", action="store_true", help="also time the occlusion inpainter per size")
     args = ap.parse_args()
-    set_process_threads(1)                      # torch and OpenCV, as the detect service sets them
+    set_process_threads(1)                      # torch and OpenCV, as the detect service sets them by default
     with Scene(SceneSettings(profile="panda-3j5kp", markers=False, background="room")) as scene:
         base = scene.render().copy()
     payloads = {(w, h): Frame(seq=1, image=embed(base, w, h), source="bench").encode() for w, h in SIZES}
-    print(f"one thread, {args.calls} calls, fit {args.fit}; the host's load: {os.getloadavg()[0]:.1f} (1 min)")
+    print(f"the services' threads (each network's: common.inference.network_threads; torch and OpenCV: one), "
+          f"{args.calls} calls, fit {args.fit}; the host's load: {os.getloadavg()[0]:.1f} (1 min)")
     print(f"{'stage':8} {'runtime':10} {'size':>10} {'views':>5} {'p50 ms':>7} {'p95 ms':>7}")
     for rt in args.runtimes.split(","):
         runtime = DETECTOR_RUNTIME if rt == "default" else rt

@@ -84,7 +84,7 @@ def network_threads(threads: int, runtime: str) -> int:
     Two threads for ONNX Runtime and OpenVINO: the chain's stages work one after another on a frame, so a
     stage's second thread finds the second core free, and a parallel loop of either runtime hands its blocks
     out on demand, so a busy second core costs the loop its share, not a barrier wait (with a CPU hog on the
-    other core the detector's network took 7.9 ms with two threads and 7.8 with one; alone 4.0 against 7.9).
+    other core the detector's network took 5.9-7.9 ms with two threads and 7.8 with one; alone 4.3 against 7.6).
     Torch's OpenMP waits at its barriers for whole scheduler slices while another process holds the second
     core (0.5-0.7 s a frame under load on this 2-core VM), so torch keeps one thread unless told otherwise.
     """
