@@ -163,6 +163,24 @@ def test_the_banded_area_resize_is_opencvs_bit_for_bit(in_hw, out_wh, workers):
     assert all(i1 - i0 == (o1 - o0) * in_hw[0] // out_wh[1] for i0, i1, o0, o1 in bands)
 
 
+def test_a_band_whose_worker_is_busy_is_resized_by_the_caller():
+    """Fault injection: the only worker is held by another job, so the caller does its band too, at once."""
+    import threading
+
+    resize = AreaResize(2)
+    release = threading.Event()
+    blocker = resize._pool.submit(release.wait, 10)
+    try:
+        image = np.random.default_rng(3).integers(0, 256, (480, 480, 3), np.uint8)
+        t0 = time.monotonic()
+        got = resize(image, (256, 256))
+        assert time.monotonic() - t0 < 2.0 and not blocker.done()   # it did not wait for the held worker
+        assert np.array_equal(got, cv2.resize(image, (256, 256), interpolation=cv2.INTER_AREA))
+    finally:
+        release.set()
+    blocker.result()
+
+
 def test_the_area_resize_splits_the_sizes_the_networks_see():
     assert len(AreaResize(2).bands(480, 256)) == 2 and len(AreaResize(2).bands(720, 256)) == 2
     assert len(AreaResize(2).bands(77, 40)) == 1 and len(AreaResize(2).bands(200, 256)) == 1   # gcd 1; an upscale

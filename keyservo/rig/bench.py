@@ -24,7 +24,7 @@ import tempfile
 import threading
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from common import keys
@@ -56,7 +56,8 @@ class BenchSettings:
     json: bool = False
     secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
     runtime: str = ""             # torch, onnx, openvino, openvino-bf16 for detect and inpaint; "": each default
-    threads: int = 0              # detect's and inpaint's network threads, as on `up`; 0: each default
+    threads: int = field(default=0, metadata={   # as on `up`
+        "help": "detect's and inpaint's network threads (--threads on each); 0: their default"})
     model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
     inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table

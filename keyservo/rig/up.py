@@ -31,7 +31,7 @@ import threading
 import time
 from collections import Counter
 from contextlib import nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from functools import cached_property
 from pathlib import Path
@@ -67,7 +67,8 @@ class UpSettings:
     inpaint: str = "auto"         # off | on | auto (see `perception`); learned detector only
     inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_fast.pt
     runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
-    threads: int = 0              # detect's and inpaint's network threads (common.inference.network_threads); 0: theirs
+    threads: int = field(default=0, metadata={   # common.inference.network_threads
+        "help": "detect's and inpaint's network threads (--threads on each); 0: their default"})
     track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
     camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose

@@ -49,7 +49,8 @@ class DetectSettings:
     model: str = ""          # weights for learned backends
     fallback_s: float = 0.5  # inpaint input: use camera/image after this long without inpaint/image
     goal_wait_s: float = 2.0  # inpaint input: answer a goal frame from goal/image after this long without inpaint/goal
-    threads: int = AUTO_THREADS  # the learned network's threads; 0: 2 for a runtime, 1 for torch (network_threads)
+    threads: int = field(default=AUTO_THREADS, metadata={   # common.inference.network_threads
+        "help": "the network's and its resize's threads; 0: two for onnx/openvino (one on one core), one for torch"})
     runtime: str = field(default=DETECTOR_RUNTIME, metadata={   # the learned detector's inference runtime
         "help": f"{'|'.join(RUNTIMES)}: what runs the learned detector's network (torch: the fallback)"})
 

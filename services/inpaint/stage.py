@@ -49,7 +49,8 @@ class InpaintSettings:
     policy: str = "always"         # always, or auto: only while the detector is unsure
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
-    threads: int = AUTO_THREADS    # the network's threads; 0: 2 for a runtime, 1 for torch (network_threads)
+    threads: int = field(default=AUTO_THREADS, metadata={   # common.inference.network_threads
+        "help": "the network's and its resize's threads; 0: two for onnx/openvino (one on one core), one for torch"})
     device: str = field(default="auto", metadata={   # torch's device for the network
         "help": "auto (cuda when this torch sees a GPU, else cpu), cpu, or cuda[:N] (needs a CUDA build of torch)"})
     runtime: str = field(default=INPAINTER_RUNTIME, metadata={   # the network's inference runtime on the CPU
