@@ -165,7 +165,19 @@ def test_train_config_is_validated(kwargs):
         InpainterTrainConfig(**kwargs)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("extra, words", [([], "no occluded/ and images/"), (["--steps", "-1"], "steps >= 0")]
+def test_l1_steps_overrides_the_recipes_warm_up_and_reaches_the_card(occ_data, tmp_path):
+    out = tmp_path / "l1.pt"
+    argv = ["--data", str(occ_data), "--out", str(out), "--config", "smoke", "--steps", "3", "--l1-steps", "2",
+            "--checkpoint", str(tmp_path / "l1.ckpt.pt")]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert train_inpainter.main(argv) == 0
+    cfg = load_generator(out)[1]["train_config"]
+    assert cfg["l1_steps"] == 2 and cfg["steps"] == 3 and CONFIGS["smoke"].l1_steps != 2
+    assert "--l1-steps 2" in out.with_suffix(".md").read_text()
+
+
+@pytest.mark.parametrize("extra, words", [([], "no occluded/ and images/"), (["--steps", "-1"], "steps >= 0"),
+                                          (["--l1-steps", "-1"], "l1_steps >= 0")]
                          + ([(["--device", "cuda"], "no CUDA device")] if not torch.cuda.is_available() else []))
 def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
     argv = ["--data", str(tmp_path), "--out", str(tmp_path / "x.pt"), "--config", "smoke",

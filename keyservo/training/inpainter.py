@@ -504,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cpu-fast (default: the default weights, no full-resolution stage), cpu-fast-shift "
                         "(cpu-fast on moved samples), cpu-half (half width), cpu (full width), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
+    p.add_argument("--l1-steps", type=int, default=None,
+                   help="override the config's L1-only steps (the first ones of --steps)")
     add_resume_args(p)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the config's)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="cuda: train on the GPU")
@@ -518,6 +520,8 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
     cfg = CONFIGS[args.config]
     if args.steps is not None:
         cfg = replace(cfg, steps=args.steps)
+    if args.l1_steps is not None:
+        cfg = replace(cfg, l1_steps=args.l1_steps)
     if args.threads is not None:
         cfg = replace(cfg, threads=args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
