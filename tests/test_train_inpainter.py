@@ -212,7 +212,8 @@ def test_the_committed_inpainters_and_their_cards_match():
         assert len(model.encoder) == n and len(model.gates) == n and len(model.decoder) == n
         card = path.with_suffix(".md").read_text()
         assert f"**Configuration: `{config}`**" in card and "wall time" in card
-        assert f"keyservo train inpainter --config {config} --data" in card
+        command = next(line for line in card.splitlines() if f"keyservo train inpainter --config {config} " in line)
+        assert " --data " in command and " --out models/" in command
         assert path.stat().st_size < 5 * 2**20
         assert meta["train_config"].get("shift_px", 0) == CONFIGS[config].shift_px
 
