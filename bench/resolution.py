@@ -6,8 +6,9 @@
 The frame is a panda-3j5kp render (room background, markers off) embedded as tests/test_resolution.py does:
 resized to H x H (``cv2.INTER_LINEAR``) and centred in a W x H black canvas. The stage's time per frame is
 what the pipeline's ``detect`` stamp measures from the frame's arrival: ``Frame.decode`` of the payload,
-``DetectStage.process`` and ``Keypoints.encode``. p50/p95 over ``--calls`` calls after 3 warm-up calls, one
-thread for torch, OpenCV and the runtime (as the services run). The detector's views are its centred tiles
+``DetectStage.process`` and ``Keypoints.encode``. p50/p95 over ``--calls`` calls after 3 warm-up calls, on
+the services' default threads (each network's runtime and resize: ``common.inference.network_threads``; torch
+and OpenCV: one). The detector's views are its centred tiles
 (``plan_views(..., centred=True)``: three at 4:3 and 16:9), and so are the inpainter's. The inpainter row times
 ``OcclusionInpainter.__call__`` alone.
 """

@@ -182,9 +182,8 @@ class AreaResize:
 
 def _resize_into(src: np.ndarray, dst: np.ndarray) -> None:
     """INTER_AREA of ``src`` into the (contiguous) array ``dst``, in place."""
-    got = cv2.resize(src, (dst.shape[1], dst.shape[0]), dst, interpolation=cv2.INTER_AREA)
-    if got is not dst and got.ctypes.data != dst.ctypes.data:   # OpenCV wrote a new array: copy it over
-        dst[...] = got
+    if cv2.resize(src, (dst.shape[1], dst.shape[0]), dst, interpolation=cv2.INTER_AREA) is not dst:
+        raise RuntimeError("cv2.resize did not write into the band it was given")
 
 
 def resize_frame(image_bgr: np.ndarray, view: InputView, resize: AreaResize | None = None) -> np.ndarray:

@@ -122,6 +122,7 @@ class InpainterTrainConfig:
         return d
 
 
+CPU_FAST = InpainterTrainConfig(name="cpu-fast", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48, stem=2)
 CONFIGS: dict[str, InpainterTrainConfig] = {
     # the paper's setting: widths as in Oktay et al.'s Attention U-Net, adversarial from the first step
     "paper": InpainterTrainConfig(name="paper", widths=(32, 64, 128, 256, 512, 512, 512, 512), bottleneck=512,
@@ -134,11 +135,10 @@ CONFIGS: dict[str, InpainterTrainConfig] = {
     "cpu-half": InpainterTrainConfig(name="cpu-half", widths=(4, 8, 16, 32, 48, 48, 48, 48), bottleneck=48),
     # the default weights: cpu-half without its full-resolution stage (a stride-2 stem, seven stages from S/2,
     # the output conv at S), its network 1.6x faster than cpu-half's (21 min to train here)
-    "cpu-fast": InpainterTrainConfig(name="cpu-fast", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48, stem=2),
+    "cpu-fast": CPU_FAST,
     # cpu-fast on samples moved by up to 96 px (half of them): G then keeps an arm away from the fixed camera's
     # place (a wide frame's tiles, a moved camera)
-    "cpu-fast-shift": InpainterTrainConfig(name="cpu-fast-shift", widths=(8, 16, 32, 48, 48, 48, 48), bottleneck=48,
-                                           stem=2, shift_px=96, p_shift=0.5),
+    "cpu-fast-shift": replace(CPU_FAST, name="cpu-fast-shift", shift_px=96, p_shift=0.5),
     # seconds: the test suite's recipe
     "smoke": InpainterTrainConfig(name="smoke", widths=(2, 2, 4, 4, 4, 4, 4, 4), bottleneck=4,
                                   critic_widths=(2, 4, 4, 4, 4), steps=6, l1_steps=3, n_critic=2,

@@ -44,6 +44,7 @@ from common.inference import (
     Net,
     Tolerance,
     check_runtime,
+    check_threads,
     compile_net,
     file_sha256,
     network_threads,
@@ -372,7 +373,7 @@ class LearnedSettings:
         if not 0.0 < self.weak_floor <= 1.0:
             raise ModelError(f"weak_floor must be in (0, 1], got {self.weak_floor}")
         check_runtime(self.runtime)
-        network_threads(self.threads, self.runtime)
+        check_threads(self.threads)
 
 
 class LearnedBackend:

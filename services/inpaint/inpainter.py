@@ -44,6 +44,7 @@ from common.inference import (
     ExportCache,
     Tolerance,
     check_runtime,
+    check_threads,
     compile_net,
     file_sha256,
     network_threads,
@@ -132,7 +133,7 @@ class InpainterSettings:
         if isinstance(self.pad, bool) or not isinstance(self.pad, int) or not 0 <= self.pad <= 255:
             raise ValueError(f"pad must be a grey level 0..255, got {self.pad!r}")
         check_runtime(self.runtime)
-        network_threads(self.threads, self.runtime)
+        check_threads(self.threads)
         object.__setattr__(self, "device", resolve_device(self.device))
 
 
@@ -156,8 +157,7 @@ class OcclusionInpainter:
             self._net, self.runtime = graph.to(settings.device), "torch"
         else:
             example = np.random.default_rng(0).integers(0, 256, (1, s, s, 3), dtype=np.uint8)
-            self._net = compile_net(graph, [example], settings.runtime,
-                                    threads=self.threads,
+            self._net = compile_net(graph, [example], settings.runtime, threads=self.threads,
                                     weights_sha256=file_sha256(self.weights), tag="GeneratorGraph/1",
                                     cache=ExportCache(settings.cache_dir or None), tolerance=START_CHECK,
                                     what=f"inpainter {self.weights.name}")
@@ -204,12 +204,11 @@ class OcclusionInpainter:
             raise ValueError(f"inpaint needs an (H, W, 3) uint8 BGR image, got {image_bgr.dtype} {image_bgr.shape}")
         h, w = image_bgr.shape[:2]
         views = plan_views((w, h), self.size, self.settings.fit, centred=True)
+        scaled = resize_frame(image_bgr, views[0], self.resize)   # the frame itself when it is S x S already
         if views[0].plain:
-            small = self.resize(image_bgr, (self.size, self.size))
-            gen = self.generate(small)
-            mask = self._change_mask(small, gen)
+            gen = self.generate(scaled)
+            mask = self._change_mask(scaled, gen)
         else:   # tiles or a letterbox: G from the view that owns a pixel, b where every view that sees it agrees
-            scaled = resize_frame(image_bgr, views[0], self.resize)
             gen = np.empty_like(scaled)
             mask = np.ones(scaled.shape[:2], np.uint8)
             for view in views:
