@@ -284,20 +284,22 @@ def test_jpeg_augmentation_adds_artefacts_and_keeps_older_recipes_streams():
     assert RECIPES["room"].jpeg_p > 0 and RECIPES["default"].jpeg_p == 0
 
 
-def test_the_committed_fast_detector_matches_its_recipe_and_card_and_finds_the_arm():
-    """models/panda-3j5kp/detector_fast.pt: the room-fast recipe's network, under half the default's MACs, a card
-    that quotes its command, and sub-2-px keypoints on fresh renders."""
+@pytest.mark.parametrize("name, recipe", [("detector.pt", "room-lean"), ("detector_fast.pt", "room-fast")])
+def test_the_committed_lean_detectors_match_their_recipe_and_card_and_find_the_arm(name, recipe):
+    """models/panda-3j5kp/detector.pt (the default) and detector_fast.pt: their recipe's network, under half the
+    MACs of detector_wide.pt (the former default), a card that quotes its command, and sub-2-px keypoints on fresh
+    renders."""
     from common.model_paths import resolve
     from keyservo.evaluate.detector import render_frames
     from services.detect.learned import LearnedBackend, count_macs
 
-    path = resolve("panda-3j5kp/detector_fast.pt")
-    fast, default = load_model(path), load_model(resolve("panda-3j5kp/detector.pt"))
-    r, c = RECIPES["room-fast"], fast.config
+    path = resolve(f"panda-3j5kp/{name}")
+    lean, wide = load_model(path), load_model(resolve("panda-3j5kp/detector_wide.pt"))
+    r, c = RECIPES[recipe], lean.config
     assert (c.widths, c.blocks, c.fpn_width, c.head_width) == (r.widths, r.blocks, r.fpn_width, r.head_width)
-    assert count_macs(fast) < 0.5 * count_macs(default)
+    assert count_macs(lean) < 0.5 * count_macs(wide)
     card = path.with_suffix(".md").read_text()
-    assert "keyservo train detector --data data/panda-3j5kp-room --config room-fast" in card
+    assert f"keyservo train detector --data data/panda-3j5kp-room --config {recipe}" in card
     assert "Wall time" in card and "## Accuracy" in card
     backend = LearnedBackend(5, path)
     errors = [np.linalg.norm(backend.detect(image).xy - truth, axis=1) for image, truth in

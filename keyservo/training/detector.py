@@ -93,6 +93,9 @@ RECIPES: dict[str, Recipe] = {
     # `room` on a narrower, shallower net: 145 M multiply-accumulates at 256² against 328 M (half the time a frame)
     "room-fast": Recipe(widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=24, epochs=10,
                         channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
+    # `room-fast` with `room`'s 32-channel head, trained twice as long: 155 M multiply-accumulates at 256²
+    "room-lean": Recipe(widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=32, epochs=20,
+                        channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
 }
 
 
