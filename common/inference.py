@@ -68,6 +68,8 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
 
 AUTO_THREADS = 0   # ``--threads 0``: :func:`network_threads` picks
 MAX_AUTO_THREADS = 2
+THREADS_HELP = "the network's and its resize's threads; 0: two for onnx/openvino (one on one core), one for torch"
+CHAIN_THREADS_HELP = "detect's and inpaint's network threads (--threads on each); 0: their default"
 
 
 def check_threads(threads: int, flag: str = "--threads") -> int:

@@ -17,6 +17,7 @@ sees the 480 frame pixel for pixel, the keypoints are the same to 1e-6.
 from __future__ import annotations
 
 import os
+import threading
 import time
 
 import cv2
@@ -165,8 +166,6 @@ def test_the_banded_area_resize_is_opencvs_bit_for_bit(in_hw, out_wh, workers):
 
 def test_a_band_whose_worker_is_busy_is_resized_by_the_caller():
     """Fault injection: the only worker is held by another job, so the caller does its band too, at once."""
-    import threading
-
     resize = AreaResize(2)
     release = threading.Event()
     blocker = resize._pool.submit(release.wait, 10)

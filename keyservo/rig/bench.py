@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from common import keys
-from common.inference import check_runtime, check_threads
+from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
 from common.messages import JointCommand, Keypoints
 from common.metrics import STAGE_ORDER, latency_ms
 from common.settings import parse_settings
@@ -57,7 +57,7 @@ class BenchSettings:
     secure: bool = False          # then the same chain over mutual TLS through the policy's router, in the same run
     runtime: str = ""             # torch, onnx, openvino, openvino-bf16 for detect and inpaint; "": each default
     threads: int = field(default=0, metadata={   # as on `up`
-        "help": "detect's and inpaint's network threads (--threads on each); 0: their default"})
+        "help": CHAIN_THREADS_HELP})
     model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
     inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table

@@ -39,7 +39,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
-from common.inference import check_runtime, check_threads
+from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
 from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
@@ -68,7 +68,7 @@ class UpSettings:
     inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_fast.pt
     runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
     threads: int = field(default=0, metadata={   # common.inference.network_threads
-        "help": "detect's and inpaint's network threads (--threads on each); 0: their default"})
+        "help": CHAIN_THREADS_HELP})
     track: str = "ukf"            # ukf | kf | ekf | hold
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
     camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose

@@ -23,7 +23,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -83,19 +83,20 @@ class Recipe:
                            head_width=self.head_width, sigma=self.sigma, profile=profile, labels=labels)
 
 
+# randomised scenes (datagen --background room): a camera's own effects on top of the scene's variety
+ROOM = Recipe(epochs=10, channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3)
+# `room` on a narrower, shallower net: 145 M multiply-accumulates at 256² against 328 M (half the time a frame)
+ROOM_FAST = replace(ROOM, widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=24)
 RECIPES: dict[str, Recipe] = {
     "default": Recipe(),
     # planar3-sized smoke test: a tiny net at 128 px that learns in seconds on one core
     "smoke": Recipe(input_size=128, widths=(8, 16, 24, 32, 32), blocks=(1, 1, 1, 1), fpn_width=24, head_width=16,
                     epochs=16, batch=8, lr=4e-3, shift_px=4, blur_p=0.2),
-    # randomised scenes (datagen --background room): a camera's own effects on top of the scene's variety
-    "room": Recipe(epochs=10, channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
-    # `room` on a narrower, shallower net: 145 M multiply-accumulates at 256² against 328 M (half the time a frame)
-    "room-fast": Recipe(widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=24, epochs=10,
-                        channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
-    # `room-fast` with `room`'s 32-channel head, trained twice as long: 155 M multiply-accumulates at 256²
-    "room-lean": Recipe(widths=(16, 24, 32, 48, 64), blocks=(1, 1, 1, 1), fpn_width=32, head_width=32, epochs=20,
-                        channel_gain=0.12, noise=0.03, blur_p=0.4, blur_sigma=1.5, jpeg_p=0.3),
+    "room": ROOM,
+    "room-fast": ROOM_FAST,
+    # the default panda-3j5kp detector: `room-fast` with `room`'s 32-channel head, trained twice as long
+    # (155 M multiply-accumulates at 256²)
+    "room-lean": replace(ROOM_FAST, head_width=32, epochs=20),
 }
 
 

@@ -31,7 +31,15 @@ import time
 from dataclasses import dataclass, field
 
 from common import keys
-from common.inference import AUTO_THREADS, DETECTOR_RUNTIME, RUNTIMES, check_runtime, check_threads, process_threads
+from common.inference import (
+    AUTO_THREADS,
+    DETECTOR_RUNTIME,
+    RUNTIMES,
+    THREADS_HELP,
+    check_runtime,
+    check_threads,
+    process_threads,
+)
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
@@ -50,7 +58,7 @@ class DetectSettings:
     fallback_s: float = 0.5  # inpaint input: use camera/image after this long without inpaint/image
     goal_wait_s: float = 2.0  # inpaint input: answer a goal frame from goal/image after this long without inpaint/goal
     threads: int = field(default=AUTO_THREADS, metadata={   # common.inference.network_threads
-        "help": "the network's and its resize's threads; 0: two for onnx/openvino (one on one core), one for torch"})
+        "help": THREADS_HELP})
     runtime: str = field(default=DETECTOR_RUNTIME, metadata={   # the learned detector's inference runtime
         "help": f"{'|'.join(RUNTIMES)}: what runs the learned detector's network (torch: the fallback)"})
 

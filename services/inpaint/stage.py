@@ -31,7 +31,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common import keys
-from common.inference import AUTO_THREADS, INPAINTER_RUNTIME, RUNTIMES, check_runtime, check_threads, process_threads
+from common.inference import (
+    AUTO_THREADS,
+    INPAINTER_RUNTIME,
+    RUNTIMES,
+    THREADS_HELP,
+    check_runtime,
+    check_threads,
+    process_threads,
+)
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
 
@@ -50,7 +58,7 @@ class InpaintSettings:
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
     threads: int = field(default=AUTO_THREADS, metadata={   # common.inference.network_threads
-        "help": "the network's and its resize's threads; 0: two for onnx/openvino (one on one core), one for torch"})
+        "help": THREADS_HELP})
     device: str = field(default="auto", metadata={   # torch's device for the network
         "help": "auto (cuda when this torch sees a GPU, else cpu), cpu, or cuda[:N] (needs a CUDA build of torch)"})
     runtime: str = field(default=INPAINTER_RUNTIME, metadata={   # the network's inference runtime on the CPU
