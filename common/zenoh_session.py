@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import random
 import socket
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +29,7 @@ import zenoh
 from common.tls import LinkError, SecureFolder
 
 MODES = ("peer", "client", "router")
+PORTS_FROM = 20000                  # free_port draws from here up to the kernel's ephemeral range
 ROUTER_IDENTITY = "router"
 
 
@@ -192,11 +195,42 @@ def _explain_plain_peer(s: ZenohSettings) -> str | None:
     return None
 
 
-def free_port() -> int:
-    """A TCP port on loopback that is free right now."""
+def ephemeral_ports() -> tuple[int, int]:
+    """The kernel's range for ports it picks itself (``connect()``, ``bind(0)``), inclusive."""
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999                                   # Linux's default
+
+
+def free_port(exclude: Collection[int] = ()) -> int:
+    """A TCP port on loopback that is free right now and not in ``exclude``, for a listener that binds it later.
+
+    Drawn at random below the kernel's ephemeral range (from 20000), so that no ``connect()`` and no
+    ``bind(0)`` of any process can take it before its listener binds it; ``exclude`` keeps ports handed out
+    but not yet bound (one launcher's services) apart. Falls back to the kernel's pick when that range is
+    too small."""
+    low = ephemeral_ports()[0]
+    draw = random.SystemRandom()
+    for _ in range(200 if low - PORTS_FROM >= 1000 else 0):
+        port = draw.randrange(PORTS_FROM, low)
+        if port not in exclude and _bindable(port):
+            return port
+    while True:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            if (port := sock.getsockname()[1]) not in exclude:
+                return port
+
+
+def _bindable(port: int) -> bool:
     with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def loopback(port: int) -> str:
@@ -222,7 +256,9 @@ class LocalNetwork:
     def for_service(self, name: str) -> ZenohSettings:
         if self.secure:
             return ZenohSettings(mode="client", connect=(self.hub(),), secure=self.secure, identity=name)
-        port = self.ports.setdefault(name, free_port())
+        if name not in self.ports:                            # distinct: earlier ones may not be bound yet
+            self.ports[name] = free_port(exclude={self.hub_port, *self.ports.values()})
+        port = self.ports[name]
         return ZenohSettings(mode="peer", connect=(self.hub(),), listen=(loopback(port),))
 
     def launcher(self, listen: str | None = None) -> ZenohSettings:

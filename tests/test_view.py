@@ -77,7 +77,8 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 def test_live_bridge_serves_a_moving_rig(tmp_path):
-    hub, ws_port = free_port(), free_port()
+    hub = free_port()
+    ws_port = free_port(exclude={hub})
     err = tmp_path / "up.err"
     cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", "planar3", "--detector", "aruco", "--goal",
            "random", "--seed", "1", "--duration", "40", "--converged-hold-s", "30", "--listen", loopback(hub),

@@ -1,20 +1,50 @@
-"""common.zenoh_session in secure mode: what the settings accept, and the zenoh config they make."""
+"""common.zenoh_session: the ports of a local rig's listeners; in secure mode, what the settings accept and the
+zenoh config they make."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import socket
 
 import pytest
 
 from common.tls import LinkError, SecureFolder, check_identity, split_endpoint
-from common.zenoh_session import LocalNetwork, ZenohSettings, add_zenoh_args, make_config, settings_from_args
+from common.zenoh_session import (
+    LocalNetwork,
+    ZenohSettings,
+    add_zenoh_args,
+    ephemeral_ports,
+    free_port,
+    make_config,
+    settings_from_args,
+)
 from keyservo.deploy import certs, secure
 
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory) -> SecureFolder:
     return secure.init(tmp_path_factory.mktemp("z") / "sec")
+
+
+def test_a_local_network_hands_its_services_distinct_ports_outside_the_kernels_range() -> None:
+    """A launcher hands out a port per service before the service binds it: the ports must differ from each
+    other and from the hub (the kernel's ``bind(0)`` repeats a just-closed port about once in 1,700 draws, which
+    once failed CI), and lie below the ephemeral range, where no ``connect()`` can take one meanwhile."""
+    network = LocalNetwork(hub_port=free_port())
+    ports = [int(network.for_service(f"s{i}").listen[0].rsplit(":", 1)[1]) for i in range(300)]
+    assert len(set(ports)) == len(ports) and network.hub_port not in ports
+    assert max(ports + [network.hub_port]) < ephemeral_ports()[0]
+    assert network.for_service("s7").listen == (f"tcp/127.0.0.1:{ports[7]}",)     # stable per service
+
+
+def test_free_port_skips_a_bound_port_and_the_excluded_ones() -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", free_port()))
+        taken = held.getsockname()[1]
+        excluded = set(range(20000, 32768)) - {taken}             # leaves only the bound one in the range
+        port = free_port(exclude=excluded)
+        assert port != taken and port not in excluded
 
 
 def _parse(*argv: str) -> ZenohSettings:
