@@ -1,7 +1,7 @@
 """Where weight files are found: one search order for every model that a default uses.
 
 A weights file has a *name* relative to a models folder (``panda-3j5kp/detector.pt``,
-``occlusion_inpainter_fast.pt``). It is looked for, in this order:
+``occlusion_inpainter_shift.pt``). It is looked for, in this order:
 
 1. an explicit path (``--model``/``--inpainter``); when one is given it is the only place looked at;
 2. ``$KEYSERVO_MODELS/<name>``, when the environment variable names a folder;
@@ -24,10 +24,10 @@ ENV = "KEYSERVO_MODELS"
 PACKAGE = "keyservo_models"
 SOURCES = ("explicit", ENV, "package")
 
-OCCLUSION_INPAINTER = "occlusion_inpainter_fast.pt"   # the default: no full-resolution stage (its model card)
-OCCLUSION_INPAINTER_HALF = "occlusion_inpainter_half.pt"   # the half width, the default before it
+OCCLUSION_INPAINTER = "occlusion_inpainter_shift.pt"   # the default: cpu-fast trained on moved samples too (its card)
+OCCLUSION_INPAINTER_FAST = "occlusion_inpainter_fast.pt"   # the same network, unmoved samples only (the default before)
+OCCLUSION_INPAINTER_HALF = "occlusion_inpainter_half.pt"   # the half width, the default before that
 OCCLUSION_INPAINTER_FULL = "occlusion_inpainter.pt"   # the full-width one (--inpainter models/occlusion_inpainter.pt)
-OCCLUSION_INPAINTER_SHIFT = "occlusion_inpainter_shift.pt"   # the default's recipe on moved samples (a moved camera)
 MARKER_INPAINTER = "marker_inpainter.pt"
 
 

@@ -190,20 +190,20 @@ def test_main_reports_bad_input_in_one_line(extra, words, tmp_path, capsys):
 
 
 def test_the_committed_inpainters_and_their_cards_match():
-    """The default (no full-resolution stage), the half-width and the full-width inpainter load, say which
-    configuration made them, and their cards quote the command that makes them."""
+    """The default (cpu-fast on moved samples too), the former default (cpu-fast), the half-width and the
+    full-width inpainter load, say which configuration made them, and their cards quote the command that makes
+    them."""
     from common.model_paths import (
+        OCCLUSION_INPAINTER_FAST,
         OCCLUSION_INPAINTER_FULL,
         OCCLUSION_INPAINTER_HALF,
-        OCCLUSION_INPAINTER_SHIFT,
         resolve,
     )
     from services.inpaint.inpainter import DEFAULT_INPAINTER
 
-    assert DEFAULT_INPAINTER.name == "occlusion_inpainter_fast.pt"
-    for path, config in ((DEFAULT_INPAINTER, "cpu-fast"), (resolve(OCCLUSION_INPAINTER_HALF), "cpu-half"),
-                         (resolve(OCCLUSION_INPAINTER_FULL), "cpu"),
-                         (resolve(OCCLUSION_INPAINTER_SHIFT), "cpu-fast-shift")):
+    assert DEFAULT_INPAINTER.name == "occlusion_inpainter_shift.pt"
+    for path, config in ((DEFAULT_INPAINTER, "cpu-fast-shift"), (resolve(OCCLUSION_INPAINTER_FAST), "cpu-fast"),
+                         (resolve(OCCLUSION_INPAINTER_HALF), "cpu-half"), (resolve(OCCLUSION_INPAINTER_FULL), "cpu")):
         model, meta = load_generator(path)
         assert meta["train_config"]["name"] == config
         assert tuple(meta["train_config"]["widths"]) == CONFIGS[config].widths == model.config.widths

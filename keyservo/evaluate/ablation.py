@@ -68,7 +68,7 @@ class AblationSettings:
     model: str = field(default="", metadata={"help": "clean detector (default <profile>/detector.pt)"})
     occlusion_model: str = field(default="", metadata={
         "help": "occlusion-trained detector (default <profile>/detector_occluded.pt)"})
-    inpainter: str = field(default="", metadata={"help": "occlusion inpainter (default occlusion_inpainter_fast.pt)"})
+    inpainter: str = field(default="", metadata={"help": "occlusion inpainter (default occlusion_inpainter_shift.pt)"})
     json: bool = field(default=False, metadata={"help": "print the result as JSON"})
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
 

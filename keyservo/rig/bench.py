@@ -59,7 +59,7 @@ class BenchSettings:
     threads: int = field(default=0, metadata={   # as on `up`
         "help": CHAIN_THREADS_HELP})
     model: str = ""               # learned detector weights, as on `up`; "": models/<profile>/detector.pt
-    inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_fast.pt
+    inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_shift.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 

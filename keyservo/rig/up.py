@@ -65,7 +65,7 @@ class UpSettings:
     detector: str = "aruco"
     model: str = ""               # learned detector weights; default models/<profile>/detector.pt
     inpaint: str = "auto"         # off | on | auto (see `perception`); learned detector only
-    inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_fast.pt
+    inpainter: str = ""           # occlusion inpainter weights; default models/occlusion_inpainter_shift.pt
     runtime: str = ""             # detect's and inpaint's inference runtime (common.inference); "": their defaults
     threads: int = field(default=0, metadata={   # common.inference.network_threads
         "help": CHAIN_THREADS_HELP})

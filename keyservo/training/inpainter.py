@@ -500,9 +500,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = trainer_parser(PROG, "train the mask-free occlusion inpainter (WGAN-GP + L1)",
                        "one or more `keyservo datagen --markers off --occlusion on` folders (pooled)", DEFAULT_WEIGHTS,
                        several=True)
-    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-fast",
-                   help="cpu-fast (default: the default weights, no full-resolution stage), cpu-fast-shift "
-                        "(cpu-fast on moved samples), cpu-half (half width), cpu (full width), paper, or smoke")
+    p.add_argument("--config", choices=sorted(CONFIGS), default="cpu-fast-shift",
+                   help="cpu-fast-shift (default: the default weights' recipe, cpu-fast on moved samples too; their "
+                        "card adds --l1-steps 9500 --steps 10000), cpu-fast (the same on unmoved samples, the former "
+                        "default), cpu-half (half width), cpu (full width), paper, or smoke")
     p.add_argument("--steps", type=int, default=None, help="override the config's generator steps")
     p.add_argument("--l1-steps", type=int, default=None,
                    help="override the config's L1-only steps (the first ones of --steps)")

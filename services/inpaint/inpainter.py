@@ -58,7 +58,7 @@ TRAIN_HINT = "keyservo train inpainter --data DIR"
 
 
 def inpainter_path(weights: Path | str | None = None) -> Path:
-    """The occlusion inpainter to load: ``weights`` when given, else ``occlusion_inpainter_fast.pt`` from
+    """The occlusion inpainter to load: ``weights`` when given, else ``occlusion_inpainter_shift.pt`` from
     ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
     :class:`~common.model_paths.ModelNotFoundError` naming where it looked."""
     return resolve(OCCLUSION_INPAINTER, weights or None, what="occlusion inpainter", flag="--model", train=TRAIN_HINT)

@@ -1,7 +1,7 @@
 """The inpaint service: ``camera/image`` → ``inpaint/image``, occluders repainted out of the arm.
 
 Backends: ``net`` (default) runs the mask-free occlusion inpainter
-(:class:`services.inpaint.inpainter.OcclusionInpainter`; ``--model`` or the default ``occlusion_inpainter_fast.pt``,
+(:class:`services.inpaint.inpainter.OcclusionInpainter`; ``--model`` or the default ``occlusion_inpainter_shift.pt``,
 found by :mod:`common.model_paths`);
 ``copy`` forwards the frame unchanged (the topology and its latency without the network).
 
@@ -53,7 +53,7 @@ INPAINT_POLICIES = ("always", "auto")
 @dataclass
 class InpaintSettings:
     backend: str = "net"
-    model: str = ""                # weights; default occlusion_inpainter_fast.pt ($KEYSERVO_MODELS, then the package)
+    model: str = ""                # weights; default occlusion_inpainter_shift.pt ($KEYSERVO_MODELS, then the package)
     policy: str = "always"         # always, or auto: only while the detector is unsure
     auto_confidence: float = 0.5   # auto: repaint after a detection whose lowest confidence is below this
     auto_hold_s: float = 2.0       # auto: ... for this long
