@@ -195,13 +195,12 @@ def _explain_plain_peer(s: ZenohSettings) -> str | None:
     return None
 
 
-def ephemeral_ports() -> tuple[int, int]:
-    """The kernel's range for ports it picks itself (``connect()``, ``bind(0)``), inclusive."""
+def ephemeral_start() -> int:
+    """The first port of the kernel's range for ports it picks itself (``connect()``, ``bind(0)``)."""
     try:
-        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-        return low, high
-    except (OSError, ValueError):
-        return 32768, 60999                                   # Linux's default
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768                                          # Linux's default
 
 
 def free_port(exclude: Collection[int] = ()) -> int:
@@ -211,12 +210,13 @@ def free_port(exclude: Collection[int] = ()) -> int:
     ``bind(0)`` of any process can take it before its listener binds it; ``exclude`` keeps ports handed out
     but not yet bound (one launcher's services) apart. Falls back to the kernel's pick when that range is
     too small."""
-    low = ephemeral_ports()[0]
-    draw = random.SystemRandom()
-    for _ in range(200 if low - PORTS_FROM >= 1000 else 0):
-        port = draw.randrange(PORTS_FROM, low)
-        if port not in exclude and _bindable(port):
-            return port
+    end = ephemeral_start()
+    if end - PORTS_FROM >= 1000:
+        draw = random.SystemRandom()
+        for _ in range(200):
+            port = draw.randrange(PORTS_FROM, end)
+            if port not in exclude and _bindable(port):
+                return port
     while True:
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))

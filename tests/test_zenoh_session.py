@@ -11,10 +11,11 @@ import pytest
 
 from common.tls import LinkError, SecureFolder, check_identity, split_endpoint
 from common.zenoh_session import (
+    PORTS_FROM,
     LocalNetwork,
     ZenohSettings,
     add_zenoh_args,
-    ephemeral_ports,
+    ephemeral_start,
     free_port,
     make_config,
     settings_from_args,
@@ -34,7 +35,7 @@ def test_a_local_network_hands_its_services_distinct_ports_outside_the_kernels_r
     network = LocalNetwork(hub_port=free_port())
     ports = [int(network.for_service(f"s{i}").listen[0].rsplit(":", 1)[1]) for i in range(300)]
     assert len(set(ports)) == len(ports) and network.hub_port not in ports
-    assert max(ports + [network.hub_port]) < ephemeral_ports()[0]
+    assert max(ports + [network.hub_port]) < ephemeral_start()
     assert network.for_service("s7").listen == (f"tcp/127.0.0.1:{ports[7]}",)     # stable per service
 
 
@@ -42,7 +43,7 @@ def test_free_port_skips_a_bound_port_and_the_excluded_ones() -> None:
     with socket.socket() as held:
         held.bind(("127.0.0.1", free_port()))
         taken = held.getsockname()[1]
-        excluded = set(range(20000, 32768)) - {taken}             # leaves only the bound one in the range
+        excluded = set(range(PORTS_FROM, ephemeral_start())) - {taken}   # leaves only the bound one in the range
         port = free_port(exclude=excluded)
         assert port != taken and port not in excluded
 
