@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from common import keys
-from common.mcap_io import read_messages
-from common.messages import Keypoints
+from common.mcap_io import McapRecorder, read_messages
+from common.messages import Frame, Keypoints
 from keyservo.evaluate.score import summarize
 from keyservo.rig.pipeline import REPO_ROOT, child_env
 from keyservo.rig.replay import replay
@@ -50,7 +50,7 @@ def test_offline_score_equals_the_runs_summary(planar_run):
     assert json.loads(out.stdout) == json.loads((run_dir / "summary.json").read_text())
 
 
-def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net):
+def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net, tmp_path):
     run_dir, _ = planar_run
     session, pipe, _ = rig_net
     pipe.start("detect", ["--profile", "planar3"])
@@ -61,13 +61,21 @@ def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net):
     # Half speed: the stages keep only the newest frame, and a recording's first frames can come 3 ms apart
     # (the camera catching up after a slow first render), so at full speed one slow first frame on a loaded
     # host drops the next by design. The track's time comes from the stamps, so its output is the same.
-    sent = replay(session, run_dir / "session.mcap", rate=0.5, pattern="camera/image")
-    assert sent > 20
-    time.sleep(1.0)
+    # Only the frames the recorded track used: a frame the live run dropped (the stages keep only the newest
+    # frame, so a burst on a loaded host drops one by design) never reached the recorded filters, and
+    # replaying it would give the fresh filters one more update than the recorded ones had.
     recorded = {}
     for m in read_messages(run_dir / "session.mcap", topics="keyservo/*/track/keypoints"):
         kp = Keypoints.decode(m.payload)
         recorded[kp.seq] = kp
+    used = tmp_path / "used_frames.mcap"
+    with McapRecorder(used) as out:
+        for m in read_messages(run_dir / "session.mcap", topics="keyservo/*/camera/image"):
+            if Frame.decode(m.payload).seq in recorded:
+                out.write(m.topic, m.payload, m.log_time_ns)
+    sent = replay(session, used, rate=0.5, pattern="camera/image")
+    assert sent == len(recorded) > 20
+    time.sleep(1.0)
     fresh = {kp.seq: kp for kp in (Keypoints.decode(p) for _, p in tap.get(keys.TRACK_KEYPOINTS))}
     common = sorted(set(recorded) & set(fresh))
     assert len(common) >= 0.99 * len(recorded)

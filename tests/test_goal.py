@@ -102,8 +102,15 @@ def test_goal_frames_go_through_the_inpainter_when_it_runs(rig_net, planar_goal)
 
     pipe.start("inpaint", ["--backend", "copy", "--policy", "auto"])
     pipe.wait_ready(session)
-    time.sleep(0.5)
-    again = Goal(image=planar_goal.image, seq=planar_goal.seq + 1)
+    # The routes to a newly started peer form in the background (its links to the others come by gossip), so
+    # the first goal frames after its start may find no route yet, and are answered from the frame itself.
+    # Once one goes through the inpainter, every later one must.
+    seq, deadline = planar_goal.seq, time.monotonic() + 20
+    while time.monotonic() < deadline:
+        seq += 1
+        if "inpaint" in resolve_goal(client, PLANAR, [Goal(image=planar_goal.image, seq=seq)]).keypoints.stamps:
+            break
+    again = Goal(image=planar_goal.image, seq=seq + 1)
     through = resolve_goal(client, PLANAR, [again]).keypoints
     assert through.seq == again.seq and "inpaint" in through.stamps
     np.testing.assert_allclose(through.xy, alone.xy, atol=1e-6)          # the copy backend changes nothing
