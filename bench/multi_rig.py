@@ -133,7 +133,9 @@ def delivery(profile: str, rate_hz: float, seconds: float) -> dict[str, dict[str
     with tempfile.TemporaryDirectory() as logs, open_session(ZenohSettings(listen=(loopback(hub),))) as session:
         for r in RIGS:
             (Path(logs) / r).mkdir()
-        pipes = [Pipeline(LocalNetwork(hub_port=hub), rig=r, log_dir=Path(logs) / r) for r in RIGS]
+        network = LocalNetwork(hub_port=hub)
+        pipes = [Pipeline(network if i == 0 else network.sibling(), rig=r, log_dir=Path(logs) / r)
+                 for i, r in enumerate(RIGS)]
         try:
             subs = [session.declare_subscriber(keys.key(r, st), tap(r, st)) for r in RIGS for st in streams]
             for pipe in pipes:
@@ -199,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--profile", default="panda-3j5kp")
     p.add_argument("--calls", type=int, default=40, help="timed rounds (>= 10)")
-    p.add_argument("--threads", type=int, default=1, help="the runtimes' threads (the services' default: 1)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="batch: the runtimes' threads (default 1; delivery runs the services' own default)")
     p.add_argument("--part", default="both", choices=("batch", "delivery", "both"))
     p.add_argument("--rates", default="5,7.5,10", help="delivery: camera rates (Hz), comma-separated")
     p.add_argument("--seconds", type=float, default=20.0, help="delivery: seconds counted per rate")

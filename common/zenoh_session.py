@@ -249,15 +249,21 @@ class LocalNetwork:
     hub_port: int
     ports: dict[str, int] = field(default_factory=dict)
     secure: str | None = None
+    handed_out: set[int] = field(default_factory=set, repr=False)   # this network's ports and its siblings'
 
     def hub(self) -> str:
         return f"tls/127.0.0.1:{self.hub_port}" if self.secure else loopback(self.hub_port)
+
+    def sibling(self) -> LocalNetwork:
+        """Another rig's endpoints on this hub: its own services' ports, distinct from every port either hands out."""
+        return LocalNetwork(hub_port=self.hub_port, secure=self.secure, handed_out=self.handed_out)
 
     def for_service(self, name: str) -> ZenohSettings:
         if self.secure:
             return ZenohSettings(mode="client", connect=(self.hub(),), secure=self.secure, identity=name)
         if name not in self.ports:                            # distinct: earlier ones may not be bound yet
-            self.ports[name] = free_port(exclude={self.hub_port, *self.ports.values()})
+            self.ports[name] = free_port(exclude={self.hub_port, *self.ports.values(), *self.handed_out})
+            self.handed_out.add(self.ports[name])
         port = self.ports[name]
         return ZenohSettings(mode="peer", connect=(self.hub(),), listen=(loopback(port),))
 

@@ -221,9 +221,10 @@ def test_two_rigs_share_one_inpaint_detect_and_track_process(tmp_path):
     others = [a for r in RIGS if r != "sim0" for a in ("--rig", r)]       # sim0's pipeline names sim0 itself
     for rig in RIGS:
         (tmp_path / rig).mkdir()
+    network = LocalNetwork(hub_port=hub)
     with open_session(ZenohSettings(listen=(loopback(hub),))) as session, \
-            Pipeline(LocalNetwork(hub_port=hub), rig="sim0", log_dir=tmp_path / "sim0") as p0, \
-            Pipeline(LocalNetwork(hub_port=hub), rig="sim1", log_dir=tmp_path / "sim1") as p1:
+            Pipeline(network, rig="sim0", log_dir=tmp_path / "sim0") as p0, \
+            Pipeline(network.sibling(), rig="sim1", log_dir=tmp_path / "sim1") as p1:
         pipes = {"sim0": p0, "sim1": p1}
         for pipe in pipes.values():
             pipe.start("robot_sim", prof)

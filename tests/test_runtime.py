@@ -280,7 +280,8 @@ def test_detect_and_inpaint_stages_run_on_their_default_runtimes(frames):
     assert found.sum() >= 4 and np.linalg.norm(kp.xy[found] - truth[found], axis=1).max() < 5.0
 
 
-def test_detect_and_inpaint_services_run_on_their_default_runtimes(rig_net, frames, tmp_path):
+def test_detect_and_inpaint_services_run_on_their_default_runtimes(rig_net, frames, tmp_path, detector_path,
+                                                                  inpainter_path):
     """Real processes: camera/image → inpaint → detect over Zenoh, each logging the runtime it runs."""
     session, pipe, _ = rig_net
     pipe.start("inpaint", ["--policy", "always", "--device", "cpu"])
@@ -312,3 +313,6 @@ def test_detect_and_inpaint_services_run_on_their_default_runtimes(rig_net, fram
     threads = min(2, os.cpu_count() or 1)
     assert f"{threads} thread(s); process: torch 1, OpenCV 1" in detect_log
     assert f"{threads} thread(s); process: torch 1, OpenCV 1" in inpaint_log
+    # which weights each service loaded: the defaults, as `keyservo models` resolves them
+    assert f"; weights {detector_path}" in detect_log
+    assert f"; weights {inpainter_path}" in inpaint_log

@@ -39,6 +39,16 @@ def test_a_local_network_hands_its_services_distinct_ports_outside_the_kernels_r
     assert network.for_service("s7").listen == (f"tcp/127.0.0.1:{ports[7]}",)     # stable per service
 
 
+def test_sibling_networks_on_one_hub_hand_out_distinct_ports() -> None:
+    """Two rigs' launchers on one hub name the same services; their ports must differ all the same."""
+    first = LocalNetwork(hub_port=free_port())
+    second = first.sibling()
+    assert second.hub() == first.hub() and second.ports is not first.ports
+    ports = [int(net.for_service(f"s{i}").listen[0].rsplit(":", 1)[1]) for i in range(150) for net in (first, second)]
+    assert len(set(ports)) == len(ports) and first.hub_port not in ports
+    assert first.for_service("s3").listen != second.for_service("s3").listen
+
+
 def test_free_port_skips_a_bound_port_and_the_excluded_ones() -> None:
     with socket.socket() as held:
         held.bind(("127.0.0.1", free_port()))

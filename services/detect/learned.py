@@ -401,6 +401,7 @@ class LearnedBackend:
     def __init__(self, n_keypoints: int, model_path: str | Path, settings: LearnedSettings | None = None) -> None:
         self.settings = settings = settings or LearnedSettings()
         self.n_keypoints = n_keypoints
+        self.weights = Path(model_path)
         self.model = load_model(model_path, n_keypoints)
         self.config = cfg = self.model.config
         graph = DetectorGraph(fuse_batchnorm(self.model) if settings.fuse else self.model, cfg).eval()

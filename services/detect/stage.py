@@ -222,8 +222,9 @@ class DetectStage:
     def attach(self, service: Service) -> None:
         """Subscribe to the rig's inputs on ``service`` and set its fallback timer (its run loop then serves them)."""
         if self.settings.backend == "learned":
-            service.log.info("learned detector: runtime %s (asked: %s), %d thread(s); process: %s",
-                             self.backend.runtime, self.settings.runtime, self.backend.threads, process_threads())
+            service.log.info("learned detector: runtime %s (asked: %s), %d thread(s); process: %s; weights %s",
+                             self.backend.runtime, self.settings.runtime, self.backend.threads, process_threads(),
+                             self.backend.weights)
         if self.settings.input == "camera":
             service.subscribe(keys.CAMERA_IMAGE, Frame,
                               lambda f: service.publish(keys.DETECT_KEYPOINTS, self.process(f)))

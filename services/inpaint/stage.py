@@ -164,9 +164,10 @@ class InpaintStage:
     def attach(self, service: Service) -> None:
         """Subscribe to the rig's inputs on ``service`` (its run loop then serves them)."""
         if self._inpainter is not None:
-            service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s); process: %s",
-                             self._inpainter.runtime, self.settings.runtime, self._inpainter.settings.device,
-                             self._inpainter.threads, process_threads())
+            service.log.info("occlusion inpainter: runtime %s (asked: %s), device %s, %d thread(s); process: %s; "
+                             "weights %s", self._inpainter.runtime, self.settings.runtime,
+                             self._inpainter.settings.device, self._inpainter.threads, process_threads(),
+                             self._inpainter.weights)
 
         def publish_goal(out: Frame | None) -> None:
             if out is not None:
