@@ -6,6 +6,7 @@ committed weights).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -14,7 +15,7 @@ from common.messages import Frame, Keypoints, MessageError
 from common.views import plan_views
 from keyservo.torch_io import save_generator
 from services.inpaint.attention_unet import AttentionUNet, GeneratorConfig
-from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter
+from services.inpaint.inpainter import InpainterSettings, OcclusionInpainter, upscale_window
 from services.inpaint.stage import AutoGate, InpaintSettings, InpaintStage
 
 TINY = GeneratorConfig(input_size=256, widths=(2,) * 8, bottleneck=2)
@@ -186,6 +187,26 @@ def test_inpainter_keeps_shape_and_dtype(inpainter, h, w):
 
 
 MAGENTA = (255, 0, 255)
+
+
+@pytest.mark.parametrize("src_hw, out_hw", [((256, 256), (480, 480)), ((256, 341), (480, 640)),
+                                            ((144, 256), (720, 1280)), ((193, 257), (720, 1280)),
+                                            ((97, 131), (311, 509)), ((256, 256), (256, 256))])
+def test_upscale_window_is_the_whole_resize_cropped(src_hw, out_hw):
+    """The composite's upscale of G's output and of the soft mask, from only the window the box needs: bit for
+    bit the whole image's INTER_LINEAR resize cut to the box, at the edges and at gcd-1 (one-period) sizes too."""
+    rng = np.random.default_rng(sum(src_hw + out_hw))
+    (h, w), (big_h, big_w) = src_hw, out_hw
+    images = [cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), np.uint8), (5, 5), 1.5),
+              rng.random((h, w), dtype=np.float32)]
+    boxes = [(0, big_w, 0, big_h), (0, 1, big_h - 1, big_h)]
+    for _ in range(30):
+        x0, y0 = int(rng.integers(0, big_w)), int(rng.integers(0, big_h))
+        boxes.append((x0, int(rng.integers(x0 + 1, big_w + 1)), y0, int(rng.integers(y0 + 1, big_h + 1))))
+    for src in images:
+        whole = cv2.resize(src, (big_w, big_h), interpolation=cv2.INTER_LINEAR)
+        for x0, x1, y0, y1 in boxes:
+            np.testing.assert_array_equal(upscale_window(src, (big_w, big_h), (x0, x1, y0, y1)), whole[y0:y1, x0:x1])
 
 
 @pytest.mark.parametrize("h, w, fit", [(480, 480, "tiles"), (240, 320, "tiles"), (480, 640, "tiles"),

@@ -28,6 +28,7 @@ cannot start); the mask and the composite are OpenCV calls on uint8 images.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -142,6 +143,30 @@ def soften(mask: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 0)
 
 
+def upscale_window(src: np.ndarray, size: tuple[int, int], box: tuple[int, int, int, int]) -> np.ndarray:
+    """``cv2.resize(src, size, interpolation=INTER_LINEAR)[y0:y1, x0:x1]`` for ``box`` = (x0, x1, y0, y1), from
+    only the part of ``src`` the box needs.
+
+    Per axis, n source px → N output px with n/N = p/q in lowest terms: output px x samples the source at
+    (x + ½)·p/q − ½, so a window of whole periods (p source px ↔ q output px) resizes on the whole image's
+    grid. The window is the box's periods grown by one a side (the interpolation's neighbours), clipped at the
+    image's edges, where both clamp alike. Bit for bit the whole resize cut to the box
+    (``tests/test_inpaint_stage.py``: uint8 and float32, seven sizes, 32 boxes each).
+    """
+    def periods(lo: int, hi: int, n: int, big: int) -> tuple[int, int, int, int]:
+        g = math.gcd(n, big)
+        p, q = n // g, big // g
+        k0, k1 = max(lo // q - 1, 0), min(-(-hi // q) + 1, g)
+        return k0 * p, k1 * p, k0 * q, k1 * q
+
+    x0, x1, y0, y1 = box
+    (h, w), (big_w, big_h) = src.shape[:2], size
+    a0, a1, ox0, ox1 = periods(x0, x1, w, big_w)
+    b0, b1, oy0, oy1 = periods(y0, y1, h, big_h)
+    part = cv2.resize(src[b0:b1, a0:a1], (ox1 - ox0, oy1 - oy0), interpolation=cv2.INTER_LINEAR)
+    return part[y0 - oy0:y1 - oy0, x0 - ox0:x1 - ox0]
+
+
 class OcclusionInpainter:
     """``inpainter(image_bgr) -> image_bgr``; see the module docstring."""
 
@@ -230,8 +255,8 @@ class OcclusionInpainter:
         sx, sy = w / gw, h / gh
         x0, x1 = max(int(max(bx - 2, 0) * sx) - 2, 0), min(int(min(bx + bw + 2, gw) * sx) + 2, w)
         y0, y1 = max(int(max(by - 2, 0) * sy) - 2, 0), min(int(min(by + bh + 2, gh) * sy) + 2, h)
-        big = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
-        up = cv2.resize(gen, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
+        big = upscale_window(soft, (w, h), (x0, x1, y0, y1))
+        up = upscale_window(gen, (w, h), (x0, x1, y0, y1))
         out = image_bgr.copy()
         # I·(1 − M) + up·M in one pass, rounded (within 1 grey level of float blending; exact where M is 0)
         out[y0:y1, x0:x1] = cv2.blendLinear(np.ascontiguousarray(out[y0:y1, x0:x1]), np.ascontiguousarray(up),
