@@ -58,12 +58,11 @@ def test_replayed_images_reproduce_the_recorded_track(planar_run, rig_net, tmp_p
     pipe.wait_ready(session)
     tap = Tap(session, keys.DEFAULT_RIG, [keys.TRACK_KEYPOINTS])
     time.sleep(0.5)  # let the new subscriptions propagate, so the first replayed frame is not lost in routing
-    # Half speed: the stages keep only the newest frame, and a recording's first frames can come 3 ms apart
-    # (the camera catching up after a slow first render), so at full speed one slow first frame on a loaded
-    # host drops the next by design. The track's time comes from the stamps, so its output is the same.
-    # Only the frames the recorded track used: a frame the live run dropped (the stages keep only the newest
-    # frame, so a burst on a loaded host drops one by design) never reached the recorded filters, and
-    # replaying it would give the fresh filters one more update than the recorded ones had.
+    # The stages keep only the newest frame, so a burst on a loaded host drops one by design. Hence: only the
+    # frames the recorded track used (one the live run dropped never reached the recorded filters, and would
+    # give the fresh ones an extra update), at half speed (a recording's first frames can come 3 ms apart, the
+    # camera catching up after a slow first render). The track's time comes from the stamps, so its output is
+    # the same.
     recorded = {}
     for m in read_messages(run_dir / "session.mcap", topics="keyservo/*/track/keypoints"):
         kp = Keypoints.decode(m.payload)
