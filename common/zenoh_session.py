@@ -249,7 +249,10 @@ class LocalNetwork:
     hub_port: int
     ports: dict[str, int] = field(default_factory=dict)
     secure: str | None = None
-    handed_out: set[int] = field(default_factory=set, repr=False)   # this network's ports and its siblings'
+    handed_out: set[int] = field(default_factory=set, repr=False)   # the hub, this network's ports, its siblings'
+
+    def __post_init__(self) -> None:
+        self.handed_out.update((self.hub_port, *self.ports.values()))
 
     def hub(self) -> str:
         return f"tls/127.0.0.1:{self.hub_port}" if self.secure else loopback(self.hub_port)
@@ -262,7 +265,7 @@ class LocalNetwork:
         if self.secure:
             return ZenohSettings(mode="client", connect=(self.hub(),), secure=self.secure, identity=name)
         if name not in self.ports:                            # distinct: earlier ones may not be bound yet
-            self.ports[name] = free_port(exclude={self.hub_port, *self.ports.values(), *self.handed_out})
+            self.ports[name] = free_port(exclude=self.handed_out)
             self.handed_out.add(self.ports[name])
         port = self.ports[name]
         return ZenohSettings(mode="peer", connect=(self.hub(),), listen=(loopback(port),))
