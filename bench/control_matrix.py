@@ -3,6 +3,9 @@
     .venv/bin/python bench/control_matrix.py --profiles planar3 panda-3j5kp --seeds 1 2 3 --detector aruco
     .venv/bin/python bench/control_matrix.py --profiles panda-3j5kp --detector learned \
         --up-args "--inpaint on --occluder small"       # occluded control (extra `keyservo up` flags)
+
+``--results FILE`` also writes one row per profile (keyed by the profile, detector and extra flags) into a figure
+file (keyservo.evaluate.results), e.g. ``bench/results/control.json``, which the docs render.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=90.0)
     ap.add_argument("--out", type=Path, default=Path("runs/control_matrix"))
     ap.add_argument("--up-args", default="", help="extra `keyservo up` flags, e.g. \"--inpaint on --occluder small\"")
+    ap.add_argument("--results", default="", metavar="FILE", help="also write the medians as a figure file's rows")
     args = ap.parse_args()
     rows = []
     print("| profile | seed | " + " | ".join(COLUMNS) + " |")
@@ -68,7 +72,35 @@ def main() -> int:
         conv = sum(bool(r["converged"]) for r in sub)
         print(f"| {p} | median | {conv}/{len(sub)} | " + " | ".join(fmt(med[c]) for c in COLUMNS[1:]) + " |")
         print(f"| {p} | mean ± std | {conv}/{len(sub)} | " + " | ".join(mean_std(sub, c) for c in COLUMNS[1:]) + " |")
+    if args.results:
+        record_figure(args, rows)
     return 0
+
+
+def span(rows: list[dict], col: str) -> str | None:
+    """``lo–hi`` of a column over the runs that have it."""
+    v = [r[col] for r in rows if isinstance(r.get(col), (int, float)) and not isinstance(r.get(col), bool)]
+    return f"{min(v):.2f}–{max(v):.2f}" if v else None
+
+
+def record_figure(args: argparse.Namespace, rows: list[dict]) -> None:
+    from keyservo.evaluate.results import record
+
+    out = []
+    for p in args.profiles:
+        sub = [r for r in rows if r["profile"] == p]
+        key = " ".join([p, args.detector, args.up_args]).strip()
+        out.append((key, {"run": f"{p}, {args.detector}{', ' + args.up_args if args.up_args else ''}",
+                          "seeds": " ".join(str(r["seed"]) for r in sub),
+                          "converged": f"{sum(bool(r['converged']) for r in sub)}/{len(sub)}",
+                          "settling_s": mean_std(sub, "settling_s"), "overshoot_pct": mean_std(sub, "overshoot_pct"),
+                          "final_truth_error_px": span(sub, "final_truth_error_px")}))
+    record(args.results, name=Path(args.results).stem, title="Closed loop: `keyservo up` to a random goal per seed",
+           columns=[("run", "rig, detector, flags"), ("seeds", "seeds"), ("converged", "converged"),
+                    ("settling_s", "settling s (mean ± sd)"), ("overshoot_pct", "overshoot % (mean ± sd)"),
+                    ("final_truth_error_px", "final error vs true goal, px (range)")], rows=out,
+           note="Settling and overshoot as the metric definitions give them; the final error is the true keypoints "
+                "at the end against the true keypoints of the goal pose.")
 
 
 if __name__ == "__main__":

@@ -187,6 +187,29 @@ def format_report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def record_figure(r: dict[str, Any], path: str) -> None:
+    """One figure row per runtime (keyservo.evaluate.results): both networks' p50 and their parity with torch."""
+    from keyservo.evaluate.results import record
+
+    rows = []
+    for x in r["detector"]:
+        det, inp = r["detector"][x], r["inpainter"][x]
+        lat = {name: row[x]["p50"] for name, row in r["latency_ms"].items()}
+        rows.append((x, {"runtime": x, **{f"{name}_ms": v for name, v in lat.items()},
+                         "mean_px": round(det["mean_px"], 4), "within5_pct": det["within5_pct"],
+                         "psnr_db": round(inp["psnr_db"], 3), "max_grey_diff": inp["max_grey_diff"],
+                         "passes": bool(det["passes"] and inp["passes"])}))
+    names = list(r["latency_ms"])
+    record(path, name=Path(path).stem, title="Inference runtimes: speed and parity with eager torch",
+           columns=[("runtime", "runtime"), *((f"{n}_ms", f"{n} p50 ms") for n in names),
+                    ("mean_px", "detector mean px"), ("within5_pct", "within 5 px %"),
+                    ("psnr_db", "inpainter PSNR dB"), ("max_grey_diff", "max grey diff vs torch"),
+                    ("passes", "parity holds")], rows=rows,
+           note=f"{r['profile']}, {r['threads']} thread(s) per network, median of {r['calls']} interleaved calls on "
+                f"one 480×480 frame; detector scored on {r['frames']} renders, inpainter on {r['inpaint_frames']} "
+                f"occluded renders; weights {r['detector_weights']}, {r['inpainter_weights']}.")
+
+
 def _runtimes(text: str) -> list[str]:
     return [check_runtime(x.strip()) for x in text.split(",") if x.strip()]
 
@@ -202,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--detector", default="", metavar="PATH", help="detector weights (default: the profile's)")
     p.add_argument("--inpainter", default="", metavar="PATH", help="occlusion inpainter weights (default: the default)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--results", default="", metavar="FILE", help="also write one row per runtime into a figure file")
     args = p.parse_args(argv)
     try:
         args.runtimes = _runtimes(args.runtimes)
@@ -210,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.calls < 30 or args.threads < 1 or args.frames < 1 or args.inpaint_frames < 2:
         p.error("need --calls >= 30, --threads >= 1, --frames >= 1 and --inpaint-frames >= 2")
     result = run(args)
+    if args.results:
+        record_figure(result, args.results)
     print(json.dumps(result, indent=1, default=lambda x: None if isinstance(x, float) and math.isnan(x) else x)
           if args.json else format_report(result))
     return 0

@@ -8,7 +8,7 @@ import os
 import sys
 
 from common.service import add_service_args
-from common.settings import ArgumentParser, parse_settings
+from common.settings import ArgumentParser, SettingsError, parse_settings, refuse, settings_errors
 
 SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")
 COMMANDS = {
@@ -32,6 +32,7 @@ COMMANDS = {
     "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
+    "figures": "figures readme | show NAME: the docs' figures from bench/results (the README's results table)",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -60,11 +61,12 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
     prog = "keyservo demo" if demo else "keyservo up"
     settings = parse_settings(prog, COMMANDS["demo" if demo else "up"], DemoSettings if demo else UpSettings, argv)
     try:
-        run_dir = run_up(settings)
-    except PipelineError as exc:
+        with settings_errors(prog):   # a refused option (a --listen endpoint in use, say): one line, status 2
+            run_dir = run_up(settings)
+    except PipelineError as exc:      # a service failed to start or died
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:
+    except ValueError as exc:         # no usable goal (an unreadable --goal picture, no answer from detect)
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:                   # Ctrl-C or SIGTERM before the loop ran: nothing to score
@@ -99,11 +101,9 @@ def _record(argv: list[str]) -> int:
     parser.add_argument("out", metavar="OUT.mcap")
     add_service_args(parser)
     args = parser.parse_args(argv)
-    try:
+    with settings_errors(parser.prog):
         options = options_from_args(args)
         stage = RecorderStage(RecorderSettings(out=os.path.abspath(args.out)))
-    except ValueError as exc:
-        parser.exit(2, f"keyservo record: error: {exc}\n")
     try:
         with Service("recorder", options) as service:  # with --secure DIR: the recorder's certificate
             stage.run(service)
@@ -138,6 +138,7 @@ HANDLERS = {
     "export": _sub("export", EXPORTERS),
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),
+    "figures": _module_main("keyservo.evaluate.results"),
 }
 
 
@@ -154,7 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"keyservo: error: unknown command {argv[0]!r}; choose one of {', '.join(COMMANDS)}",
               file=sys.stderr)
         return 2
-    return handler(argv[1:]) or 0
+    try:
+        return handler(argv[1:]) or 0
+    except SettingsError as exc:   # a command that let one through: still one line, status 2
+        refuse(f"keyservo {argv[0]}", exc)
 
 
 if __name__ == "__main__":

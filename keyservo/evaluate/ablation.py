@@ -71,6 +71,8 @@ class AblationSettings:
     inpainter: str = field(default="", metadata={"help": "occlusion inpainter (default occlusion_inpainter_shift.pt)"})
     json: bool = field(default=False, metadata={"help": "print the result as JSON"})
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
+    results: str = field(default="", metadata={
+        "help": "also write the table vs the truth as a figure file (e.g. bench/results/ablation.json)"})
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
@@ -322,8 +324,25 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"keyservo ablation: error: {exc}", file=sys.stderr)
         return 2
+    if settings.results:
+        record_figure(result, settings.results)
     print(json.dumps(result, indent=1) if settings.json else format_table(result))
     return 0
+
+
+def record_figure(r: dict[str, Any], path: str) -> None:
+    """The pipelines' scores against the truth as rows of the figure at ``path`` (keyservo.evaluate.results)."""
+    from keyservo.evaluate.results import record
+
+    st = r["settings"]
+    note = (f"{st['profile']}, {len(r['sequences'])} sequences of {st['frames']} frames from seed {st['seed']}, "
+            f"occluder {st['occluder']}, background {st['background']}; {r['hidden_pct']:.2f} % of the keypoints "
+            "hidden by an occluder; scored against the sim truth.")
+    record(path, name=Path(path).stem, title=f"Occlusion ablation ({st['background']} background)",
+           columns=[("pipeline", "pipeline"), ("mean_px", "mean px"), ("rmse_px", "RMSE px"),
+                    ("failure_pct", "failure %"), ("detection_pct", "detection %")],
+           rows=[(name, {"pipeline": name, **{k: by_ref["truth"][k] for k in METRICS}})
+                 for name, by_ref in r["pipelines"].items()], note=note)
 
 
 if __name__ == "__main__":

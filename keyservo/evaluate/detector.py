@@ -203,6 +203,8 @@ def _parser() -> ArgumentParser:
                        description="Score a learned detector on fresh marker-free renders against the sim truth.")
     add_settings_args(p, EvalSettings)
     p.add_argument("--json", action="store_true", help="print the figures as one JSON object")
+    p.add_argument("--results", default="", metavar="FILE",
+                   help="also write the scores as rows of a figure file (e.g. bench/results/detector_accuracy.json)")
     return p
 
 
@@ -214,6 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:            # SceneError, ProfileError, ModelError are ValueErrors
         print(f"keyservo eval detector: error: {exc}", file=sys.stderr)
         return 2
+    if args.results:
+        record_figure(result, args.results)
     if settings.suite:
         print(json.dumps(result, indent=1) if args.json else format_suite(result))
     elif args.json:
@@ -224,6 +228,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         print(format_result(result))
     return 0
+
+
+FIGURE_COLUMNS = (("within5_pct", "within 5 px %"), ("within10_pct", "within 10 px %"), ("mean_px", "mean px"),
+                  ("detection_pct", "detection %"))
+
+
+def record_figure(r: dict[str, Any], path: str) -> None:
+    """The scores as figure rows (keyservo.evaluate.results): one per suite condition, or one keyed by the profile
+    and whatever differs from the defaults."""
+    from keyservo.evaluate.results import record
+
+    model = "/".join(Path(r["model"]).parts[-2:])
+    if "rows" in r:
+        rows = [(row["condition"], {"condition": row["condition"], **{k: row[k] for k, _ in FIGURE_COLUMNS}})
+                for row in r["rows"]]
+        record(path, name=Path(path).stem, title=f"Detector under shifted conditions ({r['profile']})",
+               columns=[("condition", "condition"), *FIGURE_COLUMNS],
+               rows=rows, note=f"{r['frames']} fresh renders per condition (seed {r['seed']}), `{model}`.")
+        return
+    shifted = [f"{k} {r[k]}" for k in ("background", "occluder", "light_scale", "camera_offset")
+               if r[k] != getattr(EvalSettings, k)]
+    key = ", ".join([r["profile"], *shifted])
+    record(path, name=Path(path).stem, title="Detector accuracy on fresh marker-free renders",
+           columns=[("rig", "rig"), ("model", "model"), *FIGURE_COLUMNS, ("frames", "frames")],
+           rows=[(key, {"rig": key, "model": model, **{k: r[k] for k, _ in FIGURE_COLUMNS}, "frames": r["frames"]})],
+           note="Against the sim truth (the projection of each keypoint), on frames and poses never used in training.")
 
 
 def format_suite(r: dict[str, Any]) -> str:

@@ -62,6 +62,8 @@ class BenchSettings:
     inpainter: str = ""           # occlusion inpainter weights, as on `up`; "": models/occlusion_inpainter_shift.pt
     sweep: bool = False           # one run per runtime (torch first) x inpaint off/on, ladder 10-30 Hz, one table
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
+    results: str = field(default="", metadata={
+        "help": "also write the run as a row of a figure file (e.g. bench/results/latency.json); not with --sweep"})
 
     def __post_init__(self) -> None:
         if self.frames < 10:
@@ -263,14 +265,40 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"keyservo bench: error: {exc}", file=sys.stderr)
         return 2
+    if b.sweep and b.results:
+        print("keyservo bench: error: --results records one chain; leave out --sweep", file=sys.stderr)
+        return 2
     with KeepAwake() if b.keep_awake else nullcontext():
         if b.sweep:
             result = run_sweep(b)
             print(json.dumps(result, indent=2) if b.json else format_sweep(result))
             return 0
         result = run_plain_and_secure(b) if b.secure else run_bench(b)
+    if b.results:
+        record_figure(b, result)
     print(json.dumps(result, indent=2) if b.json else format_table(result))
     return 0
+
+
+FIGURE_STAGES = ("camera", "inpaint", "detect", "track", "servo", "end_to_end")
+
+
+def record_figure(b: BenchSettings, r: dict) -> None:
+    """The run as one figure row (keyservo.evaluate.results), keyed by the chain it measured."""
+    from keyservo.evaluate.results import record
+
+    key = ", ".join([b.profile, b.detector, f"inpaint {b.inpaint}", f"occluder {b.occluder}",
+                     *([b.runtime] if b.runtime else []), *(["keep-awake"] if b.keep_awake else [])])
+    lat = r["latency_ms"]
+    cells: dict = {"chain": key}
+    cells.update({s: (f"{lat[s]['p50']:.1f} / {lat[s]['p95']:.1f}" if s in lat else None) for s in FIGURE_STAGES})
+    cells["delivered"] = ", ".join(f"{row['delivered_pct']:.1f} % at {row['rate_hz']:g} Hz" for row in r["ladder"])
+    record(b.results, name=Path(b.results).stem, title="Latency per stage (p50 / p95 ms)",
+           columns=[("chain", "chain"), *((s, s.replace("_", " ")) for s in FIGURE_STAGES),
+                    ("delivered", "frames delivered")], rows=[(key, cells)],
+           note="Each stage's time is the difference of consecutive stamps on the servo's commands; end to end is "
+                "capture to command. Frames delivered: the share of the camera's frames that reached a command at "
+                "each rate of the ladder.")
 
 
 if __name__ == "__main__":
