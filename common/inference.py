@@ -36,12 +36,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from common.settings import SettingsError
+
 RUNTIMES = ("torch", "onnx", "openvino", "openvino-bf16")
 PACKAGES = MappingProxyType({"onnx": "onnxruntime", "openvino": "openvino", "openvino-bf16": "openvino"})
-# The defaults, by measurement (bench/runtime_sweep.py): the fastest runtime per network that keeps torch's
-# accuracy (the issue-14 parity bounds), on the 2-core AVX2 VM the project runs on (for the default inpainter
-# onnx takes 8.95 ms against openvino's 11.61; an AVX-512 host favoured openvino for the full width, so rerun
-# the sweep on yours). Both f32; bf16 is an option for AMX hosts, not a default.
+# The defaults, by measurement (bench/runtime_sweep.py, docs/performance.md): the fastest runtime per network
+# that keeps torch's accuracy within the parity bounds on a 2-core AVX2 host. Other CPUs may favour another
+# runtime, so rerun the sweep on yours. Both f32; bf16 is an option for AMX hosts, not a default.
 DETECTOR_RUNTIME = "onnx"
 INPAINTER_RUNTIME = "onnx"
 OPSET = 18                      # the torch.export-based exporter's lowest native opset
@@ -53,7 +54,7 @@ EXPORTER_LOGGERS = ("torch.onnx", "torch.export", "torch._dynamo", "torch.fx", "
 def check_runtime(runtime: str, flag: str = "--runtime") -> str:
     """``runtime`` when it is one of :data:`RUNTIMES`; a one-line ValueError naming the choices otherwise."""
     if runtime not in RUNTIMES:
-        raise ValueError(f"{flag} {runtime!r}: choose one of {', '.join(RUNTIMES)}")
+        raise SettingsError(f"{flag} {runtime!r}: choose one of {', '.join(RUNTIMES)}")
     return runtime
 
 
@@ -75,7 +76,7 @@ CHAIN_THREADS_HELP = "detect's and inpaint's network threads (--threads on each)
 def check_threads(threads: int, flag: str = "--threads") -> int:
     """``threads`` when it is a count or :data:`AUTO_THREADS`; a one-line ValueError otherwise."""
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
-        raise ValueError(f"{flag} {threads!r}: use a positive count, or 0 for the default")
+        raise SettingsError(f"{flag} {threads!r}: use a positive count, or 0 for the default")
     return threads
 
 
@@ -85,10 +86,9 @@ def network_threads(threads: int, runtime: str) -> int:
 
     Two threads for ONNX Runtime and OpenVINO: the chain's stages work one after another on a frame, so a
     stage's second thread finds the second core free, and a parallel loop of either runtime hands its blocks
-    out on demand, so a busy second core costs the loop its share, not a barrier wait (with a CPU hog on the
-    other core the detector's network took 5.9-7.9 ms with two threads and 7.8 with one; alone 4.3 against 7.6).
-    Torch's OpenMP waits at its barriers for whole scheduler slices while another process holds the second
-    core (0.5-0.7 s a frame under load on this 2-core VM), so torch keeps one thread unless told otherwise.
+    out on demand, so a busy second core costs the loop its share, not a barrier wait. Torch's OpenMP waits at
+    its barriers for whole scheduler slices while another process holds the second core, so torch keeps one
+    thread unless told otherwise.
     """
     if check_threads(threads) != AUTO_THREADS:
         return threads
@@ -99,9 +99,8 @@ def set_process_threads(n: int) -> None:
     """Set torch's process-wide thread pool to ``n`` threads and OpenCV's to one (a service's start-up, once).
 
     OpenCV's pool (its resizes and blurs) defaults to every core, and a second thread costs more than it
-    gains on a shared 2-core host: the per-frame ``cv2.INTER_AREA`` resize of 480² to 256² took 2.0 ms with
-    2 threads against 1.3 ms with 1 on the idle 2-core VM. The resizes that feed the networks run their own
-    bands in parallel instead (:class:`common.views.AreaResize`: 0.72 ms with two).
+    gains on a shared 2-core host (bench/stage_breakdown.py measures it). The resizes that feed the networks
+    run their own bands in parallel instead (:class:`common.views.AreaResize`).
     """
     import cv2
     import torch

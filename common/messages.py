@@ -60,8 +60,8 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     a = np.ascontiguousarray(a)
     if a.dtype.name not in _ALLOWED_DTYPES:
         raise MessageError(f"dtype {a.dtype.name} not allowed; use one of {sorted(_ALLOWED_DTYPES)}")
-    # the bytes as a view, packed straight into the message: ``a.tobytes()`` then ``packb`` made a 480x480 frame's
-    # encode take 1.25 ms (a fresh 691 kB copy that packb then copies again), the view 0.05 ms, the same bytes
+    # the bytes as a view, packed straight into the message: ``a.tobytes()`` would make a fresh copy that packb
+    # then copies again; the view gives the same bytes with one copy
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a.reshape(-1).view(np.uint8))}
 
 

@@ -8,7 +8,7 @@ from the caller's :class:`numpy.random.Generator` only, so a seed fixes it.
   ``checkers`` (a turned checkerboard), ``gradient`` (linear or radial, two to three colours), ``shapes``
   (rectangles, discs, polygons and glyphs on a gradient). Colours come from
   :func:`common.clutter.random_bgr`, a third of them arm-like greys (the hard case). Patterns are
-  computed at half the side and coloured through a lookup table, so a 512² texture costs about 1 ms.
+  computed at half the side and coloured through a lookup table, so a room draw stays cheap.
 * Photographs: :data:`TRAIN_PHOTOS` are the ``skimage.data`` images the randomised room trains on; they
   ship inside the scikit-image wheel, so nothing is downloaded at run time. :data:`HELD_OUT_PHOTOS`
   (``rocket``) are never drawn for a room: the shift evaluation shows them as a backdrop the detector has

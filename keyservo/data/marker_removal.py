@@ -61,8 +61,8 @@ class MarkerRemover:
                  threads: int | None = 1) -> None:
         """``threads``: torch's (process-wide) CPU thread count during a call (restored after); None: as is.
 
-        One thread is the default: on a 2-core machine shared with other processes, two threads
-        measured ~20x slower (65 ms vs 1.2 s a frame) from thread oversubscription.
+        One thread is the default: on a 2-core machine shared with other processes, more threads
+        oversubscribe the cores and run many times slower.
         """
         if model is None:
             model, _ = load_model(weights)

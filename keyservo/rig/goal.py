@@ -80,9 +80,8 @@ def goal_shows_occluders(settings: SceneSettings) -> bool:
     A static occluder stands where it stood at goal time for the whole run, so the inpainter repaints it
     the same way in the goal and at the goal pose: what its repaint shifts, it shifts in both, and it
     cancels in e = p − p*. A moving occluder is somewhere else by the time the arm arrives; its repaint at
-    goal time would be a bias of the goal alone, which no pose of the arm removes (panda-3j5kp, seeds 1-5
-    and 31: the goal's keypoints 1.6-5.0 px from the truth with it at its t = 0 place over the arm,
-    1.2-2.9 px without it). The goal picture then still goes through the inpainter's policy, as the run's
+    goal time would be a bias of the goal alone, which no pose of the arm removes. The goal picture then
+    still goes through the inpainter's policy, as the run's
     frames do. (Each moving set holds only moving occluders, so the whole set is left out.)
     """
     return not any(o.period_s > 0 for o in OCCLUDER_SETS[settings.occluder])

@@ -2,9 +2,8 @@
 
 Why. Between two frames every stage sleeps. On a VM an idle vCPU halts, the hypervisor lends its core
 out, and the next frame waits for the vCPU to resume on a cold core: each stage's work takes longer after an
-idle gap than back to back, and each hop's wake-up is slower. On the 2-core VM this was written on, the
-10 Hz chain's end to end fell from 27.3 to 24.0 ms (detect 15.0 → 13.3 ms, camera 8.7 → 6.8 ms; medians of
-three runs each way, alternating), and with the inpainter from 47.4 to 39.8 ms (README, Speed).
+idle gap than back to back, and each hop's wake-up is slower (``keyservo bench --keep-awake`` and
+bench/stage_breakdown.py measure it; docs/performance.md).
 
 How. Each spinner is a process pinned to one CPU under ``SCHED_IDLE``: it runs only when nothing else on
 that CPU wants to, and the kernel preempts it at once when a normal task wakes there (wake-up preemption

@@ -9,8 +9,7 @@ time) and kept in memory as uint8.
 
 Removal decoys. A marker-removed image carries a removal trace (a smeared patch that bends the arm's
 outline) at every keypoint, and run-time frames have none, so a detector trained on such images
-learns "trace = keypoint" and misses on clean frames (measured on panda-3j5kp, Telea, no decoys:
-25 % within 5 px, 4.8 px mean). Before resizing, each frame therefore gets
+learns "trace = keypoint" and misses on clean frames. Before resizing, each frame therefore gets
 n ~ U{0..round(decoys·K)} copies of its own marker masks moved to other places on the arm (never
 on a mask or a keypoint) and repainted by the same removal (``--decoy-removal``, default: the one
 that made the variant), so a trace marks no keypoint and the network has to use the arm's shape.

@@ -18,9 +18,8 @@ RMSprop (lr 1e-4) for both, batch 4, ``n_critic`` = 5 critic steps per generator
 prints only the adversarial terms; paired data needs the L1 terms. The CPU recipe starts with
 ``l1_steps`` generator steps on the L1 terms alone (no critic; Adam, lr cosine from ``lr_l1`` = 1e-3
 to 1e-4), which
-gets the U-Net to the identity plus a fill quickly (RMSprop at the paper's 1e-4 reached 6.5 dB
-on clean frames after 80 steps, against 12.4 dB at 1e-3), then trains adversarially as the paper
-does. A checkpoint (both networks, both
+gets the U-Net to the identity plus a fill much sooner than RMSprop at the paper's 1e-4, then
+trains adversarially as the paper does. A checkpoint (both networks, both
 optimisers, the step, the history) is written every ``checkpoint_every`` steps; ``--resume``
 continues from it and gives the same weights as an uninterrupted run.
 """

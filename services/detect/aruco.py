@@ -15,7 +15,7 @@ from services.detect.backends import Detection
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
 # A 5x5 search window: larger ones reach the marker's inner cells and pull corners off
-# (measured on sim renders: 0.07 px mean centre error with (2, 2), 0.3 px with (3, 3)).
+# (tests/test_detect_aruco.py checks the centres against the sim truth).
 _SUBPIX_WIN = (2, 2)
 
 

@@ -385,12 +385,11 @@ class LearnedBackend:
     ``settings.weak_floor`` (a *weak* detection: still not visible; only the tracker's weak-detection
     rules use it, ``services.track.filters``). Ask for them only where a faint peak means something:
     on a frame the inpainter repainted (the arm restored, the keypoint partly seen), not on a raw frame
-    whose occluder hides the keypoint (there the faint peak is a guess on the occluder: on the ablation's
-    occluded frames, with the other keypoints all found, 11 % of them are more than 20 px off, up to
-    120 px; on the repainted frames 2 %, up to 44 px).
+    whose occluder hides the keypoint (there the faint peak is a guess on the occluder, often far off;
+    on a repainted frame it is much rarer).
 
-    The network runs in ``settings.runtime`` (:mod:`common.inference`: ONNX Runtime by default, about
-    twice eager torch's speed on this CPU at the same accuracy; torch when the runtime cannot start, with a
+    The network runs in ``settings.runtime`` (:mod:`common.inference`: ONNX Runtime by default, faster
+    than eager torch on a CPU at the same accuracy; torch when the runtime cannot start, with a
     warning; :attr:`runtime` says which) as :class:`DetectorGraph`; decoding is numpy (:func:`decode`).
     The runtime and the frame's resize (:class:`~common.views.AreaResize`) get
     :func:`~common.inference.network_threads` threads (two by default); torch's (process-wide) count is left

@@ -18,8 +18,7 @@ repainted. A square frame has one view that owns all of it: g = G(x), m = blur(b
 detector's centred plan, and a pixel is repainted only where every tile that sees it repaints it: G is not
 shift-equivariant (it was trained on the fixed camera's frames only), and a tile that sees the arm away from
 where the training frames had it erases parts of it, while an occluder is repainted in every tile that sees
-it (a sim frame with an occluder centred in 640 x 480 and 1280 x 720 canvases: the detector's keypoints 38.7
-and 76.5 px from the 480 result's with each tile's own mask, 3.6 and 1.6 px with the agreement).
+it, so the agreement keeps the arm and removes the occluder.
 
 G runs, with its input and output scaling, as :class:`GeneratorGraph` in ``InpainterSettings.runtime``
 (:mod:`common.inference`; ONNX Runtime by default on a CPU, torch on a CUDA device or when the runtime
@@ -51,6 +50,7 @@ from common.inference import (
     network_threads,
 )
 from common.model_paths import OCCLUSION_INPAINTER, resolve
+from common.settings import SettingsError
 from common.views import FIT, FITS, AreaResize, plan_views, resize_frame
 from services.inpaint.attention_unet import load_generator
 
@@ -88,10 +88,10 @@ def resolve_device(device: str) -> str:
         return device
     if device == "cuda" or device.startswith("cuda:"):
         if not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
+            raise SettingsError(f"--device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
                              "--device cpu or auto, or install a CUDA build of torch on this GPU host")
         return device
-    raise ValueError(f"--device {device!r}: choose one of {', '.join(DEVICES)} (or cuda:N)")
+    raise SettingsError(f"--device {device!r}: choose one of {', '.join(DEVICES)} (or cuda:N)")
 
 
 class GeneratorGraph(nn.Module):
