@@ -7,13 +7,19 @@ export MUJOCO_GL ?= egl
 
 .PHONY: demo test lint bench clean
 
+# The bootstrap prints one line, then only real errors: pip's -qq shows errors only (no warnings, such as
+# setuptools' "Editable installation" note, which every editable install of this layout emits; the package
+# configuration itself builds without a warning, which tests/test_install.py checks).
+# torch first and pinned: the local CPU wheel (any other request pulls a multi-GB CUDA build).
+PIP_QUIET := -qq
+
 $(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	# torch first and pinned: the local CPU wheel (any other request pulls a multi-GB CUDA build)
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	@echo "Setting up $(VENV) (dependencies and an editable install of this checkout)..."
+	@$(PYTHON) -m venv $(VENV)
+	@$(BIN)/pip install $(PIP_QUIET) --upgrade pip
+	@$(BIN)/pip install $(PIP_QUIET) torch==2.13.0
+	@$(BIN)/pip install $(PIP_QUIET) -e '.[dev,docs]'
+	@touch $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/keyservo demo

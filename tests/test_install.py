@@ -58,13 +58,18 @@ def source_files(root: Path = ROOT) -> list[Path]:
                   and "__pycache__" not in r.parts and (root / r).is_file())
 
 
+def copy_sources(dest: Path, root: Path = ROOT) -> Path:
+    """Copy the checkout's sources to ``dest`` (so a build leaves no build/ or egg-info in the checkout)."""
+    for rel in source_files(root):
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(root / rel, dest / rel)
+    return dest
+
+
 def build_wheel(dest: Path, root: Path = ROOT, pip_args: Sequence[str] = ("--no-deps",)) -> Path:
     """Copy the checkout's sources to ``dest/src`` (the checkout gets no build/ or egg-info) and build the wheel
     there, offline: ``pip wheel SRC --no-build-isolation --no-index`` plus ``pip_args``."""
-    src, out = dest / "src", dest / "wheels"
-    for rel in source_files(root):
-        (src / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(root / rel, src / rel)
+    src, out = copy_sources(dest / "src", root), dest / "wheels"
     run([sys.executable, "-m", "pip", "wheel", str(src), "--no-build-isolation", "--no-index", "-q", "-w", str(out),
          *pip_args])
     (wheel,) = out.glob("keyservo-*.whl")
@@ -250,3 +255,16 @@ def test_installed_learned_detect_and_inpaint_process_frames_outside_the_checkou
     assert len(inpainted) >= 5, (f"{len(seen)} detections, {len(inpainted)} from inpainted frames with >= 3 "
                                  f"keypoints; stats {counts}; logs {logs}")
     assert counts["inpaint"].get("published", 0) > 0 and counts["detect"].get("published", 0) > 0, counts
+
+
+def test_the_wheel_builds_without_setuptools_warnings(tmp_path):
+    """pip relays what the build backend warns as ``BuildBackendWarning`` (the pages ``make`` used to print, e.g.
+    "Package 'keyservo_models.planar3' is absent from the `packages` configuration"): the package configuration in
+    pyproject.toml must build with none. ``pip wheel`` here runs without ``-q``, so a warning would show."""
+    src = copy_sources(tmp_path / "src")
+    out = subprocess.run([sys.executable, "-m", "pip", "wheel", str(src), "--no-build-isolation", "--no-index",
+                          "--no-deps", "-w", str(tmp_path / "wheels")], capture_output=True, text=True, timeout=300)
+    log = out.stdout + out.stderr
+    assert out.returncode == 0, log[-3000:]
+    warned = [line for line in log.splitlines() if "Warning" in line]
+    assert not warned, "the wheel build warns (fix the setuptools configuration in pyproject.toml):\n" + log[-3000:]
