@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.settings import SettingsError
 
-class InvalidTimestep(ValueError):
+
+class InvalidTimestep(SettingsError):
     """Δt is not a positive finite number."""
 
 

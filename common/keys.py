@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 
+from common.settings import SettingsError
+
 PREFIX = "keyservo"
 DEFAULT_RIG = "sim0"
 
@@ -32,7 +34,7 @@ _RIG_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 def check_rig(rig: str) -> str:
     if not _RIG_RE.match(rig):
-        raise ValueError(f"rig name {rig!r} must be letters, digits, '-' or '_' (for example 'sim0')")
+        raise SettingsError(f"rig name {rig!r} must be letters, digits, '-' or '_' (for example 'sim0')")
     return rig
 
 

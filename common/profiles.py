@@ -32,10 +32,12 @@ import types
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from common.settings import SettingsError
+
 ARM_KINDS = ("panda", "planar3")
 
 
-class ProfileError(ValueError):
+class ProfileError(SettingsError):
     """An unknown profile name, or a profile whose fields disagree."""
 
 

@@ -23,6 +23,8 @@ import math
 
 import numpy as np
 
+from common.settings import SettingsError
+
 BACKGROUNDS = ("black", "clutter", "room")   # named backgrounds; any other value is an image (check_background)
 SKIMAGE_PREFIX = "skimage:"                   # background "skimage:NAME": a photograph that ships with scikit-image
 NO_OFFSET = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -33,11 +35,15 @@ class SceneError(ValueError):
     """Bad scene settings, a bad argument to a :class:`Scene` method, or no goal found."""
 
 
-class BackgroundError(SceneError):
+class SceneSettingsError(SceneError, SettingsError):
+    """A :class:`~common.scene.SceneSettings` field out of range (size, occluder, pool, mesh reduction, light)."""
+
+
+class BackgroundError(SceneError, SettingsError):
     """A background that is neither a named one nor a readable image."""
 
 
-class CameraOffsetError(SceneError):
+class CameraOffsetError(SceneError, SettingsError):
     """A camera offset that is not six numbers DX,DY,DZ,ROLL,PITCH,YAW within the limits."""
 
 

@@ -39,7 +39,7 @@ import zenoh
 
 from common import keys
 from common.messages import Message, MessageError
-from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
+from common.settings import ArgumentParser, SettingsError, add_settings_args, settings_errors, settings_from_namespace
 from common.zenoh_session import LinkError, ZenohSettings, add_zenoh_args, open_session, settings_from_args
 
 
@@ -159,15 +159,18 @@ def add_service_args(parser: argparse.ArgumentParser) -> None:
 def check_rigs(rigs: list[str] | tuple[str, ...], several: bool = False) -> tuple[str, ...]:
     """The rigs of ``--rig``, each a valid name (:func:`keys.check_rig`) given once; more than one only if ``several``.
 
-    A ValueError says what to change, in one line.
+    A :class:`~common.settings.SettingsError` says what to change, in one line.
     """
     for rig in rigs:
-        keys.check_rig(rig)
+        try:
+            keys.check_rig(rig)
+        except SettingsError as exc:
+            raise SettingsError(f"--rig: {exc}") from None
     repeated = next((r for i, r in enumerate(rigs) if r in rigs[:i]), None)
     if repeated is not None:
-        raise ValueError(f"--rig {repeated} is given twice: name each rig once")
+        raise SettingsError(f"--rig {repeated} is given twice: name each rig once")
     if len(rigs) > 1 and not several:
-        raise ValueError(f"--rig is given {len(rigs)} times ({', '.join(rigs)}), but this serves one rig: start "
+        raise SettingsError(f"--rig is given {len(rigs)} times ({', '.join(rigs)}), but this serves one rig: start "
                          f"one per rig (only {', '.join(SEVERAL_RIGS)} serve several from one process)")
     return tuple(rigs)
 
@@ -410,16 +413,15 @@ class ServiceSpec:
 
 
 def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tuple[ServiceOptions, Any]:
-    """Service and settings options from ``argv``; a bad value exits with one line saying what to change."""
+    """Service and settings options from ``argv``; a refused value exits 2 with one line saying what to change
+    (:func:`~common.settings.settings_errors`)."""
     parser = ArgumentParser(prog=f"keyservo run {spec.name}", description=spec.description)
     add_service_args(parser)
     add_settings_args(parser, spec.settings_cls)
     args = parser.parse_args(argv)
-    try:
+    with settings_errors(parser.prog):
         options = options_from_args(args, several=spec.per_rig is not None)
         return options, settings_from_namespace(args, spec.settings_cls)
-    except ValueError as exc:
-        parser.exit(2, f"keyservo run {spec.name}: error: {exc}\n")
 
 
 def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
@@ -427,14 +429,21 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
 
     Several rigs: the stage is built once and ``spec.per_rig`` makes the other rigs' stages from it; each is
     attached to its rig's service (:meth:`Service.for_rig`) and one :meth:`Service.run` serves them all.
+
+    One line on stderr, no traceback, for what stops a start: an option refused (a
+    :class:`~common.settings.SettingsError`, at parsing or when the stage finds it unusable, say a ``--source`` that
+    does not open: status 2), a stage that cannot load what it needs (a missing or unreadable model: status 1), or
+    no router (:class:`~common.zenoh_session.LinkError`: status 1).
     """
     options, settings = parse_service_args(spec, argv)
+    prog = f"keyservo run {spec.name}"
     try:
-        stages = [spec.build(settings)]
-        for _ in options.rigs[1:]:
-            stages.append(spec.per_rig(stages[0]))   # type: ignore[misc]  # parse_service_args refused it if None
+        with settings_errors(prog):
+            stages = [spec.build(settings)]
+            for _ in options.rigs[1:]:
+                stages.append(spec.per_rig(stages[0]))   # type: ignore[misc]  # parse_service_args refused it if None
     except (ValueError, FileNotFoundError) as exc:
-        sys.exit(f"keyservo run {spec.name}: error: {exc}")
+        sys.exit(f"{prog}: error: {exc}")
     try:
         with Service(spec.name, options) as service:
             if len(stages) == 1:

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import zenoh
 
+from common.settings import SettingsError
 from common.tls import LinkError, SecureFolder
 
 MODES = ("peer", "client", "router")
@@ -45,25 +46,26 @@ class ZenohSettings:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"--mode {self.mode!r}: choose one of {', '.join(MODES)}")
-        for ep in (*self.connect, *self.listen):
-            if "/" not in ep:
-                raise ValueError(f"endpoint {ep!r} must look like tcp/127.0.0.1:7447")
+            raise SettingsError(f"--mode {self.mode!r}: choose one of {', '.join(MODES)}")
+        for flag, eps in (("--connect", self.connect), ("--listen", self.listen)):
+            for ep in eps:
+                if "/" not in ep:
+                    raise SettingsError(f"{flag} {ep!r}: an endpoint must look like tcp/127.0.0.1:7447")
         if self.config_file is not None and not Path(self.config_file).is_file():
-            raise ValueError(f"--zenoh-config {self.config_file}: no such file")
+            raise SettingsError(f"--zenoh-config {self.config_file}: no such file")
         if self.secure is not None:
             self._check_secure()
 
     def _check_secure(self) -> None:
         if not Path(self.secure).is_dir():
-            raise ValueError(f"--secure {self.secure}: no such folder; "
+            raise SettingsError(f"--secure {self.secure}: no such folder; "
                              f"make it with `keyservo secure init {self.secure}`")
         if self.mode == "peer":
-            raise ValueError("--secure: a secure program is a client of the secure router, which enforces the "
+            raise SettingsError("--secure: a secure program is a client of the secure router, which enforces the "
                              "policy; use --mode client (the default with --secure), not --mode peer")
         for ep in (*self.connect, *self.listen):
             if not ep.startswith("tls/"):
-                raise ValueError(f"--secure speaks TLS only: use tls/{ep.partition('/')[2]} instead of {ep}")
+                raise SettingsError(f"--secure speaks TLS only: use tls/{ep.partition('/')[2]} instead of {ep}")
 
     @property
     def identity_name(self) -> str:

@@ -43,6 +43,7 @@ from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
 from common.messages import ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
+from common.settings import SettingsError
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
@@ -94,37 +95,37 @@ class UpSettings:
     def __post_init__(self) -> None:
         get_profile(self.profile)
         if self.detector not in BACKENDS:
-            raise ValueError(f"--detector {self.detector!r}: choose one of {', '.join(BACKENDS)}")
+            raise SettingsError(f"--detector {self.detector!r}: choose one of {', '.join(BACKENDS)}")
         if self.inpaint not in INPAINT_MODES:
-            raise ValueError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
+            raise SettingsError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
         if self.occluder not in OCCLUDERS:
-            raise ValueError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+            raise SettingsError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
         check_background(self.background)
         parse_camera_offset(self.camera_offset)
         if self.runtime:
             check_runtime(self.runtime)
         check_threads(self.threads)
         if self.inpaint == "on" and self.detector != "learned":
-            raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
+            raise SettingsError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
-            raise ValueError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
+            raise SettingsError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
         if self.duration <= 0:
-            raise ValueError("--duration must be positive seconds")
+            raise SettingsError("--duration must be positive seconds")
         if not (math.isfinite(self.converge_px) and self.converge_px > 0):
-            raise ValueError("--converge-px must be a positive number of px")
+            raise SettingsError("--converge-px must be a positive number of px")
         if not (math.isfinite(self.converged_hold_s) and self.converged_hold_s >= 0):
-            raise ValueError("--converged-hold-s must be a number of seconds >= 0")
+            raise SettingsError("--converged-hold-s must be a number of seconds >= 0")
         if self.goal != "random" and not Path(self.goal).is_file():
-            raise ValueError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
+            raise SettingsError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
         keys.check_rig(self.rig)
         ZenohSettings(listen=(self.listen,))  # validates the endpoint
         if not self.listen.rsplit(":", 1)[-1].isdigit():
-            raise ValueError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
+            raise SettingsError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
         if self.driver and not _module_exists(self.driver):
-            raise ValueError(f"--driver {self.driver!r}: no such Python module (give a dotted name, e.g. "
+            raise SettingsError(f"--driver {self.driver!r}: no such Python module (give a dotted name, e.g. "
                              "tests.drivers.laggy, importable from this folder)")
         if not 0 <= self.view_port <= 65535:
-            raise ValueError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
+            raise SettingsError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
 
     @property
     def markers(self) -> bool:
@@ -386,7 +387,7 @@ def _run_up(s: UpSettings) -> Path:
         session = open_session(network.launcher(s.listen))  # secure: the operator's client of that router
     except Exception as exc:  # zenoh raises ZError for a port in use
         router.close()
-        raise ValueError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
+        raise SettingsError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
                          "Pick a free endpoint with --listen tcp/127.0.0.1:PORT") from None
     with router, session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe, \
             view_beside(network, enabled=s.view, rig=s.rig, port=s.view_port,

@@ -17,9 +17,9 @@ import numpy as np
 
 from common import keys
 from common.messages import Frame, JointState, Keypoints, MessageError
-from common.profiles import get_profile
-from common.scene import Scene, SceneSettings, check_background, parse_camera_offset
+from common.scene import Scene, SceneSettings, parse_camera_offset
 from common.service import Service
+from common.settings import SettingsError
 
 CAMERA_BACKENDS = ("sim", "video")
 
@@ -40,14 +40,12 @@ class CameraSettings:
 
     def __post_init__(self) -> None:
         if self.backend not in CAMERA_BACKENDS:
-            raise ValueError(f"--backend {self.backend!r}: choose one of {', '.join(CAMERA_BACKENDS)}")
+            raise SettingsError(f"--backend {self.backend!r}: choose one of {', '.join(CAMERA_BACKENDS)}")
         if self.rate_hz <= 0:
-            raise ValueError("--rate-hz must be positive")
+            raise SettingsError("--rate-hz must be positive")
         if self.backend == "video" and not self.source:
-            raise ValueError("the video backend needs --source FILE_OR_DEVICE_INDEX")
-        get_profile(self.profile)
-        check_background(self.background)
-        parse_camera_offset(self.camera_offset)
+            raise SettingsError("the video backend needs --source FILE_OR_DEVICE_INDEX")
+        self.scene_settings()   # the scene's own checks (profile, background, offset, occluder, light), before a start
 
     def scene_settings(self) -> SceneSettings:
         return SceneSettings(profile=self.profile, markers=self.markers, background=self.background,
@@ -110,7 +108,7 @@ class VideoCamera:
         src: int | str = int(settings.source) if settings.source.isdigit() else settings.source
         self.cap = cv2.VideoCapture(src)
         if not self.cap.isOpened():
-            raise ValueError(f"--source {settings.source}: cannot open it as a video file or camera index")
+            raise SettingsError(f"--source {settings.source}: cannot open it as a video file or camera index")
         self.seq = 0
 
     def capture(self) -> Frame | None:

@@ -43,6 +43,7 @@ from common.inference import (
 from common.messages import Frame, Keypoints, camera_restarted
 from common.profiles import get_profile
 from common.service import Service
+from common.settings import SettingsError
 from services.detect.backends import BACKENDS, KeypointBackend, make_backend, model_path
 
 INPUTS = ("camera", "inpaint")
@@ -65,16 +66,16 @@ class DetectSettings:
     def __post_init__(self) -> None:
         get_profile(self.profile)
         if self.backend not in BACKENDS:
-            raise ValueError(f"--backend {self.backend!r}: choose one of {', '.join(BACKENDS)}")
+            raise SettingsError(f"--backend {self.backend!r}: choose one of {', '.join(BACKENDS)}")
         if self.input not in INPUTS:
-            raise ValueError(f"--input {self.input!r}: choose one of {', '.join(INPUTS)}")
+            raise SettingsError(f"--input {self.input!r}: choose one of {', '.join(INPUTS)}")
         if self.backend == "aruco" and self.input == "inpaint":
-            raise ValueError("--backend aruco cannot read --input inpaint: the inpainter removes the markers "
+            raise SettingsError("--backend aruco cannot read --input inpaint: the inpainter removes the markers "
                              "that ArUco detects; use --input camera, or --backend learned")
         if not self.fallback_s > 0:
-            raise ValueError("--fallback-s must be a positive number of seconds")
+            raise SettingsError("--fallback-s must be a positive number of seconds")
         if not self.goal_wait_s > 0:
-            raise ValueError("--goal-wait-s must be a positive number of seconds")
+            raise SettingsError("--goal-wait-s must be a positive number of seconds")
         check_threads(self.threads)
         check_runtime(self.runtime)
 

@@ -42,6 +42,7 @@ from common.inference import (
 )
 from common.messages import Frame, Keypoints, MessageError
 from common.service import Service
+from common.settings import SettingsError
 
 if TYPE_CHECKING:
     from services.inpaint.inpainter import OcclusionInpainter
@@ -66,13 +67,13 @@ class InpaintSettings:
 
     def __post_init__(self) -> None:
         if self.backend not in INPAINT_BACKENDS:
-            raise ValueError(f"--backend {self.backend!r}: choose one of {', '.join(INPAINT_BACKENDS)}")
+            raise SettingsError(f"--backend {self.backend!r}: choose one of {', '.join(INPAINT_BACKENDS)}")
         if self.policy not in INPAINT_POLICIES:
-            raise ValueError(f"--policy {self.policy!r}: choose one of {', '.join(INPAINT_POLICIES)}")
+            raise SettingsError(f"--policy {self.policy!r}: choose one of {', '.join(INPAINT_POLICIES)}")
         if not 0.0 <= self.auto_confidence <= 1.0 or self.auto_hold_s < 0:
-            raise ValueError("--auto-confidence must be in [0, 1] and --auto-hold-s >= 0")
+            raise SettingsError("--auto-confidence must be in [0, 1] and --auto-hold-s >= 0")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
-            raise ValueError(f"--device {self.device!r}: choose auto, cpu or cuda (cuda:N)")
+            raise SettingsError(f"--device {self.device!r}: choose auto, cpu or cuda (cuda:N)")
         check_threads(self.threads)
         check_runtime(self.runtime)
 

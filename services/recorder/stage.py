@@ -16,6 +16,7 @@ from pathlib import Path
 from common import keys
 from common.mcap_io import McapRecorder
 from common.service import Service
+from common.settings import SettingsError
 
 
 @dataclass
@@ -28,9 +29,9 @@ class RecorderSettings:
         try:
             meta = json.loads(self.metadata)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"--metadata must be a JSON object: {exc}") from None
+            raise SettingsError(f"--metadata must be a JSON object: {exc}") from None
         if not isinstance(meta, dict):
-            raise ValueError("--metadata must be a JSON object")
+            raise SettingsError("--metadata must be a JSON object")
 
     def metadata_dict(self) -> dict[str, str]:
         return {k: v if isinstance(v, str) else json.dumps(v) for k, v in json.loads(self.metadata).items()}

@@ -39,9 +39,10 @@ import numpy as np
 
 from common.profiles import Profile, get_profile
 from common.scene import SceneSettings, build_spec, joint_addresses
+from common.settings import SettingsError
 
 
-class SimError(ValueError):
+class SimError(SettingsError):
     """Bad physics settings or start configuration."""
 
 

@@ -14,6 +14,7 @@ from common import keys
 from common.messages import JointCommand, JointState, MessageError
 from common.profiles import get_profile
 from common.service import Service
+from common.settings import SettingsError
 from services.robot_sim.sim import ArmSim, CommandError, SimSettings
 
 
@@ -28,17 +29,20 @@ class RobotSimSettings:
     def __post_init__(self) -> None:
         prof = get_profile(self.profile)
         if self.state_hz <= 0:
-            raise ValueError("--state-hz must be positive")
+            raise SettingsError("--state-hz must be positive")
         if self.q0 and len(self.q0) != len(prof.joints):
-            raise ValueError(f"--q0 needs {len(prof.joints)} values ({', '.join(prof.joints)})")
+            raise SettingsError(f"--q0 needs {len(prof.joints)} values ({', '.join(prof.joints)})")
+        self.sim_settings()   # the physics' own checks (SimError), here so that a bad flag is refused before a start
+
+    def sim_settings(self) -> SimSettings:
+        return SimSettings(physics_hz=self.physics_hz, watchdog_s=self.watchdog_s)
 
 
 class RobotSimStage:
     def __init__(self, settings: RobotSimSettings) -> None:
         self.settings = settings
         self.profile = get_profile(settings.profile)
-        self.sim = ArmSim(self.profile, SimSettings(physics_hz=settings.physics_hz, watchdog_s=settings.watchdog_s),
-                          q0=settings.q0 or None)
+        self.sim = ArmSim(self.profile, settings.sim_settings(), q0=settings.q0 or None)
         self._seq = 0
 
     def on_command(self, cmd: JointCommand) -> None:
