@@ -25,8 +25,9 @@ derivative with the translational site Jacobian (``mj_jacSite``) on the active j
 
     ∂(u, v)/∂q = [[f/Z, 0, −f X/Z²], [0, f/Z, −f Y/Z²]] · F Rᵀ · J_site(q)
 
-Rendering: ``mujoco.Renderer`` (``MUJOCO_GL=egl`` for headless), no reflections, skybox, fog or
-MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
+Rendering: :class:`OffscreenRGB`, MuJoCo's offscreen path through its public API (``MUJOCO_GL=egl`` for
+headless), with its own GL and render contexts so that edited textures can be uploaded; no reflections,
+skybox, fog or MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
 Backgrounds (:func:`check_background`): ``black`` (nothing but the arm and its plates is drawn),
 ``clutter`` (a textured backdrop and shapes), ``room`` (the randomised scene of :mod:`common.room`,
 drawn from ``default_rng([seed, ROOM_SALT])``), or an image (a file ``PATH``, or ``skimage:NAME``)
@@ -74,6 +75,7 @@ from common.scene_options import (  # noqa: F401  (re-exported: every command ch
     BackgroundError,
     CameraOffsetError,
     SceneError,
+    SceneSettingsError,
     background_image,
     background_kind,
     check_background,
@@ -127,17 +129,17 @@ class SceneSettings:
         get_profile(self.profile)   # ProfileError (a ValueError) names the valid ones
         if not (isinstance(self.width, int) and isinstance(self.height, int)) or \
                 not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
-            raise SceneError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
+            raise SceneSettingsError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
         check_background(self.background)
         object.__setattr__(self, "camera_offset", parse_camera_offset(self.camera_offset))
         if self.occluder not in OCCLUDERS:
-            raise SceneError(f"occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+            raise SceneSettingsError(f"occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
         if not (isinstance(self.occluder_pool, int) and 0 <= self.occluder_pool <= 16):
-            raise SceneError(f"occluder_pool must be an integer in 0..16, got {self.occluder_pool!r}")
+            raise SceneSettingsError(f"occluder_pool must be an integer in 0..16, got {self.occluder_pool!r}")
         if not 0.0 <= self.mesh_reduction < 1.0:
-            raise SceneError(f"mesh_reduction must be in [0, 1), got {self.mesh_reduction}")
+            raise SceneSettingsError(f"mesh_reduction must be in [0, 1), got {self.mesh_reduction}")
         if not (math.isfinite(self.light_scale) and self.light_scale >= 0):
-            raise SceneError(f"light_scale must be a finite number >= 0, got {self.light_scale}")
+            raise SceneSettingsError(f"light_scale must be a finite number >= 0, got {self.light_scale}")
 
     @property
     def randomized(self) -> bool:
@@ -395,6 +397,82 @@ def joint_addresses(model: mujoco.MjModel, names: tuple[str, ...]) -> tuple[np.n
     return np.asarray(qadr, np.intp), np.asarray(dadr, np.intp)
 
 
+# --------------------------------------------------------------------------------------------- rendering
+
+
+class OffscreenRGB:
+    """An offscreen RGB renderer of one model that owns its GL context and render context.
+
+    It draws as ``mujoco.Renderer`` does (``mjv_updateScene``, ``mjr_render``, ``mjr_readPixels`` into the
+    offscreen buffer), through MuJoCo's public API only: ``mujoco.Renderer`` keeps its contexts private, and
+    :meth:`upload_textures` needs them, to push textures and materials edited in place in the model to the GPU
+    that draws them. ``mujoco.GLContext`` is the ``MUJOCO_GL`` backend's (``egl`` headless, ``osmesa``, ``glfw``).
+    """
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, max_geom: int = 10000) -> None:
+        self._gl: Any = None
+        self._ctx: mujoco.MjrContext | None = None   # both first, so that close() is safe if a step below fails
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise SceneError(f"{width}x{height} exceeds the model's offscreen buffer "
+                             f"({model.vis.global_.offwidth}x{model.vis.global_.offheight}: <visual><global "
+                             "offwidth offheight>)")
+        self.model, self.height, self.width = model, height, width
+        self.scene = mujoco.MjvScene(model, maxgeom=max_geom)
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._raw = np.empty((height, width, 3), np.uint8)   # bottom row first, as OpenGL reads it
+        self._gl = mujoco.GLContext(width, height)
+        self._gl.make_current()
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+
+    def update_scene(self, data: mujoco.MjData, camera_id: int, option: mujoco.MjvOption) -> None:
+        """The geometry that ``data`` puts in view of the model's camera ``camera_id``, as ``option`` shows it."""
+        self._camera.fixedcamid = camera_id
+        mujoco.mjv_updateScene(self.model, data, option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL.value,
+                               self.scene)
+
+    def render(self, out: np.ndarray) -> np.ndarray:
+        """Draw the scene into ``out``, a C-contiguous ``(height, width, 3)`` uint8 RGB array, top row first."""
+        if self._ctx is None:
+            raise SceneError("render after close()")
+        self._gl.make_current()
+        mujoco.mjr_render(self._rect, self.scene, self._ctx)
+        mujoco.mjr_readPixels(self._raw, None, self._rect, self._ctx)
+        return cv2.flip(self._raw, 0, dst=out)
+
+    def upload_textures(self, texture_ids: list[int]) -> None:
+        """Push the model's textures ``texture_ids`` to the GPU, and the materials' texture ids and tiling, which
+        the render context copies from the model when it is made."""
+        if self._ctx is None:
+            return
+        ctx, m = self._ctx, self.model
+        ctx.mat_texid[:m.mat_texid.size] = m.mat_texid.ravel()
+        ctx.mat_texrepeat[:m.mat_texrepeat.size] = m.mat_texrepeat.ravel()
+        ctx.mat_texuniform[:m.nmat] = m.mat_texuniform
+        if texture_ids:
+            self._gl.make_current()
+        for tid in texture_ids:
+            mujoco.mjr_uploadTexture(m, ctx, int(tid))
+
+    def close(self) -> None:
+        """Free the render context (with its GL context current, as it must be) and then the GL context."""
+        if self._ctx is not None:
+            if self._gl is not None:
+                with self._gl.as_current():
+                    self._ctx.free()
+            else:
+                self._ctx.free()
+            self._ctx = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self) -> None:
+        self.close()
+
+
 # --------------------------------------------------------------------------------------------- scene
 
 
@@ -424,7 +502,7 @@ class Scene:
         self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         self._plate_corners = np.array([[[sx * m.size / 2, sy * m.size / 2, 0.0] for sx, sy in
                                          ((0, 0), (-1, -1), (1, -1), (1, 1), (-1, 1))] for m in p.markers])
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: OffscreenRGB | None = None
         self._option = mujoco.MjvOption()
         self._option.sitegroup[:] = 0
         self._option.geomgroup[:] = 0
@@ -549,17 +627,8 @@ class Scene:
     def upload_textures(self, texture_ids: list[int]) -> None:
         """Push edited ``model.tex_data`` to the GPU, and the materials' texture ids and tiling, which the
         render context copies when it is made (a renderer not made yet reads the model when it is)."""
-        r = self._renderer
-        if r is None:
-            return
-        ctx, m = r._mjr_context, self.model
-        ctx.mat_texid[:m.mat_texid.size] = m.mat_texid.ravel()
-        ctx.mat_texrepeat[:m.mat_texrepeat.size] = m.mat_texrepeat.ravel()
-        ctx.mat_texuniform[:m.nmat] = m.mat_texuniform
-        if texture_ids and getattr(r, "_gl_context", None) is not None:
-            r._gl_context.make_current()
-        for tid in texture_ids:
-            mujoco.mjr_uploadTexture(m, ctx, int(tid))
+        if self._renderer is not None:
+            self._renderer.upload_textures(texture_ids)
 
     # ---- camera
     @property
@@ -661,7 +730,9 @@ class Scene:
             raise SceneError("this scene was built with markers=False; build it with SceneSettings(markers=True)")
         if self._renderer is None:
             try:
-                self._renderer = mujoco.Renderer(self.model, h, w)
+                self._renderer = OffscreenRGB(self.model, h, w)
+            except SceneError:
+                raise
             except Exception as exc:  # the GL backend's own error types vary
                 raise SceneError(f"no offscreen GL context ({exc}); start Python with MUJOCO_GL=egl "
                                  "(headless) or MUJOCO_GL=osmesa") from exc
@@ -673,7 +744,7 @@ class Scene:
         self._option.geomgroup[MARKER_GROUP] = int(show)
         self._option.geomgroup[OCCLUDER_GROUP] = int(occluders)
         self._renderer.update_scene(self.data, self._cam, self._option)
-        rgb = self._renderer.render(out=self._rgb)
+        rgb = self._renderer.render(self._rgb)
         if out is None:
             out = np.empty((h, w, 3), np.uint8)
         cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR, dst=out)

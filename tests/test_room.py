@@ -7,6 +7,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import math  # noqa: E402
+import re  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -62,6 +64,30 @@ def test_a_draw_renders_the_same_whatever_was_drawn_and_rendered_before() -> Non
                 fresh.randomize(np.random.default_rng([0, k]))
                 np.testing.assert_array_equal(used.render(), fresh.render())
 
+
+
+class _NoRenderer:
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        raise AssertionError("the scene made a mujoco.Renderer, whose GL and render contexts are private")
+
+
+def test_the_scene_draws_and_uploads_through_its_own_contexts(monkeypatch) -> None:
+    """The scene owns its GL and render contexts (public MuJoCo API), so that it can push edited textures to
+    the GPU without reaching into ``mujoco.Renderer``'s private ``_mjr_context`` and ``_gl_context``: with
+    ``mujoco.Renderer`` gone, a scene still renders, and an upload after a render shows as a fresh scene does."""
+    monkeypatch.setattr(mujoco, "Renderer", _NoRenderer)
+    settings = SceneSettings(**ROOM, width=96, height=96)
+    with Scene(settings) as used:
+        used.render()
+        used.randomize(np.random.default_rng([0, 1]))
+        used.render()
+        used.randomize(np.random.default_rng([0, 0]))
+        with Scene(settings) as fresh:
+            fresh.randomize(np.random.default_rng([0, 0]))
+            np.testing.assert_array_equal(used.render(), fresh.render())
+    private = re.compile(r"\._(mjr|gl)_context\b")
+    for path in sorted((Path(__file__).resolve().parents[1] / "common").glob("*.py")):
+        assert not private.search(path.read_text()), f"{path.name} reaches into a mujoco.Renderer's private context"
 
 def test_the_truth_follows_the_jittered_camera(jittered: Scene) -> None:
     """truth() = OpenCV's projection of the sites through the drawn pose and field of view."""
