@@ -1,4 +1,4 @@
-"""Run metrics (DESIGN.md, "Metric definitions"). Pure numpy; every result is JSON-safe (None, never NaN).
+"""Run metrics (docs/protocol.md, section "Metrics"). Pure numpy; every result is JSON-safe (None, never NaN).
 
 Conventions: pixel errors are Euclidean px distances; feature vectors are flattened keypoints
 ``[x0, y0, x1, y1, ...]``; ``e = p − p*``; times in seconds; percentages in 0..100.

@@ -46,7 +46,7 @@ pytestmark = pytest.mark.skipif(SKIP is not None, reason=SKIP or "")
 
 PROFILE = "panda-3j5kp"
 DELAY_MS, JITTER_MS = 20.0, 5.0
-WATCHDOG_S = 0.25          # robot_sim's rule (DESIGN: Safety)
+WATCHDOG_S = 0.25          # robot_sim's rule (docs/protocol.md, Safety rules)
 STATE_SLACK_S = 0.20       # a robot/state period (10 ms) plus scheduling on a loaded 2-core machine
 STALE_S = 0.5              # the servo's --stale-s
 FALLBACK_S = 0.5           # detect's --fallback-s

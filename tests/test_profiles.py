@@ -1,4 +1,4 @@
-"""Rig profiles: the table in DESIGN.md, internal consistency, named errors."""
+"""Rig profiles: the table in docs/architecture.md ("Rigs and profiles"), internal consistency, named errors."""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ x_c = (x + 0.5)·k − 0.5 + o_x, y_c = (y + 0.5)·k − 0.5 (k = H/480, o_x = (
 
 The bounds. A centred frame is whole in the detector's centred tile, which sees it as the 480 frame's own
 input does up to a sub-pixel shift and the resampling, so its keypoints must agree within 1 camera px on
-average (the issue's bar; measured 0.33-0.57 px over 13 poses on two seeds). Elsewhere the network's own
+average (measured 0.33-0.57 px over 13 poses on two seeds). Elsewhere the network's own
 shift sensitivity sets the bound: it is not shift-equivariant below its stride (the same 256² input moved by
 1-3 whole pixels moves its keypoints by 0.5-0.7 px on average, up to 2.0 px, in 480-frame px), so an
 off-centre frame is held to 1 px mean and 3 px worst in 480-frame px (measured 0.53-0.80 mean); where a tile

@@ -4,7 +4,7 @@ cache, the ``--runtime`` setting, and the detect and inpaint services on their d
 Tolerances. f32 runtimes (onnx, openvino) compute what torch computes in another order: keypoints within
 1e-3 px and confidences within 1e-4 of torch's, repainted frames within 2 grey levels. bf16 keeps 8 mantissa
 bits: keypoints within 0.5 px, confidences within 0.05, repainted frames within 0.5 grey levels on average
-and PSNR inside the occluder masks within 0.2 dB of torch's (the issue-14 bound).
+and PSNR inside the occluder masks within 0.2 dB of torch's.
 """
 
 from __future__ import annotations

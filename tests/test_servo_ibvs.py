@@ -75,7 +75,8 @@ def sample_start_goal(rng: np.random.Generator, n_joints: int) -> tuple[np.ndarr
 
 
 def overshoot_pct(traj: np.ndarray, goal: np.ndarray) -> float:
-    """DESIGN.md's overshoot: mean over coordinates with |Δ| > 10 px of max(0, max_t (s−s0)/Δ − 1)·100."""
+    """The overshoot of docs/protocol.md, "Metrics": mean over coordinates with |Δ| > 10 px of
+    max(0, max_t (s−s0)/Δ − 1)·100."""
     s0 = traj[0]
     delta = goal - s0
     m = np.abs(delta) > 10.0

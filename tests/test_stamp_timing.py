@@ -81,7 +81,8 @@ class Result:
 
 
 def overshoot_pct(traj: np.ndarray, goal: np.ndarray) -> float:
-    """DESIGN.md's overshoot: mean over coordinates with |Δ| > 10 px of max(0, max_t (s−s0)/Δ − 1)·100."""
+    """The overshoot of docs/protocol.md, "Metrics": mean over coordinates with |Δ| > 10 px of
+    max(0, max_t (s−s0)/Δ − 1)·100."""
     s0 = traj[0]
     delta = goal - s0
     m = np.abs(delta) > 10.0

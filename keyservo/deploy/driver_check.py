@@ -12,8 +12,9 @@ and reads ``robot/state``. Each rule below is one row of the table, with the fig
 * **clip**: twice the velocity limit (``qdot_max``, the profile's unless given) moves each joint at the
   limit (within ``tolerance``), not faster;
 * **watchdog**: after the last command every active joint's reported ``qdot`` is at most ``still_rad_s``
-  within ``watchdog_s`` (0.3 s; the contract's watchdog is 0.25 s), and stays so; and again when refused
-  (NaN) commands keep arriving after the last valid one, which must not count as commands;
+  within ``watchdog_s`` (0.3 s; the watchdog rule of docs/protocol.md, "Safety rules", is 0.25 s), and
+  stays so; and again when refused (NaN) commands keep arriving after the last valid one, which must not
+  count as commands;
 * **refuse**: from rest, a command with a NaN, an inf, an unknown joint name or one velocity too few
   (the other joints asking for motion) moves no joint more than ``still_rad``, and ``robot/state``
   keeps coming.

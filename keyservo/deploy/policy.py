@@ -1,4 +1,4 @@
-"""The secure router's access-control policy: who may put what (DESIGN.md, "Who may publish what").
+"""The secure router's access-control policy: who may put what (docs/protocol.md, section "Access policy").
 
 The rules, enforced by the router on what it receives (ingress):
 - everyone may subscribe and query, on any key;

@@ -1,6 +1,7 @@
 """``keyservo score RUN.mcap [--reference truth|REF.mcap] [--json]``: a run's summary.json from its MCAP log.
 
-Everything is computed from the log alone (DESIGN.md, "summary.json" and "Metric definitions"):
+Everything is computed from the log alone (docs/protocol.md, sections "Run directory and summary.json" and
+"Metrics"):
 
 * ``converged``: servo/status reported ``converged`` continuously for ≥ ``converged_hold_s`` (status log
   times), or the last status is ``converged``; ``converged_hold_s`` is the run's own (metadata

@@ -1,106 +1,33 @@
 """Adaptive image-based visual servoing with an online estimate of the composite image Jacobian.
 
-The paper's scheme (Sec. "Adaptive Visual Servoing for Configuration Space Control"), encoder-free:
-the servo never reads joint angles, only its own commands and the tracked features.
+Encoder-free: the servo never reads joint angles, only its own commands and the tracked features. The math
+is stated once in docs/servo-and-tracker.md; each rule below names its section there.
 
-* Feature error: e = p − p*, p the flattened tracked keypoints (2K,), p* the goal.
-* Composite Jacobian Ĵ (2K × N, px/rad) with ṗ ≈ Ĵ q̇.
-* Data pairs Δp_k = p_k − p_{k−1} and Δq_k, the joint motion between the two frames' capture
-  instants. With ``timing = "dt"`` (or a step without times) Δq_k = q̇_{k−1}·Δt: the command issued
-  at the previous step, for the configured Δt (one frame of delay). With ``timing = "stamps"`` (the
-  default when the stage passes times) Δq_k is the integral of the commands actually in force, below.
-* Stamp timing. Three clocks: the camera's (capture stamps c_k), the servo's (its receive time r_k
-  of frame k and the send time s_j of each command q̇_j) and the arm's. No difference of two clocks
-  is ever taken as a duration: frame intervals come from c alone, command intervals from s alone,
-  and one constant κ maps the camera clock onto the servo's send clock::
+* **Control law** (section "Servo: feature error and control law"). e = p − p* over the flattened control
+  keypoints; q̇ = −λ Ĵ⁺ ê with the damped pseudo-inverse Ĵ⁺ = (ĴᵀĴ + μ²I)⁻¹Ĵᵀ (:func:`damped_pinv`), then
+  q̇ ← q̇ · min(1, q̇_max / max|q̇ᵢ|) (:func:`saturate`). Durations are seconds, counted in frames at ``dt``.
+* **Pairs** (section "Data pairs and stamp timing"). Δp_k = p_k − p_{k−1}; with ``timing = "stamps"``
+  Δq_k = ∫ u(σ) dσ over [c_{k−1} + κ, c_k + κ] (:func:`integrate_commands`), u the commands sent (servo
+  clock), c the capture stamps (camera clock), κ = min(r − c) − L̂ over the last ``offset_window`` frames;
+  with ``timing = "dt"`` Δq_k = q̇_{k−1}·dt. A bad capture stamp is replaced by r − min(r − c) and counted.
+* **Loop delay** (section "Loop delay fit"). At the end of every excitation, L̂ = argmin over a grid of L of
+  min_Ĵ ‖ΔQ(L) Ĵᵀ − ΔP‖, batched in one product (the step's command is stamped with its send time).
+* **Delay compensation** (section "Delay compensation"). ê_k = e_k + Ĵ ∫ u over [c_k + κ, r_k].
+* **Excitation** (section "Initial excitation"). Each joint in turn at ±``excite_amplitude`` for m = ⌊E/2N⌋
+  frames then the reverse (:func:`excitation_pattern`); Ĵ is the least-squares fit over the steady pairs.
+* **Update** (section "Jacobian update"). Row-wise over the window, the descent step (the paper prints its
+  sign flipped) Ĵᵢ ← Ĵᵢ − γ ΔQᵀ(ΔQ Ĵᵢ − ΔPᵢ), γ = gamma / max(λ_max(ΔQᵀΔQ), n·(a·dt)²)
+  (:func:`jacobian_update`); skipped when no pair has ‖Δq‖ ≥ ``min_excitation``·a·dt.
+* **Gain** (section "Gain rule"). λ = ``gain``, else min(``gain_per_frame``/dt, ``delay_margin``/L̂).
+* **Convergence** (section "Convergence and re-arm"). ‖e‖ ≤ ``converge_px`` → "converged", q̇ = 0; left after
+  ``rearm_s`` above ``rearm_factor``·``converge_px``.
+* **Re-excitation, unreachable goal** (section "Re-excitation and unreachable goal"). A stall of ``stall_s``
+  above ``stall_px`` re-runs the excitation, at most ``max_reexcite`` times per goal; the next stall holds
+  (phase "hold", :attr:`AdaptiveIBVS.reason`) until :meth:`AdaptiveIBVS.set_goal` or
+  :meth:`AdaptiveIBVS.reset`.
 
-      u(σ) = q̇_j for s_j ≤ σ < s_{j+1}   (zero before the first command; a hold sends zero)
-      Δq_k = ∫ u(σ) dσ over [c_{k−1} + κ, c_k + κ]
-      κ = m − L,   m = min over the last ``offset_window`` frames of (r_k − c_k)
-
-  κ is the latest send time a frame can show: a command sent at s moves the arm at s + d (servo
-  clock), and frame k, captured at c_k + θ on the servo clock (θ the clock offset), shows the
-  commands with s ≤ c_k + θ − d. m = θ + ℓ_min (ℓ_min the fastest capture→servo pipeline) carries the
-  offset whatever it is, and L = ℓ_min + d is the loop's own delay: from a command sent to the first
-  frame that shows it, less the wait for that frame (the arm's lag folded in as a delay). L is fitted
-  at the end of every excitation: for each L on a grid of ``delay_step_s`` in [0, ``max_delay_s``],
-  Ĵ(L) = argmin ‖ΔQ(L) Ĵᵀ − ΔP‖ over all excitation pairs, and L̂ = argmin of that residual (the
-  pairs at a sign change pin it down). The grid runs as one batched product inside the step that ends
-  the excitation (a few ms, ``bench/servo_step.py``): that step's command is stamped with its ``t_now``,
-  so a step that took a frame or more would credit the arm with motion it has not made yet. Before
-  the first fit L = ``delay_s``. A dropped frame merely lengthens [c_{k−1}, c_k]; jitter moves its
-  ends; a clock offset moves m and leaves κ's meaning intact. A capture stamp that is missing, not
-  after the previous one, or more than ``max_interval_s`` after it is replaced by r_k − m (the frame as
-  if captured with the fastest pipeline) and counted in :attr:`AdaptiveIBVS.stamp_fallbacks`; without
-  a receive time the pair falls back to q̇·Δt.
-* Delay compensation (``predict_delay``, stamp timing only): the command takes over from the ones in
-  flight at s = r_k, and frame k shows the arm at c_k + κ, so the control law acts on the predicted
-  error ê_k = e_k + Ĵ ∫ u(σ) dσ over [c_k + κ, r_k] (a Smith predictor) instead of e_k.
-* Rates. Every duration is a setting in seconds and becomes a count of frames at the loop's Δt:
-  excitation E = round(``excite_s``/Δt) frames, window n = round(``window_s``/Δt) pairs, stall
-  S = round(``stall_s``/Δt) steps. The excitation then swings each joint by the same angle at any
-  rate, and a fixed λ (1/s) gives the same decay e^{−λt} (λΔt < 1 is checked).
-* Gain. ``gain`` fixes λ (1/s); by default (None) it follows the rate and the fitted loop delay::
-
-      λ = min(g_f / Δt, g_L / L̂)          g_f = ``gain_per_frame`` (0.2), g_L = ``delay_margin`` (0.5)
-
-  g_f/Δt is the per-frame step the analysis below is for (2 s⁻¹ at 10 Hz, 6 s⁻¹ at 30 Hz: a faster
-  camera settles sooner); g_L/L̂ keeps the phase lost to the loop delay at the crossover, ω_c·L ≈ λL̂,
-  at 0.5 rad (29°, leaving 61° of phase margin), whatever the rate: a slow link lowers λ instead of
-  ringing (the Smith predictor below removes a delay it knows exactly; the margin covers what it does
-  not). Before the first fit (L̂ = ``delay_s``, 0 by default) only g_f/Δt applies.
-* Initial Ĵ: an excitation of E frames, each joint in turn driven at
-  ±``excite_amplitude`` in blocks of m = ⌊E / 2N⌋ frames (+m then −m, so the arm returns to
-  where it started; which sign comes first is drawn per joint from ``seed``), then
-  Ĵ = argmin ‖ΔQ Ĵᵀ − ΔP‖ by least squares over the *steady* excitation pairs, those whose command
-  equals the one before it (stamp timing: whose interval, extended back by Δt, sees one command;
-  after the delay fit). A steady pair is exact even when the loop has up to one more frame of
-  latency than assumed (the image then still shows part of the previous command); the pairs at a
-  sign change are not, and with m = 2 they would shrink Ĵ by up to 4× under a full extra frame of
-  latency. (All pairs are used if the steady ones do not span the N joints.) Each joint swings by at
-  most a·Δt·m: with the defaults (24 frames, 0.2 rad/s) 0.12 / 0.08 / 0.06 rad for N = 2 / 3 / 4.
-* Windowed update, at every servo step that completes a new pair, over the last n = ``window`` pairs
-  ΔQ (n × N), ΔP (n × 2K) (the window restarts empty after each fit), row i of Ĵ at a time::
-
-      Ĵᵢ ← Ĵᵢ − γ ΔQᵀ (ΔQ Ĵᵢ − ΔPᵢ),      γ = gamma / max(λ_max(ΔQᵀΔQ), n·(a·Δt)²)
-
-  (the descent step; the paper prints the sign flipped), a = ``excite_amplitude``. Normalising by
-  λ_max makes the step independent of the units of q and p and a contraction for 0 < gamma < 2;
-  gamma = 1 moves Ĵ along the best-excited direction all the way to the window's least-squares fit.
-  The floor n·(a·Δt)² (a window as exciting as the excitation) makes weakly exciting windows, whose
-  fit is mostly detector noise, move Ĵ proportionally less. Directions the window does not excite
-  are left alone. The update is skipped outright when no pair in the window has
-  ‖Δq‖ ≥ ``min_excitation`` · a · Δt.
-* Control law: q̇ = −λ Ĵ⁺ e with the damped pseudo-inverse Ĵ⁺ = (ĴᵀĴ + μ²I)⁻¹Ĵᵀ (μ in px/rad:
-  directions whose singular value is well above μ are inverted as by the plain pseudo-inverse, those
-  far below it are not driven), then saturation: q̇ ← q̇ · min(1, q̇_max / max|q̇ᵢ|), which keeps the
-  direction.
-* Convergence: ‖e‖ ≤ ``converge_px`` → phase "converged" and q̇ = 0; it is left (back to "servo")
-  when ‖e‖ > ``rearm_factor`` · ``converge_px`` for R = max(1, round(``rearm_s``/Δt)) steps in a row,
-  so a brief bias on the features (an occluder passing over a keypoint) does not move a converged arm,
-  and a lasting error (a pushed arm, a drifting camera) does, ``rearm_s`` later.
-* Re-excitation (not in the paper): if ‖e‖ > ``stall_px`` has not fallen below 0.9× its best value
-  for S servo steps (``stall_s``), the excitation runs again from the current pose and Ĵ is re-fitted
-  there. This catches an estimate gone wrong where the window cannot fix it: close to the goal the
-  commands are too small to adapt on, and a Ĵ with Ĵ⁺J not positive definite then creeps away from
-  the goal instead of towards it (seen with 1 px noise on the out-of-plane joint).
-* Unreachable goal (not in the paper): at most ``max_reexcite`` re-excitations per goal. The stall
-  that would start one more means that a fresh Ĵ did not help either: the goal is one the loop
-  cannot reach (features biased between goal and run, an arm that does not move, a goal outside the
-  workspace). The servo then *holds*: phase "hold", q̇ = 0 from then on, and :attr:`AdaptiveIBVS.reason`
-  says why. The hold lasts until :meth:`AdaptiveIBVS.set_goal` (a new goal re-arms the budget and the
-  loop) or :meth:`AdaptiveIBVS.reset`; it is never left on its own, so near such a goal the arm gets
-  at most ``max_reexcite`` excitation kicks, never a periodic one. The budget is per goal: converging
-  and leaving "converged" again does not refill it.
-
-With a perfect Ĵ and the one-frame delay (or stamp timing with delay compensation, whatever the delay)
-the error obeys e_{k+1} = (1 − λΔt) e_k; with one extra frame
-of latency e_{k+1} = e_k − λΔt e_{k−1}, which stays free of oscillation for λΔt ≤ ¼. The default
-λΔt = 0.2 (λ = 2 s⁻¹ at Δt = 0.1 s) keeps overshoot small under both, and under Jacobian errors of
-tens of percent. On the test plant (3-link arm through a pinhole camera, 40-200 px moves, ±0.3 px
-noise, 20 seeded start/goal pairs each) the defaults converge to ‖e‖ ≤ 2 px in a median of 46 (3 joints)
-and 43 (4 joints, one out of plane) frames, excitation included, with overshoot 0.5-0.7 % on average
-and at most 5 %; with a full extra frame of latency, in 44 / 42 frames with at most 6.5 / 9.5 %.
+Stability (section "Stability bound"): with a perfect Ĵ, e_{k+1} = (1 − λΔt) e_k; with one extra frame of
+latency e_{k+1} = e_k − λΔt e_{k−1}, free of oscillation for λΔt ≤ ¼; the default λΔt is 0.2.
 """
 
 from __future__ import annotations
@@ -170,10 +97,10 @@ def _int(v: object) -> bool:
 
 @dataclass
 class ServoSettings:
-    """Settings of :class:`AdaptiveIBVS` (see the module docstring for the math).
+    """Settings of :class:`AdaptiveIBVS` (the math: docs/servo-and-tracker.md; the table: section "Servo settings").
 
-    ``gain`` λ (1/s), None: from the rate and the loop delay (``gain_per_frame``, ``delay_margin``, module
-    docstring "Gain"); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step
+    ``gain`` λ (1/s), None: from the rate and the loop delay (``gain_per_frame``, ``delay_margin``, section
+    "Gain rule"); ``window_s`` (s) of pairs in the update window; ``gamma`` normalised adaptation step
     in (0, 2); ``damping`` μ (px/rad) of the damped pseudo-inverse; ``qdot_max`` (rad/s) per joint;
     ``dt`` (s) = 1 / loop rate; ``excite_s`` (s) of excitation (≥ 2 frames per joint);
     ``excite_amplitude`` (rad/s); ``converge_px`` threshold on ‖e‖ (px, whole vector);
@@ -183,7 +110,7 @@ class ServoSettings:
     seconds (0: never); ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase
     "hold") until a new goal; ``seed`` the excitation's signs.
 
-    Timing (module docstring, "Stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
+    Timing (section "Data pairs and stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
     interval, when :meth:`AdaptiveIBVS.step` gets times) or "dt" (Δq = q̇·dt always); ``delay_s`` the
     loop delay L assumed before the first fit; ``max_delay_s``/``delay_step_s`` the fit's grid;
     ``max_interval_s`` the longest plausible capture interval; ``offset_window`` frames over which
@@ -376,7 +303,7 @@ def excitation_pattern(n_joints: int, steps: int, amplitude: float, seed: int) -
 
 
 class AdaptiveIBVS:
-    """q̇ = −λ Ĵ⁺ (p − p*), Ĵ estimated online from (Δq, Δp) pairs; see the module docstring.
+    """q̇ = −λ Ĵ⁺ (p − p*), Ĵ estimated online from (Δq, Δp) pairs (docs/servo-and-tracker.md).
 
     Call :meth:`set_goal` once, then :meth:`step` once per frame with the tracked features. While
     features are stale call :meth:`hold` instead: it returns zero and keeps Ĵ and the phase, and the
@@ -462,7 +389,7 @@ class AdaptiveIBVS:
 
     @property
     def gain(self) -> float:
-        """λ (1/s) in force: ``settings.gain``, else min(gain_per_frame/Δt, delay_margin/L̂) (module docstring)."""
+        """λ (1/s) in force: ``settings.gain``, else min(gain_per_frame/Δt, delay_margin/L̂) (section "Gain rule")."""
         s = self.settings
         if s.gain is not None:
             return float(s.gain)

@@ -1,29 +1,23 @@
 """The servo service: ``track/keypoints`` + ``servo/goal`` → ``servo/command`` + ``servo/status``.
 
-Features are the profile's control keypoints, flattened p = [x0, y0, x1, y1, …]. The servo
-never reads ``robot/state``: the loop is encoder-free. It never servos blind: it commands zero and
-reports phase ``hold``, with the reason on ``servo/status``, when
+Features are the profile's control keypoints, flattened p = [x0, y0, x1, y1, …]. The servo never reads
+``robot/state``: the loop is encoder-free. It never servos blind (docs/servo-and-tracker.md, section "Hold
+rules"): it commands zero and reports phase ``hold``, with the reason on ``servo/status``, when
 
 * the newest tracked keypoints are older than ``stale_s`` (the chain has stopped);
-* fewer than ``min_measured`` control keypoints were *measured* (track status ``measured``, not a
-  prediction) in the last ``measured_within_s``: Ĵ (2K × N) needs at least ⌈N/2⌉ measured keypoints,
-  two rows each, to see all N joints, so that is the default;
+* fewer than ``min_measured`` control keypoints were *measured* (track status ``measured``) in the last
+  ``measured_within_s``; the default ⌈N/2⌉ is the fewest whose two rows each can see all N joints;
 * a control keypoint is not visible (the tracker lost it past its coast bound).
 
 It resumes by itself on the first frame where none of these holds (Ĵ kept, a fresh data pair).
 
-Timing (:mod:`services.servo.ibvs`, "Stamp timing"): each step gets the frame's ``capture`` stamp (camera
-clock) and the servo's own clock at receipt, which is also the command's send time; every command, holds
-included, is recorded on that clock. Frame intervals are taken from the capture stamps only, command
-intervals from the servo's clock only, and the two are matched by κ = min(receive − capture) − L̂, so an
-offset between the hosts' clocks cancels. A bad or missing capture stamp is replaced by the receive time
-less that minimum, counted, and warned about at a limited rate. ``clock`` (ns) is injectable for tests
-of a skewed host.
+Timing (section "Data pairs and stamp timing"): each step gets the frame's ``capture`` stamp (camera clock)
+and the servo's own clock at receipt, which is also the command's send time; every command, holds included,
+is recorded on that clock, so an offset between the hosts' clocks cancels. A bad or missing capture stamp is
+counted and warned about at a limited rate. ``clock`` (ns) is injectable for tests of a skewed host.
 
-One more hold comes from the control law itself (:mod:`services.servo.ibvs`, "Unreachable goal"): after
-``max_reexcite`` re-excitations for one goal, a further stall holds the arm still, phase ``hold`` with the
-reason on ``servo/status``, until a *different* goal arrives on ``servo/goal`` (a repeat of the same goal
-does not re-arm it). That hold is logged once, as a warning.
+The control law's own hold (section "Re-excitation and unreachable goal") lasts until a *different* goal
+arrives on ``servo/goal`` (a repeat of the same goal does not re-arm it); it is logged once, as a warning.
 """
 
 from __future__ import annotations

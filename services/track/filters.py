@@ -1,123 +1,40 @@
 """Per-keypoint tracking: one filter per keypoint, an outlier gate and neighbour-velocity substitutes.
 
-Model (the paper, Sec. "Estimating Missing and Inaccurate Keypoints Using UKF"). Each keypoint has the
-state s = [x, y, vx, vy, ax, ay] (px, px/s, px/s²) and a constant-acceleration transition over Δt::
+See docs/servo-and-tracker.md for the math; each rule below names its section there.
 
-    x' = x + vx·Δt + ½·ax·Δt²      vx' = vx + ax·Δt      ax' = ax
-    y' = y + vy·Δt + ½·ay·Δt²      vy' = vy + ay·Δt      ay' = ay
+**Model** (section "Tracker model"). State s = [x, y, vx, vy, ax, ay] (px, px/s, px/s²), constant
+acceleration, s' = F(Δt)·s; measurement z = [x, y, vx, vy] = H·s, H = [I₄ 0], the velocity being the finite
+difference of consecutive accepted positions. P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
+R = diag(.1, .1, 30, 30). Filters: ``ukf`` (default, :class:`services.track.ukf.UnscentedFilter`), ``kf``,
+``ekf`` (they agree to rounding, the model being linear) and ``hold`` (no model).
 
-i.e. s' = F(Δt)·s. The measurement is z = [x, y, vx, vy] = H·s, H = [I₄ 0], where the measured velocity
-is the finite difference of consecutive accepted positions, v = (z_k − z_last)/Δt (after a gap the
-filter restarts, rule 1). P₀ = diag(50, 50, 30, 30, 10, 10), Q = diag(.2, .2, 1, 1, .2, .2),
-R = diag(.1, .1, 30, 30), Δt = 1/loop rate.
+**Time from the stamps** (section "Tracker timing"). Δt is the capture interval h = c_k − c_{k−1}; the
+prediction uses F(h) and Q·h/dt, finite differences divide by the time they span, and an implausible stamp
+falls back to n_seq·dt (:func:`frame_interval`).
 
-**Time from the stamps.** Δt is the measured interval h_k = c_k − c_{k−1} between the two frames'
-capture stamps (one clock: the camera's), not the configured ``dt``: a ``seq`` gap means frames were
-missed, not that time stood still. Per frame the prediction is s⁻ = F(h_k)·s with process noise
-Q·h_k/dt (Q is the paper's per-frame noise at the nominal dt; white noise scales with time), every
-finite difference divides by the time it spans, the gate of rule 1 grows with the nominal frames that
-elapsed, g = max(n, a/dt) (a the time since the last accepted position), and the coast bound compares
-elapsed time with ``max_coast_s``. A stamp that is missing, not after the previous one, or off by more
-than ``stamp_tolerance``× from n_seq·dt (n_seq the ``seq`` step) is replaced by n_seq·dt and counted
-(:func:`frame_interval`; the track stage does this). With h = dt every rule is the fixed-rate one.
+A detection counts when it is visible, finite and c ≥ ``min_confidence``. Per frame, for every keypoint
+already seen: predict, then (section "Per-frame rules")
 
-Three filters share that model: ``ukf`` (default; :class:`services.track.ukf.UnscentedFilter`, the math
-of filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints``, vectorised over the sigma
-points), ``kf`` (linear Kalman filter with F and H) and ``ekf`` (extended Kalman filter whose
-Jacobians ∂f/∂s = F and ∂h/∂s = H are exact, the model being linear). Because the model is linear the
-three agree to rounding; the UKF is the paper's choice and the default. A fourth mode, ``hold``, has no
-model (below).
+1. **Gate.** Accept z when ‖z − z_a‖ ≤ g·``gate_px`` (g = max(n, elapsed/dt), n frames since the last
+   accepted z_a; for n > 1 the previous frame's detection must confirm z), or after a gap when z lies within
+   ``gate_px`` of the prediction; else it is gated. A keypoint accepted after a gap re-initialises its filter.
+2. **Lock-out escape.** ``reacquire_frames`` consecutive gated but self-consistent detections re-initialise
+   the filter at the detection.
+3. **Substitute.** A gated or missing keypoint is updated with [x̂⁻, ŷ⁻, v_nb], v_nb the measured velocity
+   of the nearest accepted keypoint (else its own predicted velocity).
 
-A detection counts when it is flagged visible, finite and confident, c ≥ ``min_confidence`` (every
-mode; an unknown, NaN confidence counts only when ``min_confidence`` is 0). Any other detection is
-treated as missing. Per frame, for every keypoint already seen: predict, then
+**Weak detections** (section "Weak detections"): flagged not visible, yet finite with c ≥
+max(``weak_confidence``, ``min_confidence``). They never enter rules 1-2 and are used in two cases only:
 
-1. **Gate.** The paper's threshold is a displacement between consecutive frames: a detection z
-   with n frames since the last accepted position z_a is accepted when ``‖z − z_a‖ ≤ g·gate_px``
-   (g = max(n, elapsed/dt), = n at a steady rate)
-   (n = 1: the paper's rule; for n > 1 the previous frame's detection must also lie within
-   ``gate_px`` of z, so that a one-off outlier after a gap is not taken), or, after a gap, when it
-   lies within ``gate_px`` of the filter's prediction x̂⁻; else it is *gated* (rejected). Both
-   re-acquire a keypoint after an occlusion: a fixed 20 px from where it was last seen would
-   reject every correct detection of a keypoint that moved while hidden, and the prediction alone
-   can drift away from it. A keypoint accepted after a gap re-initialises its filter at z (velocity
-   from the confirming detection, covariance P₀): the substitutes (3) of the gap are pseudo-
-   measurements with the position variance of a real one, so an update alone would leave the
-   estimate lagging far behind the keypoint.
-2. **Lock-out escape.** If the prediction has drifted off anyway, a keypoint could be gated forever.
-   So when ``reacquire_frames`` consecutive detections are each gated yet each lies within
-   ``gate_px`` of the previous frame's detection (a self-consistent track, unlike a one-off outlier),
-   the filter is re-initialised at the detection (status measured, velocity from the last two
-   detections, covariance P₀). No keypoint with a steady detection stays gated for longer than
-   ``reacquire_frames`` frames.
-3. **Substitute.** A gated or missing keypoint is updated with z = [x̂⁻, ŷ⁻, v_nb], its predicted
-   position plus the velocity of the nearest keypoint (to the prediction) whose detection was
-   accepted this frame, v_nb being that keypoint's measured (finite-difference) velocity: it reacts
-   a frame or more sooner than the neighbour's filtered velocity. With no such keypoint, the
-   filter's own predicted velocity. Status is ``KP_GATED`` for a rejected detection and
-   ``KP_PREDICTED`` for a missing one. With the paper's R (velocity variance 30) the substitute's
-   velocity follows its neighbours' with a time constant of a few frames.
+4. **Carry.** A tracked keypoint with no accepted detection takes its weak one when it lies within ``gate_px``
+   of the prediction (status predicted; it refreshes the coast bound).
+5. **Start** (``weak_start``, off by default). A keypoint never seen starts at its weak detection when every
+   other keypoint is measured.
 
-**Hold** (``filter="hold"``; the paper's origami-arm refinement: no motion model, no Kalman filter).
-The estimate is the last accepted detection. With x̂ₖ₋₁ the previous estimate and zₖ the detection::
+**Bounded coast** (section "Bounded coast"): a keypoint whose last accepted measurement is older than
+``max_coast_s``, or whose estimate leaves the image, is lost: reported not visible with NaN position.
 
-    x̂ₖ = zₖ     if zₖ counts and passes the gate (1)          (KP_MEASURED)
-    x̂ₖ = x̂ₖ₋₁   otherwise                                    (KP_GATED, or KP_PREDICTED if missing)
-
-On acceptance the velocity is the measured one of (1): (zₖ − z_prev)/Δt against the previous frame's
-detection when that confirms zₖ, else (zₖ − x̂ₖ₋₁)/(n·Δt); it is 0 while held. The lock-out escape (2)
-applies unchanged; there is no substitute (3): a held keypoint does not move. Weak detections (4, 5)
-apply as in the Kalman modes, with velocity 0: a carried keypoint is held at its weak detection.
-
-A keypoint never seen has status ``KP_MISSING``, ``visible`` False and NaN position and velocity. Its
-first detection initialises its filter at s = [x, y, 0, 0, 0, 0], P = P₀ (status measured).
-
-**Weak detections** (hysteresis: a confident detection starts and confirms a track, a weak one may
-only carry one on; not in the paper). A detection the detector flags *not* visible, yet sends with a
-finite position and c ≥ max(``weak_confidence``, ``min_confidence``), is *weak*: the detector's peak
-below its own visibility threshold (``services.detect.learned`` sends those only when asked, for
-frames the inpainter repainted; ``min_confidence`` stays the floor of anything the tracker uses, and a
-detection flagged visible but below it is missing, not weak). A weak detection never enters rules 1-2
-(it is never gated, never confirms, never re-acquires a lost keypoint, never re-initialises a
-filter), and is used in two cases only:
-
-4. **Carry.** A keypoint being tracked (seen, not lost) with no accepted detection this frame, whose
-   weak detection z_w lies within ``gate_px`` of its prediction x̂⁻ (the prediction gate alone: the
-   gate does not grow with the gap), is updated with z = [z_w, v_nb], the substitute of (3) with the
-   weak position in place of the predicted one. It is reported with status ``KP_PREDICTED`` (the
-   servo never counts it as measured), and it counts as perception for the coast bound below: the
-   detector still sees the keypoint, faintly, where the track says it is. A weak detection farther
-   from x̂⁻ is ignored (the keypoint is substituted as if missing).
-5. **Start** (only with ``weak_start``; off by default). A keypoint never seen, in a frame where every
-   other keypoint is measured, is initialised at its weak detection (s = [x, y, 0, 0, 0, 0], P = P₀,
-   status ``KP_PREDICTED``), and its first confident detection then initialises the filter as a first
-   detection does (no gate against the weak start, so it never locks a real detection out). It is off
-   because nothing checks a start: with the other keypoints all found, 2 % of the weak peaks on the
-   ablation's repainted frames are more than 20 px off (up to 44 px; 11 %, up to 120 px, on raw
-   occluded frames), and a start that far off would be servoed on and would jump when the keypoint
-   is found. So a keypoint hidden from a stream's first frame, and not restored by the inpainter, is
-   reported from its first confident detection on (seed 3 of the ablation: 14 frames, 99.38 %
-   detection; with ``weak_start`` 100 %, at 18 px, a failure either way).
-
-Measured (``keyservo ablation --profile panda-3j5kp --sequences 5``, inpaint+ukf against the clean
-twin, the detector sending weak peaks for the repainted frames): the carry (4) takes seeds 5, 6 and
-11 from 98.31 / 99.60 / 98.40 % detection to 100 % (occlusions longer than ``max_coast_s`` that the
-inpainter restores only faintly) and lowers the failure rate (seed 0: 1.02 → 0.67 %, seed 5: 5.11 →
-2.98 %, seed 11: 4.04 → 2.40 %), the mean staying within ±0.1 px. The peaks below 0.3 are no
-measurement on their own (8 px off in median on repainted frames), hence the prediction gate; within
-it they beat the prediction they replace. On raw occluded frames (no inpainter) the carry let tracks
-be dragged along faint peaks on the occluder (reported estimates more than 20 px off: 28 → 40 on seed
-0): there the detector sends no weak peaks.
-
-**Bounded coast** (never report a guess as a keypoint). A keypoint whose last accepted measurement
-(a detection accepted by rule 1 or 2, or a weak one taken by rule 4 or 5) is more than ``max_coast_s``
-old (n·Δt > max_coast_s, n frames since it), or whose coasting estimate lies
-outside the image (x ∉ [0, W), y ∉ [0, H), when the detections say the image size), is *lost*: it is
-reported not visible with NaN position (status ``KP_MISSING``, or ``KP_GATED`` when a detection was
-rejected), and its filter stops predicting. The gate (1, 2) still guards its re-acquisition: after the gap
-a detection must be confirmed by the next one, and is then taken as a fresh start (filter re-initialised).
-Substitutes and predictions therefore bridge short occlusions only; no estimate drifts without bound, or
-off the image, when perception is gone.
+**Hold** (section "Hold mode"): the estimate is the last accepted detection; rules 1, 2 and 4 apply, 3 does not.
 """
 
 from __future__ import annotations
@@ -177,6 +94,7 @@ class TrackSettings:
     ``weak_start``: also to start a keypoint never seen (rule 5; off: a start is unchecked).
     ``p0`` … ``kappa`` are unused by ``hold``. ``stamp_tolerance``: a capture interval h is used
     when n_seq·dt/tol ≤ h ≤ tol·n_seq·dt, else replaced by n_seq·dt (:func:`frame_interval`).
+    All of them: docs/servo-and-tracker.md, section "Tracker settings".
     """
 
     filter: str = "ukf"
@@ -399,7 +317,7 @@ class TrackResult:
 class KeypointTracker:
     """K independent keypoint filters with the outlier gate and (Kalman modes) neighbour-velocity substitutes.
 
-    See the module docstring for the model and the per-frame rules.
+    The model and the per-frame rules: docs/servo-and-tracker.md, sections "Tracker model" to "Hold mode".
     """
 
     def __init__(self, n_keypoints: int, settings: TrackSettings | None = None) -> None:

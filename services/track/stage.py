@@ -1,7 +1,7 @@
 """The track service: ``detect/keypoints`` → ``track/keypoints``, one filter per keypoint.
 
 Each frame advances the filters by the interval between its ``capture`` stamp and the previous frame's
-(:mod:`services.track.filters`, "Time from the stamps"): a ``seq`` gap is frames missed upstream, and the
+(docs/servo-and-tracker.md, section "Tracker timing"): a ``seq`` gap is frames missed upstream, and the
 filters predict across the time they spanned. A missing or implausible stamp falls back to seq step · dt;
 those frames are counted in :attr:`TrackStage.stamp_fallbacks` and warned about at a limited rate.
 Several rigs in one process: each rig has its own stage (:meth:`TrackStage.for_rig`), so its own filters.

@@ -1,5 +1,6 @@
 """Unscented Kalman filter vectorised over the sigma points: filterpy's ``UnscentedKalmanFilter`` with
-``MerweScaledSigmaPoints``, the same math without its per-sigma-point Python loops.
+``MerweScaledSigmaPoints``, the same math without its per-sigma-point Python loops
+(docs/servo-and-tracker.md, section "Tracker model").
 
 With n = dim_x and λ = α²(n + κ) − n (Van der Merwe's scaled sigma points)::
 
@@ -12,14 +13,12 @@ With n = dim_x and λ = α²(n + κ) − n (Van der Merwe's scaled sigma points)
                   K = Pxz·S⁻¹;   x = x⁻ + K(z − ẑ);   P = P⁻ − K·S·Kᵀ
 
 ``fx(X, dt)`` and ``hx(X)`` take all 2n+1 sigma points at once, one per *column* of X (n, 2n+1), and
-return one column per point (a function written for one state vector s, unpacking ``x, y, … = s`` or
-slicing ``s[:k]``, works unchanged).
+return one column per point (a function written for one state vector s works unchanged).
 
-As in filterpy, the update's sigma points are those ``predict`` drew from (x⁻, P⁻) as the transform left
-them, so a P set in between (a symmetrised one) only enters through P⁻ − K·S·Kᵀ. Unlike filterpy, which
-keeps using them, they are drawn afresh from x and P once ``x`` has been reassigned (by the caller, as a
-re-initialisation does, or by an update). The sums are filterpy's matrix products and Pxz adds its terms
-in filterpy's order, so predict-then-update gives filterpy's x and P bit for bit on the same numpy/BLAS.
+As in filterpy, the update uses the sigma points ``predict`` drew from (x⁻, P⁻); unlike filterpy, they are
+drawn afresh once ``x`` has been reassigned (a re-initialisation, or an update). The sums are filterpy's
+matrix products in filterpy's order, so predict-then-update gives filterpy's x and P bit for bit on the same
+numpy/BLAS.
 """
 
 from __future__ import annotations
