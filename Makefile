@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test docs lint bench clean
 
 # The bootstrap prints one line, then only real errors: pip's -qq shows errors only (no warnings, such as
 # setuptools' "Editable installation" note, which every editable install of this layout emits; the package
@@ -27,6 +27,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
+# the docs site (MkDocs, Material) into site/; --strict: a broken link, a missing figure or a page left out fails
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
@@ -34,4 +38,4 @@ bench: $(STAMP)
 	$(BIN)/keyservo bench --profile panda-3j5kp --detector aruco --frames 200
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs site .pytest_cache

@@ -7,7 +7,7 @@ surface names plus ``room_distractor<i>``, and lights ``room_light<i>``. A draw
 (:meth:`SceneRandomizer.draw`) is a pure function of a :class:`numpy.random.Generator`; applying it
 (:meth:`SceneRandomizer.apply`) edits the compiled model in place (``tex_data`` plus
 ``mjr_uploadTexture``; geom, material, light and camera fields) and never recompiles: recompiling the
-spec with a new renderer costs about eight times a whole in-place draw (the README quotes both). The
+spec with a new renderer costs several times a whole in-place draw (bench/render.py measures both). The
 render context copies the materials' texture ids and tiling and each plane's size when it is made, so
 plane sizes are fixed at build and :meth:`common.scene.Scene.upload_textures` re-copies the materials.
 Elements are found by name. A hidden element is moved to geom group :data:`HIDDEN_GEOM_GROUP`, which no

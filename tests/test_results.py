@@ -76,7 +76,8 @@ def test_the_readme_block_is_rewritten_from_the_headlines(tmp_path):
                    rows=[("p", {"mean_px": 0.5, "w5": 100.0})], command="keyservo eval detector")
     heads = [Headline("Accuracy", "acc", "p", "{mean_px} px, {w5} % within 5 px", ("mean_px", "w5"))]
     table = results.headline_table(heads, tmp_path)
-    assert "| Accuracy | 0.50 px, 100.00 % within 5 px | `keyservo eval detector` |" in table
+    assert "| Accuracy | 0.50 px, 100.00 % within 5 px | `keyservo eval detector` |\n" in table
+    assert table.endswith(f"Measured on {results.load(tmp_path / 'acc.json').rows[0].machine}.\n")
     readme = f"# x\n{results.README_BEGIN}\nold\n{results.README_END}\nend\n"
     assert results.rewrite_readme(readme, table) == f"# x\n{results.README_BEGIN}\n{table}{results.README_END}\nend\n"
     with pytest.raises(FigureError, match="no cells"):

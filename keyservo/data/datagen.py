@@ -12,7 +12,7 @@ keypoint with the diagonal intersection of its quad, mask each detected quad sca
 label (written last). Labelling: :mod:`keyservo.data.labels`. A marker that is not detected gets
 ``v = 0`` and is counted. With markers off the scene has no plates; ``images/`` is the plain render
 and labels come from the truth (``v = 1`` inside the image and not hidden by the scene).
-Folder layout and label format: :mod:`common.dataset` and the README.
+Folder layout and label format: :mod:`common.dataset` and docs/scenes-datasets.md.
 
 **Randomised scenes.** ``--background room`` and ``--camera-jitter``, ``--light-jitter`` and
 ``--material-jitter on`` draw a new random scene (:mod:`common.room`) for every group of

@@ -214,15 +214,22 @@ def load_headlines(path: str | os.PathLike) -> list[Headline]:
 
 
 def headline_table(headlines: Sequence[Headline], results_dir: str | os.PathLike) -> str:
-    """The README's results table: each headline's numbers from its figure, with the command and machine."""
-    lines = ["| what | result | command | machine |", "|---|---|---|---|"]
+    """The README's results table: each headline's numbers from its figure, with its command; the machine once
+    under the table when every row ran on one (else a column)."""
+    rows = []
     for h in headlines:
         row = load(Path(results_dir) / f"{h.figure}.json").row(h.key)
         missing = [c for c in h.cells if c not in row.cells]
         if missing:
             raise FigureError(f"figure {h.figure!r} row {h.key!r} has no cells {missing}")
-        values = {c: format_cell(row.cells[c]) for c in h.cells}
-        lines.append(f"| {h.what} | {h.text.format(**values)} | `{row.command}` | {row.machine} |")
+        rows.append((h, row, h.text.format(**{c: format_cell(row.cells[c]) for c in h.cells})))
+    machines = {row.machine for _, row, _ in rows}
+    one = len(machines) == 1
+    lines = ["| what | result | command |" + ("" if one else " machine |"), "|---|---|---|" + ("" if one else "---|")]
+    lines += [f"| {h.what} | {text} | `{row.command}` |" + ("" if one else f" {row.machine} |")
+              for h, row, text in rows]
+    if one:
+        lines += ["", f"Measured on {machines.pop()}."]
     return "\n".join(lines) + "\n"
 
 

@@ -89,7 +89,7 @@ class UpSettings:
     secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
-    driver: str = ""              # a module run in robot_sim's place with its options (README: driver contract)
+    driver: str = ""              # a module run in robot_sim's place with its options (docs/hardware.md)
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
@@ -140,7 +140,7 @@ class UpSettings:
         no ``--model`` and an occlusion-trained detector shipped for the profile
         (``<profile>/detector_occluded.pt``, found as every model is), that detector reads the raw
         frames and no inpainter runs. It beats pixel inpainting in the ablation on black and far more
-        on clutter, where the inpainter repaints the backdrop badly (README, occlusion). Otherwise
+        on clutter, where the inpainter repaints the backdrop badly (docs/occlusion.md). Otherwise
         ``auto`` is the clean detector behind the confidence-gated inpainter.
         """
         if self.detector != "learned" or self.inpaint != "auto" or self.model:

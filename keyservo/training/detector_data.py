@@ -1,6 +1,6 @@
 """The detector trainer's data: frames and labels read once, removal decoys, refills, and the per-step augmentation.
 
-Data: a ``keyservo datagen`` folder (layout in the README) or a KPDataGenerator folder, read with
+Data: a ``keyservo datagen`` folder (layout in docs/scenes-datasets.md) or a KPDataGenerator folder, read with
 :func:`common.dataset.load_dataset`; the images of ``--variant`` (``images``: markers removed or
 marker-free renders; ``clean``: the clean twins; ``removed_<method>``: other marker removals), labels
 from ``--labels`` (``aruco``: the ``keypoints`` [x, y, v] entries, v = 0 entries ignored; ``truth``:

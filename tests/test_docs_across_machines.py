@@ -1,9 +1,10 @@
-"""The README's "Running the services across machines" commands, run as written on loopback, converge.
+"""The commands of docs/across-machines.md, run as written on loopback, converge.
 
-The commands come from the first ``sh`` block under that heading. Only two things change: the router's
-endpoints (``tcp/A:7447`` and ``tcp/0.0.0.0:7447``) become one free loopback endpoint, and the
-commands run in a temporary folder, where ``goal.png`` is a rendered goal and ``run.mcap`` lands. Every
-command is its own process, started in the README's order; a README edit that breaks one breaks this test.
+The commands come from the one ``sh`` block of that page marked ``<!-- runnable: services -->`` (long-running
+services, so not the plain ``<!-- runnable -->`` blocks, which run to completion). Only two things change: the
+router's endpoints (``tcp/A:7447`` and ``tcp/0.0.0.0:7447``) become one free loopback endpoint, and the commands
+run in a temporary folder, where ``goal.png`` is a rendered goal and ``run.mcap`` lands. Every command is its own
+process, started in the page's order; an edit of the page that breaks one breaks this test.
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ from common.messages import JointState, MessageError, ServoStatus  # noqa: E402
 from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session  # noqa: E402
 from keyservo.evaluate.score import summarize  # noqa: E402
-from keyservo.rig.pipeline import REPO_ROOT, child_env  # noqa: E402
+from keyservo.rig.pipeline import child_env  # noqa: E402
 
-README = REPO_ROOT / "README.md"
-HEADING = "## Running the services across machines"
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "across-machines.md"
+MARKER = "<!-- runnable: services -->"
 ENDPOINTS = ("tcp/A:7447", "tcp/0.0.0.0:7447")
 GOAL_SEED = 1
 START_S = 90.0          # every service alive
@@ -44,14 +45,11 @@ CONVERGE_S = 90.0       # servo/status says converged
 TRUTH_TOL_PX = 4.0
 
 
-def readme_commands(text: str) -> list[str]:
-    """The lines of the first ```sh block under :data:`HEADING` (comments and blank lines dropped)."""
-    _, found, rest = text.partition(f"\n{HEADING}\n")
-    assert found, f"README.md has no {HEADING!r} section"
-    section = re.split(r"\n## ", rest, maxsplit=1)[0]
-    block = re.search(r"^```sh\n(.*?)^```", section, re.S | re.M)
-    assert block, f"no ```sh block under {HEADING!r}"
-    lines = [" ".join(shlex.split(ln, comments=True)) for ln in block.group(1).splitlines()]
+def page_commands(text: str) -> list[str]:
+    """The lines of the ```sh block right below the :data:`MARKER` line (comments and blank lines dropped)."""
+    blocks = re.findall(rf"^{re.escape(MARKER)}\n```sh\n(.*?)^```", text, re.S | re.M)
+    assert len(blocks) == 1, f"{PAGE.name} needs exactly one ```sh block right below {MARKER!r}, has {len(blocks)}"
+    lines = [" ".join(shlex.split(ln, comments=True)) for ln in blocks[0].splitlines()]
     return [ln for ln in lines if ln]
 
 
@@ -63,7 +61,7 @@ def _keyservo() -> list[str]:
 
 @dataclass
 class Command:
-    line: str                # as the README has it
+    line: str                # as the page has it
     argv: list[str]          # as run
     proc: subprocess.Popen
     log: Path
@@ -81,7 +79,7 @@ class Command:
 
 
 def _start(line: str, endpoint: str, cwd: Path, n: int) -> Command:
-    assert line.split()[0] == "keyservo", f"README command does not start with keyservo: {line!r}"
+    assert line.split()[0] == "keyservo", f"{PAGE.name} command does not start with keyservo: {line!r}"
     run = line
     for ep in ENDPOINTS:
         run = run.replace(ep, endpoint)
@@ -94,7 +92,7 @@ def _start(line: str, endpoint: str, cwd: Path, n: int) -> Command:
 
 def _truth_error(q: np.ndarray, q_goal: np.ndarray) -> float:
     """‖p_true(q) − p_true(q_goal)‖ over the control keypoints (px): summary.json's final_truth_error_px, which
-    only a simulator can tell (the recording of README commands carries no goal truth)."""
+    only a simulator can tell (the recording of the page's commands carries no goal truth)."""
     with Scene(SceneSettings(profile="panda-3j5kp", markers=False)) as scene:
         ctrl = list(scene.profile.control)
         scene.set_q(np.asarray(q_goal, float))
@@ -113,7 +111,7 @@ def _render_goal(path: Path) -> np.ndarray:
 
 
 def _failed(cmd: Command, what: str) -> str:
-    return f"README command failed {what}: {cmd.line}\n(ran {shlex.join(cmd.argv)}; log {cmd.log})\n{cmd.tail()}"
+    return f"{PAGE.name} command failed {what}: {cmd.line}\n(ran {shlex.join(cmd.argv)}; log {cmd.log})\n{cmd.tail()}"
 
 
 def _check_running(cmds: list[Command]) -> None:
@@ -136,8 +134,8 @@ def _stop(cmds: list[Command]) -> None:
                 c.proc.wait()
 
 
-def test_the_readme_commands_converge_as_written(tmp_path: Path) -> None:
-    lines = readme_commands(README.read_text())
+def test_the_across_machines_commands_converge_as_written(tmp_path: Path) -> None:
+    lines = page_commands(PAGE.read_text())
     assert [ln.split()[1] for ln in lines[:1] + lines[-1:]] == ["router", "goal"], lines
     assert all(any(ep in ln for ep in ENDPOINTS) for ln in lines), "a command does not name the router endpoint"
     q_goal = _render_goal(tmp_path / "goal.png")
@@ -219,7 +217,7 @@ def test_the_readme_commands_converge_as_written(tmp_path: Path) -> None:
         f"{', reason ' + last.reason if last.reason else ''}; phases seen {sorted(set(phases))}")
     assert final is not None, "no robot/state at all"
     truth_err = _truth_error(final.q, q_goal)
-    print(f"README commands: final truth error {truth_err:.2f} px")
+    print(f"{PAGE.name} commands: final truth error {truth_err:.2f} px")
     assert truth_err <= TRUTH_TOL_PX, f"converged in the image but {truth_err:.2f} px from the goal's true keypoints"
     summary = summarize(tmp_path / "run.mcap")
     assert summary["converged"], f"run.mcap scores as not converged: final_error_px {summary['final_error_px']}"
