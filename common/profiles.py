@@ -1,42 +1,78 @@
-"""Rig profiles: which arm, which joints the servo drives, where the markers sit, where the camera is.
+"""Rig profiles: a rig is data. One loader and one check for rig files; the built-in rigs are rig files too.
 
-A profile names one robot-and-camera setup. Everything in it is a constant, so a run is fully
-described by the profile's name (plus the scene options and a seed).
+A profile names one robot-and-camera setup: the arm's MJCF, the joints it reports and the joints the
+servo drives, the keypoints, the camera, the home pose, the goal box and the velocity limit. It is read
+from a rig file (TOML, :func:`load_rig`); ``--profile`` takes a built-in name (the files in this
+package's ``rigs/`` folder, :data:`PROFILES`) or a rig file's path (:func:`get_profile`). This module
+does not need MuJoCo: the perception services read rigs too. The scene (:mod:`common.scene`) checks a
+rig against its MJCF with :func:`check_model`.
 
-Conventions
------------
-* ``joints``: every arm hinge joint that ``robot/state`` reports, in chain order.
-* ``active``: the joints the servo drives (a subset of ``joints``, in chain order). The others are
-  held at their ``home`` value.
-* ``markers[i].id == i``: an ArUco DICT_4X4_50 id is also the keypoint index. Each marker also has a
-  ``name`` that starts with the link it sits on (``link4_elbow`` on ``panda_link4``); the profiles
-  below place their markers and choose their control keypoints by these names (``marker_names``,
-  ``control_names``, ``marker_index(name)``), and the index tuples are derived from them.
-* ``control``: keypoint indices used as servo features; the feature vector is
-  ``p = [x_c0, y_c0, x_c1, y_c1, ...]`` over ``control`` in that order. The last one is the
-  end effector (the "ee" control metrics use it).
-* ``goal_low`` / ``goal_high``: the random-goal sampling box, one entry per **active** joint, in
-  **absolute** joint angles (rad), not offsets from home.
-* A marker plate is a square of side ``size`` metres: a 6x6-cell ArUco marker inside a one-cell
-  white ring (8x8 cells in all). ``pos`` is the centre of its front face (the keypoint) and
-  ``quat`` (w, x, y, z) the plate frame, both in the frame of ``body``; the plate frame's +z is the
-  outward normal, which points at the camera in the home pose.
-* The camera is a MuJoCo camera: ``xyaxes`` gives its image-right and image-up axes in the world
-  frame, it looks along -z, and ``fovy`` is the vertical field of view in degrees.
+A rig file::
+
+    name = "planar3"                 # names the run directories and the models folder (<name>/detector.pt)
+    control = ["link1_mid", ...]     # the servo's features by keypoint name; the last is the end effector
+
+    [arm]
+    mjcf = "planar3.xml"             # relative to the rig file; pkg:PACKAGE/PATH is PATH in an installed package
+    base = "world"                   # the body the arm is mounted on
+    rename = {}                      # MJCF joint and body name prefix -> the name on the wire (and in this file)
+    decimate = []                    # mesh files (globs) the renderer may thin (SceneSettings.mesh_reduction)
+
+    [joints]
+    reported = [...]                 # what robot/state carries, chain order
+    active = [...]                   # what the servo drives (chain order); the others hold their home value
+    home = [...]                     # rad, one per reported joint
+    qdot_max = 0.5                   # rad/s, each joint
+    out_of_plane = []                # joints that move keypoints out of the image plane (datagen's Phase II)
+
+    [goal]                           # the random-goal box: [low, high] per active joint, absolute rad
+    planar_joint1 = [0.0, 0.7]
+
+    [camera]                         # MuJoCo camera, world frame: looks along -z, xyaxes = image right and up
+    pos = [...]
+    xyaxes = [...]
+    fovy = 42.0                      # vertical field of view, degrees
+    width = 480                      # image size, px (480 x 480 when left out)
+    height = 480
+
+    [[keypoints]]                    # keypoint i (== ArUco DICT_4X4_50 id i), in file order
+    name = "link1_mid"
+    body = "planar_link1"            # the body its plate is fixed to
+    pos = [...]                      # the plate's front-face centre (the keypoint), body frame, m
+    quat = [...]                     # plate frame in the body frame (w, x, y, z); +z faces the camera at home
+    size = 0.08                      # side of the plate, white ring included, m
+
+Every error is one :class:`ProfileError` line naming the file, the field and what to change.
+
+Conventions: a plate is a 6x6-cell ArUco marker inside a one-cell white ring (8x8 cells in all);
+``control`` holds keypoint indices and the feature vector is ``p = [x_c0, y_c0, x_c1, y_c1, ...]``;
+``goal_low``/``goal_high`` are absolute joint angles, one per **active** joint.
 """
 
 from __future__ import annotations
 
+import importlib.resources
+import importlib.util
 import math
+import os
+import re
+import tomllib
 import types
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass, field, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
 
-ARM_KINDS = ("panda", "planar3")
+from common.rig_toml import RigTable, TomlError, dumps
+
+PKG = "pkg:"                         # pkg:PACKAGE/PATH names PATH inside the installed package PACKAGE
+MAX_KEYPOINTS = 50                   # DICT_4X4_50
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 
 class ProfileError(ValueError):
-    """An unknown profile name, or a profile whose fields disagree."""
+    """An unknown profile, an unreadable rig file, or a rig whose fields disagree (with its MJCF, too)."""
 
 
 @dataclass(frozen=True)
@@ -53,19 +89,33 @@ class MarkerSpec:
 
 @dataclass(frozen=True)
 class CameraSpec:
-    """A fixed eye-to-hand pinhole camera (world frame)."""
+    """A fixed eye-to-hand pinhole camera (world frame) and its image size."""
 
     pos: tuple[float, float, float]
     xyaxes: tuple[float, float, float, float, float, float]
     fovy: float                                          # vertical field of view, degrees
+    width: int = 480
+    height: int = 480
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """Where the arm's model is and how the scene reads it (:func:`common.scene.build_spec`)."""
+
+    mjcf: str                                            # an absolute path, or pkg:PACKAGE/PATH
+    base: str                                            # the body the arm is mounted on
+    rename: tuple[tuple[str, str], ...] = ()             # (MJCF name prefix, name prefix on the wire)
+    decimate: tuple[str, ...] = ()                       # mesh-file globs the renderer may thin
 
 
 @dataclass(frozen=True)
 class Profile:
+    """One rig, as its file describes it (the field names of the file are in the module docstring)."""
+
     name: str
-    arm: str                                             # "panda" | "planar3"
-    joints: tuple[str, ...]
-    active: tuple[str, ...]
+    arm: ArmSpec
+    joints: tuple[str, ...]                              # reported, chain order
+    active: tuple[str, ...]                              # driven, chain order
     markers: tuple[MarkerSpec, ...]
     control: tuple[int, ...]
     home: tuple[float, ...]
@@ -73,41 +123,23 @@ class Profile:
     goal_high: tuple[float, ...]
     qdot_max: float                                      # rad/s, per joint
     camera: CameraSpec
+    out_of_plane: tuple[str, ...] = ()                   # datagen sweeps these in its Phase II only
+    source: str = field(default="", compare=False)       # the rig file it was read from
 
     def __post_init__(self) -> None:
-        where = f"profile {self.name!r}"
-        if self.arm not in ARM_KINDS:
-            raise ProfileError(f"{where}: arm {self.arm!r} must be one of {', '.join(ARM_KINDS)}")
-        if len(set(self.joints)) != len(self.joints) or not self.joints:
-            raise ProfileError(f"{where}: joints must be unique and non-empty")
-        order = [self.joints.index(j) for j in self.active if j in self.joints]
-        if len(order) != len(self.active) or not self.active:
-            raise ProfileError(f"{where}: active joints {self.active} must be a non-empty subset of {self.joints}")
-        if order != sorted(set(order)):
-            raise ProfileError(f"{where}: list active joints once each, in chain order")
-        if len(self.home) != len(self.joints):
-            raise ProfileError(f"{where}: home has {len(self.home)} values for {len(self.joints)} joints")
-        n = len(self.active)
-        if len(self.goal_low) != n or len(self.goal_high) != n:
-            raise ProfileError(f"{where}: goal_low/goal_high need one value per active joint ({n})")
-        if any(lo >= hi for lo, hi in zip(self.goal_low, self.goal_high)):
-            raise ProfileError(f"{where}: every goal_low must be below its goal_high")
-        ids = [m.id for m in self.markers]
-        if ids != list(range(len(self.markers))) or not ids:
-            raise ProfileError(f"{where}: marker ids must be 0..K-1 in order, got {ids}")
-        if len(self.markers) > 50:
-            raise ProfileError(f"{where}: DICT_4X4_50 has only 50 ids")
-        if not self.control or len(set(self.control)) != len(self.control) or \
-                any(not 0 <= c < len(self.markers) for c in self.control):
-            raise ProfileError(f"{where}: control {self.control} must be distinct marker ids")
-        if not (self.qdot_max > 0 and math.isfinite(self.qdot_max)):
-            raise ProfileError(f"{where}: qdot_max must be a positive number of rad/s")
-        for m in self.markers:
-            if abs(sum(c * c for c in m.quat) - 1.0) > 1e-6 or m.size <= 0:
-                raise ProfileError(f"{where}: marker {m.id} needs a unit quaternion and a positive size")
-        named = [m.name for m in self.markers if m.name]
-        if len(set(named)) != len(named):
-            raise ProfileError(f"{where}: marker names {named} repeat")
+        problems = _problems(self)
+        if problems:
+            raise ProfileError(f"{self.where}: {problems[0]}")
+
+    @property
+    def where(self) -> str:
+        """How errors name this rig: its file, else its name."""
+        return f"rig file {self.source}" if self.source else f"profile {self.name!r}"
+
+    @property
+    def ref(self) -> str:
+        """What ``--profile`` takes to mean this rig from any folder: its built-in name, or its file's absolute path."""
+        return self.name if PROFILES.get(self.name) is self else self.source
 
     @property
     def marker_names(self) -> tuple[str, ...]:
@@ -121,7 +153,10 @@ class Profile:
 
     def marker_index(self, name: str) -> int:
         """The keypoint index (== ArUco id) of the marker called ``name``."""
-        return _index(self.markers, name, f"profile {self.name!r}")
+        if name not in self.marker_names:
+            raise ProfileError(f"{self.where}: no marker called {name!r}; the markers are "
+                               f"{', '.join(self.marker_names)}")
+        return self.marker_names.index(name)
 
     @property
     def active_index(self) -> tuple[int, ...]:
@@ -133,147 +168,204 @@ class Profile:
         return tuple(self.home[i] for i in self.active_index)
 
 
-def _index(markers: tuple[MarkerSpec, ...], name: str, where: str) -> int:
-    for m in markers:
-        if (m.name or f"kp{m.id}") == name:
-            return m.id
-    raise ProfileError(f"{where}: no marker called {name!r}; the markers are "
-                       f"{', '.join(m.name or f'kp{m.id}' for m in markers)}")
+# --------------------------------------------------------------------------------------------- the one check
 
 
-def _control(markers: tuple[MarkerSpec, ...], names: tuple[str, ...], where: str) -> tuple[int, ...]:
-    """The keypoint indices of the control keypoints called ``names``, in that order."""
-    return tuple(_index(markers, n, where) for n in names)
+def _problems(p: Profile) -> list[str]:
+    """What is wrong with ``p``, each as 'FIELD ...; what to change' in rig-file terms (first one raised)."""
+    out = []
+    if not _NAME.fullmatch(p.name):
+        out.append(f"name {p.name!r} names folders: use letters, digits, '.', '_' and '-' only")
+    if not p.arm.mjcf or not p.arm.base:
+        out.append("arm.mjcf and arm.base must name the arm's MJCF file and the body it is mounted on")
+    if not p.joints or len(set(p.joints)) != len(p.joints):
+        out.append(f"joints.reported {list(p.joints)} must name each joint once; remove the repeats")
+    order = [p.joints.index(j) for j in p.active if j in p.joints]
+    if not p.active or len(order) != len(p.active):
+        out.append(f"joints.active {list(p.active)} must be a non-empty subset of joints.reported {list(p.joints)}")
+    elif order != sorted(set(order)):
+        out.append(f"joints.active {list(p.active)}: list active joints once each, in chain order")
+    if len(p.home) != len(p.joints):
+        out.append(f"joints.home has {len(p.home)} values for {len(p.joints)} joints; give one per reported joint")
+    if not (math.isfinite(p.qdot_max) and p.qdot_max > 0):
+        out.append(f"joints.qdot_max {p.qdot_max} must be a positive number of rad/s")
+    if any(j not in p.joints for j in p.out_of_plane):
+        out.append(f"joints.out_of_plane {list(p.out_of_plane)} must name reported joints")
+    if len(p.goal_low) != len(p.active) or len(p.goal_high) != len(p.active):
+        out.append(f"goal needs one [low, high] per active joint ({', '.join(p.active)}); "
+                   f"it has {len(p.goal_low)} lows and {len(p.goal_high)} highs")
+    for j, lo, hi in zip(p.active, p.goal_low, p.goal_high):
+        if not lo < hi:
+            out.append(f"goal.{j} [{lo}, {hi}]: every goal low must be below its high")
+    ids = [m.id for m in p.markers]
+    if not ids or ids != list(range(len(ids))):
+        out.append(f"keypoints: marker ids must be 0..K-1 in order, got {ids}")
+    if len(ids) > MAX_KEYPOINTS:
+        out.append(f"keypoints: {len(ids)} plates, but DICT_4X4_50 has only {MAX_KEYPOINTS} ids")
+    for m in p.markers:
+        if abs(sum(c * c for c in m.quat) - 1.0) > 1e-6:
+            out.append(f"keypoints[{m.id}].quat {list(m.quat)} must be a unit quaternion (w, x, y, z)")
+        if not m.size > 0:
+            out.append(f"keypoints[{m.id}].size {m.size} must be a positive side in metres")
+    named = [m.name for m in p.markers if m.name]
+    if len(set(named)) != len(named):
+        out.append(f"keypoints: names {named} repeat; name each keypoint once")
+    if not p.control or len(set(p.control)) != len(p.control) or any(not 0 <= c < len(ids) for c in p.control):
+        out.append(f"control {list(p.control)} must be distinct keypoints (ids 0..{len(ids) - 1})")
+    c = p.camera
+    if not (0 < c.fovy < 180):
+        out.append(f"camera.fovy {c.fovy} must be a vertical field of view in (0, 180) degrees")
+    if not all(isinstance(n, int) and 16 <= n <= 4096 for n in (c.width, c.height)):
+        out.append(f"camera.width and camera.height ({c.width}x{c.height}) must be integers in 16..4096 px")
+    x, y = c.xyaxes[:3], c.xyaxes[3:]
+    cross = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+    if not all(map(math.isfinite, (*c.pos, *c.xyaxes))) or max(map(abs, cross)) < 1e-9:
+        out.append(f"camera.xyaxes {list(c.xyaxes)} must be two non-parallel axes (image right, image up)")
+    return out
 
 
-# ---------------------------------------------------------------------------------------------
-# planar3: three capsule links on hinges about world y, links along +z at q = 0.
+def check_model(p: Profile, model: str, joints: Mapping[str, tuple[float, float] | None],
+                bodies: Collection[str]) -> None:
+    """The rig against its MJCF (:mod:`common.scene` calls this; names as renamed by ``arm.rename``).
 
-PLANAR3_JOINTS = ("planar_joint1", "planar_joint2", "planar_joint3")
-PLANAR3_LINKS = (0.40, 0.32, 0.24)                        # link lengths (m)
-PLANAR3_RADIUS = 0.04                                     # capsule radius (m)
-PLANAR3_PLATE_M = 0.08                                    # plate side (m)
-_FACE = (math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0)        # plate +z along body -y (towards the camera)
-_PLANAR3_PLATE_Y = -(PLANAR3_RADIUS + 0.004)
-# marker name: (link body, distance of the plate centre along the link from its joint, m); in keypoint order
-_PLANAR3_PLATES: Mapping[str, tuple[str, float]] = types.MappingProxyType({
-    "link1_mid": ("planar_link1", 0.22),
-    "link2_near": ("planar_link2", 0.08),
-    "link2_far": ("planar_link2", 0.24),
-    "link3_near": ("planar_link3", 0.08),
-    "link3_far": ("planar_link3", 0.20),
-})
-PLANAR3_MARKERS = tuple(MarkerSpec(i, body, (0.0, _PLANAR3_PLATE_Y, along), _FACE, PLANAR3_PLATE_M, name)
-                        for i, (name, (body, along)) in enumerate(_PLANAR3_PLATES.items()))
+    ``joints`` maps each hinge or slide joint of the model to its range, or None when it is not limited;
+    ``bodies`` names every body. Raises :class:`ProfileError` for a joint, base or keypoint body the model
+    lacks, and for a goal box that leaves a joint's range.
+    """
+    def names(items: Collection[str]) -> str:
+        return ", ".join(sorted(items)) or "none"
 
-PLANAR3 = Profile(
-    name="planar3",
-    arm="planar3",
-    joints=PLANAR3_JOINTS,
-    active=PLANAR3_JOINTS,
-    markers=PLANAR3_MARKERS,
-    control=_control(PLANAR3_MARKERS, ("link1_mid", "link2_near", "link2_far", "link3_near", "link3_far"),
-                     "profile 'planar3'"),
-    home=(0.3, 0.9, 0.7),
-    goal_low=(0.0, 0.4, 0.2),
-    goal_high=(0.7, 1.4, 1.2),
-    qdot_max=0.5,
-    camera=CameraSpec(pos=(0.38, -1.55, 0.52), xyaxes=(1.0, 0.0, 0.0, 0.0, 0.0, 1.0), fovy=42.0),
-)
-
-# ---------------------------------------------------------------------------------------------
-# Panda (Franka Emika; MJCF from gymnasium-robotics' kitchen_franka assets, joints renamed
-# panda_joint1..7, bodies panda_link0..7). With joints 1, 3, 5 at zero, joints 2, 4 and 6 all turn
-# about the world y axis, so the arm moves in the x-z plane; the camera looks along +y at it.
-
-PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
-PANDA_HOME = (0.0, 0.3, 0.0, -1.9, 0.0, 1.5, 0.785398)
-PANDA_CAMERA = CameraSpec(pos=(0.36, -1.75, 0.46), xyaxes=(1.0, 0.0, 0.0, 0.0, 0.0, 1.0), fovy=42.0)
-# Goal boxes (absolute rad). Joint 1 (out of plane) is kept within +-0.5 rad so the plates, which
-# face -y, stay well inside 53 degrees (cos 0.6) of the camera direction.
-PANDA_GOAL_BOX: Mapping[str, tuple[float, float]] = types.MappingProxyType({
-    "panda_joint1": (-0.5, 0.5), "panda_joint2": (-0.1, 0.7), "panda_joint4": (-2.4, -1.4),
-    "panda_joint6": (0.9, 2.1)})
-
-# Plate poses made by ``common.scene.place_plate`` at PANDA_HOME, for a 0.09 m plate (the planar
-# rigs) and a 0.06 m plate (the out-of-plane rig): marker name -> (body, front-face centre, plate
-# quaternion), body frame. The anchors lie on the arm's centre plane: link1_column (the shoulder
-# column), link1_shoulder (the joint-2 housing), link2_upper_arm (mid upper arm), link4_elbow (the
-# elbow housing), link5_forearm35 and link5_forearm62 (the forearm at 35 % and 62 %), link6_wrist
-# (the wrist housing), link7_hand. Out of plane, a keypoint's sideways shift under joint 1 shows
-# only on the housing under its own plate, so a marker-removed training image must leave most of it
-# visible (0.10 m plates: 3.9 px mean error, 0.06 m: see the model card).
-PANDA_PLANAR_PLATE_M = 0.09                               # plate side on the planar Panda rigs (m)
-PANDA_3D_PLATE_M = 0.06                                   # plate side on the out-of-plane rig (m)
-_PlatePose = tuple[str, tuple[float, float, float], tuple[float, float, float, float]]
-_PANDA_PLATES: Mapping[float, Mapping[str, _PlatePose]] = types.MappingProxyType({
-    PANDA_PLANAR_PLATE_M: types.MappingProxyType({
-        "link1_column": ("panda_link1", (0.0, -0.074925, -0.133), (0.707107, 0.707107, 0.0, 0.0)),
-        "link1_shoulder": ("panda_link1", (0.0, -0.134382, 0.0), (0.707107, 0.707107, 0.0, 0.0)),
-        "link2_upper_arm": ("panda_link2", (0.0, -0.1738, -0.059997), (0.0, 0.988771, -0.149438, 0.0)),
-        "link4_elbow": ("panda_link4", (0.0, 0.0, 0.116042), (0.453596, 0.0, 0.0, 0.891207)),
-        "link5_forearm35": ("panda_link5", (0.053625, -0.059835, -0.2496),
-                            (0.320741, 0.320741, -0.630179, 0.630179)),
-        "link5_forearm62": ("panda_link5", (0.03135, -0.050314, -0.14592),
-                            (0.320741, 0.320741, -0.630179, 0.630179)),
-        "link6_wrist": ("panda_link6", (-0.000003, 0.000048, 0.060761), (0.90687, -0.000348, -0.000193, -0.42141)),
-        "link7_hand": ("panda_link7", (0.084502, 0.000005, 0.07443), (0.242748, -0.664146, 0.242711, -0.664134)),
-    }),
-    PANDA_3D_PLATE_M: types.MappingProxyType({
-        "link1_column": ("panda_link1", (0.0, -0.06853, -0.133), (0.707107, 0.707107, 0.0, 0.0)),
-        "link1_shoulder": ("panda_link1", (0.0, -0.13433, 0.0), (0.707107, 0.707107, 0.0, 0.0)),
-        "link2_upper_arm": ("panda_link2", (0.0, -0.1738, -0.060174), (0.0, 0.988771, -0.149438, 0.0)),
-        "link4_elbow": ("panda_link4", (0.0, 0.0, 0.115916), (0.453596, 0.0, 0.0, 0.891207)),
-        "link5_forearm35": ("panda_link5", (0.053625, -0.058595, -0.2496),
-                            (0.320741, 0.320741, -0.630179, 0.630179)),
-        "link5_forearm62": ("panda_link5", (0.03135, -0.031251, -0.14592),
-                            (0.320741, 0.320741, -0.630179, 0.630179)),
-        "link6_wrist": ("panda_link6", (-3e-06, 4.8e-05, 0.060759), (0.90687, -0.000348, -0.000193, -0.42141)),
-        "link7_hand": ("panda_link7", (0.083723, 5e-06, 0.07443), (0.242748, -0.664146, 0.242711, -0.664134)),
-    }),
-})
+    for j in p.joints:
+        if j not in joints:
+            raise ProfileError(f"{p.where}: joints.reported {j!r} is not a hinge or slide joint of {model}; "
+                               f"its joints are {names(joints)} (after arm.rename)")
+    if p.arm.base not in bodies:
+        raise ProfileError(f"{p.where}: arm.base {p.arm.base!r} is not a body of {model}; "
+                           f"its bodies are {names(bodies)}")
+    for m in p.markers:
+        if m.body not in bodies:
+            raise ProfileError(f"{p.where}: keypoints[{m.id}].body {m.body!r} is not a body of {model}; "
+                               f"its bodies are {names(bodies)}")
+    for j, lo, hi in zip(p.active, p.goal_low, p.goal_high):
+        rng = joints[j]
+        if rng is not None and (lo < rng[0] or hi > rng[1]):
+            raise ProfileError(f"{p.where}: goal.{j} [{lo}, {hi}] leaves the joint's range [{rng[0]}, {rng[1]}]; "
+                               "narrow it")
 
 
-def _unit(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-    n = math.sqrt(sum(c * c for c in q))
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+# --------------------------------------------------------------------------------------------- rig files
 
 
-def _panda(name: str, active: tuple[str, ...], markers: tuple[str, ...], control: tuple[str, ...],
-           plate_m: float) -> Profile:
-    """A Panda profile: ``markers`` and ``control`` by marker name (keypoint ids in ``markers`` order)."""
-    plates = _PANDA_PLATES[plate_m]
-    specs = tuple(MarkerSpec(i, plates[m][0], plates[m][1], _unit(plates[m][2]), plate_m, m)
-                  for i, m in enumerate(markers))
-    return Profile(name=name, arm="panda", joints=PANDA_JOINTS, active=active, markers=specs,
-                   control=_control(specs, control, f"profile {name!r}"), home=PANDA_HOME,
-                   goal_low=tuple(PANDA_GOAL_BOX[j][0] for j in active),
-                   goal_high=tuple(PANDA_GOAL_BOX[j][1] for j in active),
-                   qdot_max=0.5, camera=PANDA_CAMERA)
+def package_file(ref: str, where: str = "") -> Path:
+    """The path of ``pkg:PACKAGE/PATH`` (PATH inside the installed PACKAGE, which is not imported)."""
+    top, _, rel = ref.removeprefix(PKG).partition("/")
+    spec = importlib.util.find_spec(top) if top.isidentifier() else None
+    if spec is None or not spec.submodule_search_locations:
+        raise ProfileError(f"{where or ref}: {ref} names the package {top!r}, which is not installed; "
+                           "install it (pip install ...) or give a file path")
+    return Path(next(iter(spec.submodule_search_locations))) / rel
 
 
-PANDA_2J3KP = _panda("panda-2j3kp", ("panda_joint2", "panda_joint4"),
-                     markers=("link2_upper_arm", "link4_elbow", "link5_forearm62", "link7_hand"),
-                     control=("link4_elbow", "link5_forearm62", "link7_hand"), plate_m=PANDA_PLANAR_PLATE_M)
-PANDA_3J5KP = _panda("panda-3j5kp", ("panda_joint2", "panda_joint4", "panda_joint6"),
-                     markers=("link2_upper_arm", "link4_elbow", "link5_forearm62", "link6_wrist", "link7_hand"),
-                     control=("link2_upper_arm", "link4_elbow", "link5_forearm62", "link6_wrist", "link7_hand"),
-                     plate_m=PANDA_PLANAR_PLATE_M)
-PANDA_4J6KP = _panda("panda-4j6kp", ("panda_joint1", "panda_joint2", "panda_joint4", "panda_joint6"),
-                     markers=("link1_column", "link1_shoulder", "link2_upper_arm", "link4_elbow", "link5_forearm35",
-                              "link5_forearm62", "link6_wrist", "link7_hand"),
-                     control=("link2_upper_arm", "link4_elbow", "link5_forearm35", "link5_forearm62", "link6_wrist",
-                              "link7_hand"),
-                     plate_m=PANDA_3D_PLATE_M)
-
-_ALL: tuple[Profile, ...] = (PLANAR3, PANDA_2J3KP, PANDA_3J5KP, PANDA_4J6KP)
-
-PROFILES: Mapping[str, Profile] = types.MappingProxyType({p.name: p for p in _ALL})
-
-
-def get_profile(name: str) -> Profile:
-    """The profile called ``name``; :class:`ProfileError` lists the valid names otherwise."""
+def load_rig(path: str | os.PathLike[str]) -> Profile:
+    """The profile a rig file describes; :class:`ProfileError` (one line: file, field, fix) otherwise."""
+    source = os.path.abspath(path)
+    where = f"rig file {source}"
     try:
-        return PROFILES[name]
-    except (KeyError, TypeError):
-        raise ProfileError(f"unknown profile {name!r}; choose one of {', '.join(PROFILES)}") from None
+        data = tomllib.loads(Path(source).read_text())
+    except OSError as exc:
+        raise ProfileError(f"{where}: cannot read it ({exc.strerror}); give the path of a rig file (.toml)") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ProfileError(f"{where}: not a TOML file ({exc}); fix its syntax") from None
+    try:
+        return _profile(RigTable(data), source)
+    except TomlError as exc:
+        raise ProfileError(f"{where}: {exc}") from None
+
+
+def _profile(top: RigTable, source: str) -> Profile:
+    arm, joints, camera = top.table("arm"), top.table("joints"), top.table("camera")
+    goal = top.table("goal")
+    mjcf = arm.string("mjcf")
+    if not mjcf.startswith(PKG):
+        mjcf = os.path.normpath(os.path.join(os.path.dirname(source), mjcf))
+    markers = []
+    for i, kp in enumerate(top.tables("keypoints")):
+        markers.append(MarkerSpec(i, kp.string("body"), kp.numbers("pos", 3), kp.numbers("quat", 4, (1.0, 0, 0, 0)),
+                                  kp.number("size", 0.08), kp.string("name")))
+    names = [m.name for m in markers]
+    control = top.strings("control")
+    unknown = [c for c in control if c not in names]
+    if unknown:
+        raise TomlError(f"control {unknown[0]!r} is not a keypoint; the keypoints are {', '.join(names)}")
+    active = joints.strings("active")
+    box = {j: goal.numbers(j, 2) for j in goal.keys()}
+    values = dict(
+        name=top.string("name"),
+        arm=ArmSpec(mjcf, arm.string("base"), tuple(arm.string_map("rename", {}).items()),
+                    arm.strings("decimate", ())),
+        joints=joints.strings("reported"), active=active, markers=tuple(markers),
+        control=tuple(names.index(c) for c in control), home=joints.numbers("home", None),
+        goal_low=tuple(box[j][0] for j in active if j in box), goal_high=tuple(box[j][1] for j in active if j in box),
+        qdot_max=joints.number("qdot_max"), out_of_plane=joints.strings("out_of_plane", ()),
+        camera=CameraSpec(camera.numbers("pos", 3), camera.numbers("xyaxes", 6), camera.number("fovy"),
+                          camera.integer("width", 480), camera.integer("height", 480)))
+    top.finish()
+    profile = Profile(**values, source=source)       # the one check of how the fields agree
+    extra = [j for j in box if j not in active]
+    if extra:
+        raise TomlError(f"goal.{extra[0]} is not an active joint; remove it, or add it to joints.active")
+    return profile
+
+
+def dump_rig(p: Profile) -> str:
+    """``p`` as a rig file's text (:func:`load_rig` reads it back equal; ``arm.mjcf`` as stored)."""
+    doc: dict[str, Any] = {
+        "name": p.name, "control": list(p.control_names),
+        "arm": {"mjcf": p.arm.mjcf, "base": p.arm.base, "rename": dict(p.arm.rename), "decimate": list(p.arm.decimate)},
+        "joints": {"reported": list(p.joints), "active": list(p.active), "home": list(p.home),
+                   "qdot_max": p.qdot_max, "out_of_plane": list(p.out_of_plane)},
+        "goal": {j: [lo, hi] for j, lo, hi in zip(p.active, p.goal_low, p.goal_high)},
+        "camera": {f.name: _plain(getattr(p.camera, f.name)) for f in fields(CameraSpec)},
+        "keypoints": [{"name": n, "body": m.body, "pos": list(m.pos), "quat": list(m.quat), "size": m.size}
+                      for n, m in zip(p.marker_names, p.markers)],
+    }
+    return dumps(doc)
+
+
+def _plain(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+# --------------------------------------------------------------------------------------------- lookup
+
+
+def builtin_dir() -> Path:
+    """The folder of the built-in rig files (package data of :mod:`common`)."""
+    return Path(str(importlib.resources.files("common") / "rigs"))
+
+
+PROFILES: Mapping[str, Profile] = types.MappingProxyType(
+    {p.name: p for p in (load_rig(f) for f in sorted(builtin_dir().glob("*.toml")))})
+
+
+@lru_cache(maxsize=64)
+def _load_cached(path: str, mtime_ns: int, size: int) -> Profile:
+    return load_rig(path)
+
+
+def get_profile(ref: str) -> Profile:
+    """The built-in profile called ``ref``, or the rig file at path ``ref`` (read again when it changes)."""
+    if not isinstance(ref, str) or not ref:
+        raise ProfileError(f"profile {ref!r}: give a built-in name ({', '.join(PROFILES)}) or a rig file's path")
+    if ref in PROFILES:
+        return PROFILES[ref]
+    path = os.path.abspath(os.path.expanduser(ref))
+    try:
+        st = os.stat(path)
+    except OSError:
+        if ref.endswith(".toml") or os.sep in ref:
+            raise ProfileError(f"rig file {path}: no such file; give a rig file's path or a built-in name "
+                               f"({', '.join(PROFILES)})") from None
+        raise ProfileError(f"unknown profile {ref!r}; choose one of {', '.join(PROFILES)}, "
+                           "or give a rig file's path (.toml)") from None
+    return _load_cached(path, st.st_mtime_ns, st.st_size)

@@ -1,16 +1,12 @@
 """The simulated rig: arm model, ArUco plates, a fixed side camera, an offscreen renderer, truth.
 
-The model is assembled with :class:`mujoco.MjSpec` from a profile (:mod:`common.profiles`):
-
-* ``panda``: the Franka MJCF and meshes shipped in the ``gymnasium-robotics`` wheel
-  (``envs/assets/kitchen_franka/franka_assets``, Apache-2.0), arm only, joints renamed
-  ``panda_joint1..7``, bodies ``panda_link0..7``, the finger joints removed (the fingers are rigid);
-* ``planar3``: three capsule links on hinges about the world y axis.
-
-Both get an invisible collision floor at z = 0, a camera ``"cam"``, two lights plus the
-headlight, and one site ``kp<i>`` per marker at the plate's front-face centre. With
-``markers=True`` each site carries a thin, visual-only box (contype = conaffinity = 0, mass 0)
-textured with the DICT_4X4_50 marker ``i`` inside a one-cell white ring.
+The model is assembled with :class:`mujoco.MjSpec` from a rig (:mod:`common.profiles`): the MJCF file
+the rig names (:func:`arm_spec`: ``pkg:`` includes and asset folders resolved, joints and bodies
+renamed by ``arm.rename``, every joint the rig does not report removed, so a gripper is rigid), plus an
+invisible collision floor at z = 0, a camera ``"cam"``, two lights plus the headlight, and one site
+``kp<i>`` per keypoint at its plate's front-face centre. With ``markers=True`` each site carries a thin,
+visual-only box (contype = conaffinity = 0, mass 0) textured with the DICT_4X4_50 marker ``i`` inside a
+one-cell white ring.
 
 Camera model (pinhole, square pixels, principal point at the image centre). A world point
 ``p`` has OpenCV camera coordinates ``(X, Y, Z) = F Rᵀ (p − o)`` (right, down, forward), with
@@ -45,9 +41,11 @@ Jacobian and the intrinsics read the live camera (``data.cam_xpos``, ``cam_xmat`
 
 from __future__ import annotations
 
-import importlib.util
 import math
+import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from fnmatch import fnmatch
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -56,7 +54,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from common.profiles import PLANAR3_JOINTS, PLANAR3_LINKS, PLANAR3_RADIUS, CameraSpec, MarkerSpec, Profile, get_profile
+from common.profiles import PKG, CameraSpec, MarkerSpec, Profile, ProfileError, check_model, get_profile, package_file
 from common.scene_objects import (
     GEOM_TYPES,
     HIDDEN_POS,
@@ -103,28 +101,29 @@ ARUCO_DICT = cv2.aruco.DICT_4X4_50
 KEY_LIGHT = (0.0, 0.55, 0.1)        # directional, from the camera side, above
 FILL_LIGHT = (0.0, 0.30, 0.0)       # directional, from the camera side, low
 HEADLIGHT = (0.25, 0.45, 0.0)       # MuJoCo's camera headlight
-_PANDA_ASSETS = ("envs", "assets", "kitchen_franka", "franka_assets")
 
 
 @dataclass(frozen=True)
 class SceneSettings:
     profile: str = "panda-3j5kp"
-    width: int = 480
-    height: int = 480
+    width: int | None = None    # px; None: the rig camera's
+    height: int | None = None
     markers: bool = True        # ArUco plates on (data collection) or off (run time); sites stay
     background: str = "black"   # black | clutter | room | skimage:NAME | PATH (check_background)
     light_scale: float = 1.0    # multiplies every light's ambient, diffuse and specular colour
     occluder: str = "none"      # "none", or a set of visual-only occluders: "small", "large", "moving"
     occluder_pool: int = 0      # extra hidden occluders that :meth:`Scene.randomize_occluders` places (datagen)
     seed: int = 0               # the clutter layout and the room (ROOM_SALT)
-    mesh_reduction: float = 0.8  # share of the Panda's visual-mesh triangles removed (0 = the original meshes)
+    mesh_reduction: float = 0.8  # share of the triangles removed from the rig's arm.decimate meshes (0 = none)
     camera_offset: tuple[float, ...] = NO_OFFSET   # DX, DY, DZ (m), ROLL, PITCH, YAW (deg): offset_camera
     camera_jitter: bool = False   # Scene.randomize draws the camera's pose and fov (common.room)
     light_jitter: bool = False    # Scene.randomize draws 1..4 lights and shadows (always so for "room")
     material_jitter: bool = False  # Scene.randomize draws the arm's tint and specularity
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)   # ProfileError (a ValueError) names the valid ones
+        camera = get_profile(self.profile).camera   # ProfileError (a ValueError) names the valid ones
+        object.__setattr__(self, "width", camera.width if self.width is None else self.width)
+        object.__setattr__(self, "height", camera.height if self.height is None else self.height)
         if not (isinstance(self.width, int) and isinstance(self.height, int)) or \
                 not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
             raise SceneError(f"width and height must be integers in 16..4096, got {self.width}x{self.height}")
@@ -149,35 +148,67 @@ class SceneSettings:
 # --------------------------------------------------------------------------------------------- model
 
 
-def franka_assets_dir() -> Path:
-    """The ``franka_assets`` folder of the installed gymnasium-robotics wheel (not imported)."""
-    spec = importlib.util.find_spec("gymnasium_robotics")
-    if spec is None or not spec.submodule_search_locations:
-        raise SceneError("the Panda profiles need the gymnasium-robotics package: pip install gymnasium-robotics")
-    root = Path(next(iter(spec.submodule_search_locations))).joinpath(*_PANDA_ASSETS)
-    if not (root / "chain.xml").is_file():
-        raise SceneError(f"{root} has no chain.xml; reinstall gymnasium-robotics (>= 1.2)")
-    return root
-
-
-def _panda_spec() -> mujoco.MjSpec:
-    root = franka_assets_dir()
-    include = {name: (root / name).read_bytes() for name in ("assets.xml", "chain.xml")}
-    xml = ('<mujoco model="panda"><include file="assets.xml"/>'
-           '<worldbody><include file="chain.xml"/></worldbody></mujoco>')
-    spec = mujoco.MjSpec.from_string(xml, include=include)
-    spec.meshdir = str(root / "meshes")
+def arm_spec(profile: Profile) -> mujoco.MjSpec:
+    """The rig's arm as an editable spec, checked against the rig (:func:`common.profiles.check_model`): its
+    MJCF (:func:`read_mjcf`), the joints and bodies renamed by the rig's ``arm.rename`` prefixes, and the
+    joints the rig does not report removed."""
+    spec = read_mjcf(profile.arm.mjcf, profile.where)
+    for element in (*spec.joints, *spec.bodies):
+        for old, new in profile.arm.rename:
+            if element.name.startswith(old):
+                element.name = new + element.name.removeprefix(old)
+                break
+    one_dof = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    joints = {j.name: _joint_range(spec, j) for j in spec.joints if j.type in one_dof}
+    check_model(profile, Path(profile.arm.mjcf).name, joints, {b.name for b in spec.bodies})
     for joint in list(spec.joints):
-        if "finger" in joint.name:
+        if joint.name not in profile.joints:
             spec.delete(joint)
-        else:                                    # robot:panda0_joint3 -> panda_joint3
-            joint.name = joint.name.split(":")[-1].replace("panda0_", "panda_")
-    for body in spec.bodies:
-        if body.name.startswith("panda0_"):
-            body.name = body.name.replace("panda0_", "panda_")
-    for site in list(spec.sites):               # chain.xml's end_effector site: not ours
-        spec.delete(site)
     return spec
+
+
+def read_mjcf(ref: str, where: str) -> mujoco.MjSpec:
+    """The MJCF file ``ref`` (a path, or ``pkg:PACKAGE/PATH``) as a spec; :class:`ProfileError` names ``where``.
+
+    ``pkg:PACKAGE/PATH`` may also name an ``<include>`` file and the mesh or texture folder. Such an
+    include is handed to MuJoCo under a name without folders: MuJoCo reads an included file's asset
+    paths relative to the include's folder, and a flat name keeps them relative to ``meshdir``
+    instead (which is how the gymnasium-robotics Panda files are written).
+    """
+    path = package_file(ref, where) if ref.startswith(PKG) else Path(ref)
+    try:
+        root = ET.parse(path).getroot()
+        includes = {}
+        for element in root.iter("include"):
+            if (name := element.get("file", "")).startswith(PKG):
+                flat = name.replace("/", "_")
+                includes[flat] = package_file(name, where).read_bytes()
+                element.set("file", flat)
+        if includes:
+            spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"), include=includes)
+            spec.modelfiledir = str(path.parent) + os.sep      # as from_file sets it
+        else:
+            spec = mujoco.MjSpec.from_file(str(path))
+    except ProfileError:
+        raise
+    except (OSError, ET.ParseError, ValueError) as exc:   # MuJoCo's parse errors are ValueErrors
+        raise ProfileError(f"{where}: arm.mjcf {path} does not load ({' '.join(str(exc).split())}); "
+                           "fix the path or the file") from None
+    for attr in ("meshdir", "texturedir"):
+        if getattr(spec, attr).startswith(PKG):
+            setattr(spec, attr, str(package_file(getattr(spec, attr), where)))
+    return spec
+
+
+def _joint_range(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> tuple[float, float] | None:
+    """The joint's range when it is limited (``limited="auto"``: when it has one, under ``autolimits``)."""
+    lo, hi = float(joint.range[0]), float(joint.range[1])
+    auto = joint.limited == mujoco.mjtLimited.mjLIMITED_AUTO and spec.compiler.autolimits and lo < hi
+    return (lo, hi) if auto or joint.limited == mujoco.mjtLimited.mjLIMITED_TRUE else None
+
+
+def _mesh_dir(spec: mujoco.MjSpec) -> Path:
+    return Path(spec.modelfiledir, spec.meshdir)       # an absolute meshdir stands alone
 
 
 def read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -189,8 +220,9 @@ def read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return verts, faces.reshape(-1, 3).astype(np.int32)
 
 
-def decimate_visual_meshes(spec: mujoco.MjSpec, reduction: float) -> None:
-    """Quadric-error decimation of the visual meshes, which only the renderer sees.
+def decimate_visual_meshes(spec: mujoco.MjSpec, reduction: float, patterns: tuple[str, ...]) -> None:
+    """Quadric-error decimation of the meshes whose file matches one of ``patterns`` (binary STL; the rig's
+    ``arm.decimate``), which only the renderer sees.
 
     The Panda's visual STLs have 136k triangles; software rasterisation (EGL on a CPU) spends
     ~19 ms a 480x480 frame on them. Removing 80 % of the triangles renders in ~6 ms with a mean
@@ -198,34 +230,15 @@ def decimate_visual_meshes(spec: mujoco.MjSpec, reduction: float) -> None:
     """
     import fast_simplification
 
-    root = franka_assets_dir() / "meshes"
+    root = _mesh_dir(spec)
     for mesh in spec.meshes:
-        if not mesh.name.endswith("_viz") or not mesh.file.startswith("visual/"):
+        if not any(fnmatch(mesh.file, p) for p in patterns):
             continue
         verts, faces = read_stl(root / mesh.file)
         verts, faces = fast_simplification.simplify(verts, faces, target_reduction=reduction)
         mesh.file = ""
         mesh.uservert = verts.astype(np.float64).ravel().tolist()
         mesh.userface = faces.astype(np.int32).ravel().tolist()
-
-
-def _planar3_spec() -> mujoco.MjSpec:
-    spec = mujoco.MjSpec()
-    spec.modelname = "planar3"
-    spec.compiler.degree = False
-    grey = [0.85, 0.85, 0.82, 1.0]
-    spec.worldbody.add_geom(name="pedestal", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.07, 0.07, 0.04],
-                            pos=[0, 0, 0.04], rgba=[0.6, 0.6, 0.6, 1.0], group=ARM_VISUAL_GROUP)
-    parent, z = spec.worldbody, 0.13
-    ranges = ((-1.6, 1.6), (-2.6, 2.6), (-2.6, 2.6))
-    for i, (name, length) in enumerate(zip(PLANAR3_JOINTS, PLANAR3_LINKS)):
-        body = parent.add_body(name=f"planar_link{i + 1}", pos=[0, 0, z])
-        body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0], range=list(ranges[i]))
-        body.add_geom(name=f"planar_capsule{i + 1}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                      fromto=[0, 0, 0, 0, 0, length], size=[PLANAR3_RADIUS, 0, 0], rgba=grey,
-                      density=1000.0, group=ARM_VISUAL_GROUP)
-        parent, z = body, length
-    return spec
 
 
 def _camera_axes(cam: CameraSpec) -> np.ndarray:
@@ -310,9 +323,7 @@ def _quat_rotate(quat: tuple[float, ...], v: tuple[float, float, float]) -> np.n
 
 
 def _add_marker(spec: mujoco.MjSpec, m: MarkerSpec, plate: bool) -> None:
-    body = spec.body(m.body)
-    if body is None:
-        raise SceneError(f"marker {m.id}: body {m.body!r} is not in the {spec.modelname} model")
+    body = spec.body(m.body)              # there: arm_spec checked the rig against the model
     body.add_site(name=f"kp{m.id}", pos=list(m.pos), quat=list(m.quat), size=[0.005, 0, 0], group=SITE_GROUP)
     if not plate:
         return
@@ -331,9 +342,9 @@ def _add_marker(spec: mujoco.MjSpec, m: MarkerSpec, plate: bool) -> None:
 def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
     """The full scene as an editable :class:`mujoco.MjSpec` (the physics service adds actuators to it)."""
     profile = get_profile(settings.profile)
-    spec = _panda_spec() if profile.arm == "panda" else _planar3_spec()
-    if profile.arm == "panda" and settings.mesh_reduction > 0:
-        decimate_visual_meshes(spec, settings.mesh_reduction)
+    spec = arm_spec(profile)
+    if settings.mesh_reduction > 0 and profile.arm.decimate:
+        decimate_visual_meshes(spec, settings.mesh_reduction, profile.arm.decimate)
     spec.option.timestep = 0.002
     world = spec.worldbody
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[5, 5, 0.1], rgba=[0, 0, 0, 0],
@@ -414,11 +425,6 @@ class Scene:
         p = self.profile
         self._qadr, _ = joint_addresses(self.model, p.joints)
         _, self._active_dof = joint_addresses(self.model, p.active)
-        for name, lo, hi in zip(p.active, p.goal_low, p.goal_high):
-            jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
-            rlo, rhi = self.model.jnt_range[jid]
-            if self.model.jnt_limited[jid] and (lo < rlo or hi > rhi):
-                raise SceneError(f"profile {p.name}: goal box [{lo}, {hi}] of {name} leaves its range [{rlo}, {rhi}]")
         self._site = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, f"kp{m.id}")
                                for m in p.markers], np.intp)
         self._cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)

@@ -3,7 +3,9 @@
 * ``services/`` never imports ``keyservo`` (a service runs without the offline tools);
 * ``common/`` never imports ``keyservo`` or ``services`` (it is what both build on);
 * ``keyservo/data`` never imports ``keyservo.training`` (data generation does not need the trainers);
-* nothing imports ``bench`` (benchmarks are scripts, run by hand).
+* nothing imports ``bench`` (benchmarks are scripts, run by hand);
+* the rig loader (``common/profiles.py``, ``common/rig_toml.py``) never imports ``mujoco`` (perception hosts
+  read rigs and have no MuJoCo).
 
 Imports are resolved to absolute module names (relative imports against the file's package;
 ``from A import B`` counts as importing both ``A`` and ``A.B``; ``importlib.import_module("X")`` and
@@ -36,6 +38,8 @@ RULES = (
     Rule("common/ never imports keyservo or services", "common", ("keyservo", "services")),
     Rule("keyservo/data never imports keyservo/training", "keyservo/data", ("keyservo.training",)),
     Rule("nothing imports bench/", "", ("bench",)),
+    Rule("the rig loader never imports MuJoCo", "common/profiles.py", ("mujoco",)),
+    Rule("the rig loader never imports MuJoCo", "common/rig_toml.py", ("mujoco",)),
 )
 
 

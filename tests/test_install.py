@@ -192,11 +192,15 @@ def installed(tmp_path_factory) -> Venv:
     return install_wheel(build_wheel(base), base / "venv")
 
 
-def test_the_wheel_carries_every_package_folder_and_the_committed_models(installed):
+def test_the_wheel_carries_every_package_folder_the_rig_files_and_the_committed_models(installed):
     for init in sorted(p for top in ("common", "services", "keyservo") for p in (ROOT / top).rglob("__init__.py")):
         rel = init.parent.relative_to(ROOT)
         assert (installed.site_packages / rel / "__init__.py").is_file(), \
             f"{rel} is not in the wheel: list it in pyproject.toml [tool.setuptools] packages"
+    rigs = sorted(p.relative_to(ROOT) for p in (ROOT / "common" / "rigs").iterdir() if p.suffix in (".toml", ".xml"))
+    assert rigs, "no built-in rig files under common/rigs/"
+    for rel in rigs:
+        assert (installed.site_packages / rel).is_file(), f"{rel} is not in the wheel: list it in package-data"
     committed = sorted(p.relative_to(ROOT / "models") for p in (ROOT / "models").rglob("*")
                        if p.suffix in (".pt", ".md") and p.is_file())
     assert committed, "no committed weights under models/"

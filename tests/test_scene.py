@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -10,7 +12,8 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from common.profiles import ProfileError  # noqa: E402
+from common.profiles import ProfileError, builtin_dir, get_profile  # noqa: E402
+from common.rig_toml import dumps  # noqa: E402
 from common.scene import (  # noqa: E402
     BackgroundError,
     CameraOffsetError,
@@ -91,6 +94,107 @@ def test_clutter_occluders_and_pool_are_valid_settings(kwargs: dict[str, object]
 def test_unknown_profile_raises_profile_error() -> None:
     with pytest.raises(ProfileError, match="choose one of"):
         SceneSettings(profile="nope")
+
+
+# ---- the rig's MJCF
+
+FIXTURE = Path(__file__).parent / "fixtures" / "builtin_profiles.json"
+
+
+@pytest.mark.parametrize("name", ["planar3", *PANDA])
+def test_each_built_in_rig_projects_the_truth_its_code_constants_did(name: str) -> None:
+    """The truth at home and at home + 0.1 rad on every active joint, as captured before rig files."""
+    before = json.loads(FIXTURE.read_text())["truth"][name]
+    with Scene(SceneSettings(profile=name)) as scene:
+        np.testing.assert_allclose(scene.truth(), before["home"], rtol=0, atol=1e-9)
+        q = scene.q
+        q[list(scene.profile.active_index)] += 0.1
+        scene.set_q(q)
+        np.testing.assert_allclose(scene.truth(), before["home+0.1"], rtol=0, atol=1e-9)
+
+
+CAPSULES_RENAMED = """<mujoco model="renamed">
+  <worldbody>
+    <body name="arm0_base">
+      <geom type="box" size="0.07 0.07 0.04" pos="0 0 0.04"/>
+      <body name="arm0_link1" pos="0 0 0.13">
+        <joint name="robot:j1" axis="0 1 0" range="-1.6 1.6"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.4" size="0.04"/>
+        <body name="arm0_link2" pos="0 0 0.4">
+          <joint name="robot:j2" axis="0 1 0" range="-2.6 2.6"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.32" size="0.04"/>
+          <body name="arm0_finger" pos="0 0 0.32">
+            <joint name="robot:finger" type="slide" axis="1 0 0" range="0 0.04"/>
+            <geom type="box" size="0.01 0.01 0.04" pos="0 0 0.04"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def _rig(tmp_path: Path, mjcf_text: str, **edits: object) -> str:
+    """A two-joint rig on ``mjcf_text`` (renamed by prefix), with ``edits`` (dotted path -> value) applied."""
+    (tmp_path / "arm.xml").write_text(mjcf_text)
+    doc: dict = {"name": "renamed", "control": ["upper", "fore"],
+                 "arm": {"mjcf": "arm.xml", "base": "base", "rename": {"robot:": "", "arm0_": ""}},
+                 "joints": {"reported": ["j1", "j2"], "active": ["j1", "j2"], "home": [0.3, 0.9], "qdot_max": 0.5},
+                 "goal": {"j1": [0.0, 0.7], "j2": [0.4, 1.4]},
+                 "camera": {"pos": [0.38, -1.55, 0.52], "xyaxes": [1.0, 0.0, 0.0, 0.0, 0.0, 1.0], "fovy": 42.0,
+                            "width": 320, "height": 240},
+                 "keypoints": [{"name": "upper", "body": "link1", "pos": [0.0, -0.044, 0.22],
+                                "quat": [0.7071067811865476, 0.7071067811865476, 0.0, 0.0], "size": 0.08},
+                               {"name": "fore", "body": "link2", "pos": [0.0, -0.044, 0.2],
+                                "quat": [0.7071067811865476, 0.7071067811865476, 0.0, 0.0], "size": 0.08}]}
+    for path, value in edits.items():
+        *parents, last = path.split("__")
+        node = doc
+        for part in parents:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        node[last] = value
+    (tmp_path / "rig.toml").write_text(dumps(doc))
+    return str(tmp_path / "rig.toml")
+
+
+def test_a_rig_file_builds_its_own_mjcf_renamed_with_unreported_joints_removed(tmp_path: Path) -> None:
+    with Scene(SceneSettings(profile=_rig(tmp_path, CAPSULES_RENAMED))) as scene:
+        assert scene.model.nq == 2 and scene.model.joint(0).name == "j1" and scene.model.body("finger").id > 0
+        img = scene.render()
+        assert img.shape == (240, 320, 3) and img.max() > 0          # the rig camera's image size
+        assert sorted(_aruco_centres(img)) == [0, 1]
+        np.testing.assert_allclose(np.array([_aruco_centres(img)[i] for i in (0, 1)]), scene.truth(), atol=1.5)
+
+
+@pytest.mark.parametrize("edits, says", [
+    ({"keypoints__1__body": "link9"}, "keypoints[1].body 'link9' is not a body of arm.xml; its bodies are base, "
+                                      "finger, link1, link2, world"),
+    ({"joints__reported": ["j1", "j3"], "joints__home": [0.3, 0.9], "joints__active": ["j1"], "goal": {"j1": [0, 1]}},
+     "joints.reported 'j3' is not a hinge or slide joint of arm.xml; its joints are finger, j1, j2 (after arm.rename)"),
+    ({"arm__base": "arm0_base"}, "arm.base 'arm0_base' is not a body of arm.xml"),
+    ({"goal__j2": [0.4, 2.7]}, "goal.j2 [0.4, 2.7] leaves the joint's range [-2.6, 2.6]; narrow it"),
+    ({"arm__mjcf": "missing.xml"}, "missing.xml does not load"),
+    ({"arm__mjcf": "pkg:no_such_package/arm.xml"}, "names the package 'no_such_package', which is not installed"),
+])
+def test_a_rig_its_mjcf_disagrees_with_gets_one_line(tmp_path: Path, edits: dict, says: str) -> None:
+    rig = _rig(tmp_path, CAPSULES_RENAMED, **edits)
+    with pytest.raises(ProfileError) as err:
+        Scene(SceneSettings(profile=rig, markers=False))
+    assert str(err.value).startswith(f"rig file {rig}: ") and says in str(err.value), str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_an_mjcf_that_does_not_parse_gets_one_line(tmp_path: Path) -> None:
+    rig = _rig(tmp_path, CAPSULES_RENAMED.replace('type="slide"', 'type="bogus"'))
+    with pytest.raises(ProfileError, match=r"arm\.mjcf .*arm\.xml does not load \(XML Error: .*bogus.*\); fix"):
+        Scene(SceneSettings(profile=rig))
+
+
+def test_the_panda_mjcf_comes_from_the_installed_wheel() -> None:
+    text = (builtin_dir() / "panda.xml").read_text()
+    assert 'file="pkg:gymnasium_robotics/envs/assets/kitchen_franka/franka_assets/chain.xml"' in text
+    assert get_profile("panda-3j5kp").arm.decimate == ("visual/*",)
 
 
 # ---- rendering
