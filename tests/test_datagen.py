@@ -3,6 +3,7 @@ counts."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -75,6 +76,14 @@ def test_phase_two_adds_joint1_only_for_the_out_of_plane_profile():
     assert phase_last == 2
     t3 = Traversal.build(get_profile("panda-3j5kp"), DatagenSettings(frames=10, out="x"))
     assert len(t3.phases) == 1 and t3.phase_frames == (10,)
+
+
+def test_the_out_of_plane_joints_are_the_rig_files():
+    """Phase II is the rig's data (``joints.out_of_plane``), not a joint name in code."""
+    p = dataclasses.replace(get_profile("planar3"), out_of_plane=("planar_joint1",))
+    t = Traversal.build(p, _settings("x", frames=10))
+    assert [ph.index for ph in t.phases] == [(1, 2), (0, 1, 2)]
+    assert len(Traversal.build(get_profile("planar3"), _settings("x", frames=10)).phases) == 1
 
 
 def test_frame_state_is_deterministic_and_inside_the_box():

@@ -68,7 +68,7 @@ from keyservo.data.labels import (
     undetected_counts,
 )
 from keyservo.data.removal import NET_TARGET, Remover, apply_remover, load_remover, parse_removal
-from keyservo.data.traversal import OUT_OF_PLANE_JOINTS, Traversal, find_state
+from keyservo.data.traversal import Traversal, find_state
 
 BBOX_MODES = ("auto", "square", "tight")
 MASK_UNDETECTED = ("projected", "none")
@@ -221,7 +221,8 @@ class DatagenSettings:
     @property
     def tight_boxes(self) -> bool:
         if self.bbox == "auto":
-            return any(j in get_profile(self.profile).active for j in OUT_OF_PLANE_JOINTS)
+            profile = get_profile(self.profile)
+            return any(j in profile.active for j in profile.out_of_plane)
         return self.bbox == "tight"
 
 

@@ -6,8 +6,8 @@ Each swept joint ``j`` with range ``M_j = high_j − low_j`` (the profile's goal
 a grid that a boustrophedon (lawnmower) path walks one joint step at a time: the last joint in the
 chain sweeps fastest, and each digit reverses direction whenever the prefix of slower digits has an
 odd index, so consecutive nodes always differ by one step of one joint. Phase I sweeps the planar
-active joints (the others held at home); Phase II (profiles whose active joints include
-``panda_joint1``) sweeps joint 1 too. The N frames are spread evenly along each phase's path and
+active joints (the others held at home); Phase II (rigs with an active joint in ``joints.out_of_plane``,
+such as the Panda's joint 1) sweeps those too. The N frames are spread evenly along each phase's path and
 interpolated between nodes, then jittered by ``U(−jitter, jitter)·δ_j`` from
 ``default_rng([seed, i, attempt])``. A state that collides (self or floor) or puts any plate corner
 within ``margin_px`` of the image border is rejected and re-drawn at a path position moved by up
@@ -30,7 +30,6 @@ from keyservo.data.labels import plate_quads
 if TYPE_CHECKING:
     from keyservo.data.datagen import DatagenSettings
 
-OUT_OF_PLANE_JOINTS = ("panda_joint1",)   # swept in Phase II only
 MAX_ATTEMPTS = 200                        # candidate states tried per frame before giving up
 STEP_TOLERANCE = 1e-9                     # a range that is a whole number of steps up to rounding needs no extra step
 MIN_RETRY_STRIDE = 1.0                    # a retry moves along the path by at least one node per attempt
@@ -104,7 +103,7 @@ class Traversal:
 
     @classmethod
     def build(cls, profile: Profile, s: DatagenSettings) -> Traversal:
-        planar = tuple(j for j in profile.active if j not in OUT_OF_PLANE_JOINTS)
+        planar = tuple(j for j in profile.active if j not in profile.out_of_plane)
         if not planar:
             raise DatagenError(f"profile {profile.name} has no planar active joint to sweep in Phase I")
         phases = [Sweep.build(profile, planar, s.res, s.dt, s.v_max)]
