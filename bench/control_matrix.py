@@ -15,18 +15,21 @@ import subprocess
 import sys
 from pathlib import Path
 
+from common.profiles import get_profile
+
 COLUMNS = ("converged", "final_error_px", "final_truth_error_px", "final_joint_error_rad",
            "rise_s", "settling_s", "overshoot_pct", "ee_rise_s", "ee_settling_s", "ee_overshoot_pct", "frames")
 
 
 def run_one(profile: str, seed: int, detector: str, out_root: Path, duration: float, extra: list[str]) -> dict:
-    out = out_root / f"{profile}-s{seed}"
+    name = get_profile(profile).name           # a built-in name or a rig file's path
+    out = out_root / f"{name}-s{seed}"
     cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", profile, "--detector", detector, "--goal",
            "random", "--seed", str(seed), "--duration", str(duration), "--out", str(out), "--quiet",
            "--no-report", *extra]
     subprocess.run(cmd, check=True, capture_output=True)
     s = json.loads((out / "summary.json").read_text())
-    return {"profile": profile, "seed": seed, **{k: s.get(k) for k in COLUMNS[:4]}, **s["control"],
+    return {"profile": name, "seed": seed, **{k: s.get(k) for k in COLUMNS[:4]}, **s["control"],
             "frames": s["frames"]}
 
 
@@ -61,7 +64,7 @@ def main() -> int:
             r = run_one(p, seed, args.detector, args.out, args.duration, shlex.split(args.up_args))
             rows.append(r)
             print(f"| {p} | {seed} | " + " | ".join(fmt(r.get(c)) for c in COLUMNS) + " |", flush=True)
-    for p in args.profiles:
+    for p in (get_profile(p).name for p in args.profiles):
         sub = [r for r in rows if r["profile"] == p]
         med = {c: statistics.median([r[c] for r in sub if isinstance(r.get(c), (int, float))
                                      and not isinstance(r.get(c), bool)] or [float("nan")]) for c in COLUMNS[1:]}

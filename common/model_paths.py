@@ -32,12 +32,12 @@ MARKER_INPAINTER = "marker_inpainter.pt"
 
 
 def detector_name(profile: str) -> str:
-    """A profile's committed detector: ``<profile>/detector.pt``."""
+    """A rig's detector: ``<profile>/detector.pt``, ``profile`` being the rig's name (``Profile.name``)."""
     return f"{profile}/detector.pt"
 
 
 def occluded_detector_name(profile: str) -> str:
-    """A profile's occlusion-trained detector (the ablation's): ``<profile>/detector_occluded.pt``."""
+    """A rig's occlusion-trained detector (the ablation's): ``<profile>/detector_occluded.pt``, by rig name."""
     return f"{profile}/detector_occluded.pt"
 
 

@@ -46,6 +46,13 @@ def test_robot_sim_passes_on_every_profile(rig_net, profile: str) -> None:
         assert want in checks, f"no row {want!r} in {checks}"
 
 
+def test_robot_sim_and_the_check_take_a_rig_files_path(rig_net, tiny_rig) -> None:
+    out, report = _run_against(rig_net, None, str(tiny_rig))
+    assert out.returncode == 0 and report["passed"] and report["profile"] == "tiny", _failed(report)
+    checks = [r["check"] for r in report["rows"]]
+    assert "follow planar_joint2" in checks and "follow planar_joint1" not in checks   # tiny drives joints 2, 3
+
+
 def test_a_driver_without_a_watchdog_fails_the_watchdog_rows(rig_net) -> None:
     out, report = _run_against(rig_net, "tests.drivers.no_watchdog", "planar3")
     failed = _failed(report)

@@ -152,6 +152,16 @@ def test_round_trip_markers_on(tmp_path):
         assert mask[int(round(ks[1])), int(round(ks[0]))] == fid + 1                # each centre in its own mask
 
 
+def test_datagen_takes_a_rig_files_path(tiny_rig, tmp_path):
+    out = tmp_path / "dg"
+    assert datagen.main(["--profile", str(tiny_rig), "--frames", "3", "--out", str(out), "--quiet"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["profile"] == "tiny" and meta["rig"] == str(tiny_rig) and meta["complete"]
+    assert meta["undetected"] == {str(k): 0 for k in range(5)}
+    q = np.array([label["q"] for label in _labels(out).values()])
+    assert (q[:, 0] == 0.3).all() and (q[:, 1:].std(axis=0) > 0).all()    # joint 1 held at home, 2 and 3 swept
+
+
 def test_resume_skips_done_frames_and_redoes_missing_ones_identically(tmp_path):
     out = tmp_path / "dg"
     first = run_datagen(_settings(out))

@@ -62,3 +62,14 @@ def test_inpaint_auto_runs_the_occlusion_trained_detector_where_one_ships(tmp_pa
     detect_args = dict(started)["detect"]
     assert detect_args[detect_args.index("--model") + 1] == str(auto.occlusion_model)
     assert detect_args[detect_args.index("--input") + 1] == "camera"
+
+
+def test_a_rig_files_path_reaches_every_child_absolute_and_names_the_run(tiny_rig, monkeypatch) -> None:
+    from keyservo.rig.up import UpSettings, camera_args
+
+    monkeypatch.chdir(tiny_rig.parent)
+    s = UpSettings(profile=tiny_rig.name)                  # relative to this folder
+    assert s.profile == str(tiny_rig)                      # what robot_sim, detect, track, servo and camera get
+    assert camera_args(s, 10.0)[:2] == ["--profile", str(tiny_rig)]
+    assert s.run_dir().name.endswith("-tiny") and s.run_dir().parent == tiny_rig.parent / "runs"
+    assert UpSettings(profile="planar3").profile == "planar3"

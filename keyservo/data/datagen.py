@@ -52,7 +52,7 @@ from common.dataset import (
     write_image,
     write_label,
 )
-from common.profiles import get_profile
+from common.profiles import PROFILES, get_profile
 from common.settings import parse_settings
 from keyservo.data.errors import DatagenError
 from keyservo.data.labels import (
@@ -354,7 +354,8 @@ def output_folders(s: DatagenSettings) -> list[str]:
 
 def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:
     """The meta.json fields that fix every frame's content; a resumed run must match them."""
-    return {"profile": s.profile, "frames": s.frames, "seed": s.seed, "markers": s.markers,
+    rig = {} if s.profile in PROFILES else {"rig": traversal.profile.source}    # a rig file: where it was
+    return {"profile": traversal.profile.name, **rig, "frames": s.frames, "seed": s.seed, "markers": s.markers,
             "mask_scale": s.mask_scale, "mask_undetected": s.mask_undetected if s.markers == "on" else None,
             "removal": s.removal if s.markers == "on" else "none",
             "traversal": {"res": s.res, "dt": s.dt, "v_max": s.v_max, "jitter": s.jitter,
@@ -464,7 +465,7 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
     scene = Scene(s.scene_settings(OCCLUDER_POOL if s.occlusion == "on" else 0))
     detector = ArucoBackend(len(traversal.profile.markers))
     drawn: tuple[int, dict[str, Any]] | None = None      # (group, summary) of the draw applied last
-    bar = tqdm(total=s.frames, desc=f"datagen {s.profile}", unit="frame", disable=s.quiet, file=sys.stderr)
+    bar = tqdm(total=s.frames, desc=f"datagen {traversal.profile.name}", unit="frame", disable=s.quiet, file=sys.stderr)
     try:
         for i in range(s.frames):
             if _frame_done(out, frame_id(i), folders):
@@ -525,7 +526,7 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
 
 
 def format_summary(s: DatagenSettings, summary: dict[str, Any]) -> str:
-    lines = [f"keyservo datagen: {s.profile} markers={s.markers} -> {s.out}",
+    lines = [f"keyservo datagen: {get_profile(s.profile).name} markers={s.markers} -> {s.out}",
              f"frames: {summary['written']} written, {summary['skipped']} skipped "
              f"({summary['frames_total']}/{s.frames} on disk)"
              + (f", {summary['s_per_frame']:.3f} s/frame" if summary["s_per_frame"] else "")]

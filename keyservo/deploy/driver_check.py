@@ -414,10 +414,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     passed = all(r.passed for r in rows)
     if args.json:
-        print(json.dumps({"profile": settings.profile, "rig": options.rig, "passed": passed,
+        print(json.dumps({"profile": get_profile(settings.profile).name, "rig": options.rig, "passed": passed,
                           "rows": [dataclasses.asdict(r) for r in rows], "settings": dataclasses.asdict(settings)},
                          indent=2))
     else:
         where = ", ".join(options.zenoh.connect) or "the local network"
-        print(format_table(rows, f"{prog}: {settings.profile} on rig {options.rig} via {where}"))
+        print(format_table(rows, f"{prog}: {get_profile(settings.profile).name} on rig {options.rig} via {where}"))
     return 0 if passed else 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,10 +33,11 @@ class DefaultModel:
     used_by: str = ""
 
 
-def default_models() -> tuple[DefaultModel, ...]:
-    """The table: each profile's detector, the occlusion-trained detector and both inpainters."""
+def default_models(profiles: Iterable[str] = tuple(PROFILES)) -> tuple[DefaultModel, ...]:
+    """The table: each profile's detector (``profiles``: rig names; the built-ins unless given), the
+    occlusion-trained detector and both inpainters."""
     detectors = tuple(DefaultModel("detector", mp.detector_name(p), p, "--model", f"detect --backend learned "
-                                   f"--profile {p}") for p in PROFILES)
+                                   f"--profile {p}") for p in profiles)
     return (*detectors,
             DefaultModel("occlusion-trained detector", mp.occluded_detector_name(OCCLUSION_PROFILE), OCCLUSION_PROFILE,
                          "--occlusion-model", "keyservo ablation"),
@@ -62,9 +64,7 @@ class ModelsSettings:
 def survey(s: ModelsSettings) -> list[dict[str, Any]]:
     """One row per default weights file: where it was found (path, source, size) or where it was looked for."""
     rows = []
-    for m in default_models():
-        if s.profile and m.what == "detector" and m.profile != s.profile:
-            continue
+    for m in default_models((get_profile(s.profile).name,) if s.profile else tuple(PROFILES)):
         explicit = (s.model if m.what == "detector" else s.inpainter if m.what == "occlusion inpainter" else "")
         loc = mp.locate(m.name, explicit or None, flag=m.flag)
         rows.append({"what": m.what, "profile": m.profile, "name": m.name, "found": loc.found, "source": loc.source,

@@ -63,7 +63,7 @@ class AblationSettings:
     camera_offset: str = field(default="", metadata={"help": "DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved"})
     frames: int = field(default=90, metadata={"help": "frames per sequence"})
     rate_hz: float = field(default=10.0, metadata={"help": "frame rate (the filters' dt = 1 / rate)"})
-    out: str = field(default="", metadata={"help": "output folder (default runs/ablation-<profile>-<UTC stamp>)"})
+    out: str = field(default="", metadata={"help": "output folder (default runs/ablation-<rig name>-<UTC stamp>)"})
     # the defaults are found as `keyservo models` lists them: $KEYSERVO_MODELS, then the installed weights
     model: str = field(default="", metadata={"help": "clean detector (default <profile>/detector.pt)"})
     occlusion_model: str = field(default="", metadata={
@@ -100,7 +100,8 @@ class AblationSettings:
     def out_dir(self) -> Path:
         if self.out:
             return Path(self.out)
-        return Path("runs") / f"ablation-{self.profile}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        return Path("runs") / f"ablation-{get_profile(self.profile).name}-{stamp}"
 
 
 # --------------------------------------------------------------------------------------------- sequences
@@ -130,7 +131,7 @@ def record_sequence(s: AblationSettings, k: int, folder: Path) -> dict[str, Any]
 
     folder.mkdir(parents=True, exist_ok=True)
     occluder = s.occluder_of(k)
-    meta = {"profile": s.profile, "sequence": str(k), "seed": str(s.seed), "occluder": occluder,
+    meta = {"profile": get_profile(s.profile).name, "sequence": str(k), "seed": str(s.seed), "occluder": occluder,
             "background": s.background, "camera_offset": s.camera_offset, "rate_hz": str(s.rate_hz)}
     topic = {name: keys.key(keys.DEFAULT_RIG, name) for name in (keys.CAMERA_IMAGE, keys.CAMERA_TRUTH)}
     hidden = []
@@ -187,9 +188,10 @@ def build_stages(s: AblationSettings) -> Stages:
     from services.inpaint.stage import InpaintSettings, InpaintStage
 
     # every weights file through common.model_paths (the flag, then $KEYSERVO_MODELS, then the package)
-    model = resolve(detector_name(s.profile), s.model or None, what="detector model", flag="--model",
+    name = get_profile(s.profile).name
+    model = resolve(detector_name(name), s.model or None, what="detector model", flag="--model",
                     train="keyservo train detector --data DIR")
-    occ_model = resolve(occluded_detector_name(s.profile), s.occlusion_model or None,
+    occ_model = resolve(occluded_detector_name(name), s.occlusion_model or None,
                         what="occlusion-trained detector", flag="--occlusion-model",
                         train="keyservo train detector --data DIR --variant occluded --out PATH")
     inpainter = resolve(OCCLUSION_INPAINTER, s.inpainter or None, what="occlusion inpainter", flag="--inpainter",
@@ -275,14 +277,15 @@ def _run_ablation(s: AblationSettings) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     stages = build_stages(s)
     outputs, truths, sequences = [], [], []
+    name = get_profile(s.profile).name
     t0 = time.perf_counter()
-    for k in tqdm(range(s.sequences), desc=f"ablation {s.profile}", unit="seq", disable=s.quiet, file=sys.stderr):
+    for k in tqdm(range(s.sequences), desc=f"ablation {name}", unit="seq", disable=s.quiet, file=sys.stderr):
         folder = out_dir / f"seq{k}"
         info = record_sequence(s, k, folder)
         frames, truth = read_sequence(folder / "occluded.mcap")
         clean_frames, _ = read_sequence(folder / "clean.mcap")
         out = run_pipelines(stages, s.profile, frames, clean_frames)
-        write_outputs(folder, out, truth, {"profile": s.profile, "sequence": str(k), "occluder": info["occluder"]})
+        write_outputs(folder, out, truth, {"profile": name, "sequence": str(k), "occluder": info["occluder"]})
         outputs.append(out)
         truths.append(truth)
         sequences.append(info)

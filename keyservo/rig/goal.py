@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.timeout_s > 0:
             raise ValueError("--timeout-s must be a positive number of seconds")
         image = image_goal(args.image) if args.image else None
-        scene_settings = SceneSettings(profile=profile.name, markers=args.detector == "aruco",
+        scene_settings = SceneSettings(profile=profile.ref, markers=args.detector == "aruco",
                                        background=args.background, camera_offset=args.camera_offset,
                                        seed=args.scene_seed)
         zsettings = settings_from_args(args, identity="operator")

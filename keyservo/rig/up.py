@@ -76,7 +76,7 @@ class UpSettings:
     seed: int = 1
     goal: str = "random"          # "random" or a path to a goal image
     duration: float = 60.0
-    out: str = ""                 # the run directory itself; default runs/<UTC stamp>-<profile>
+    out: str = ""                 # the run directory itself; default runs/<UTC stamp>-<rig name>
     listen: str = "tcp/127.0.0.1:7447"
     rig: str = keys.DEFAULT_RIG
     camera_hz: float = 10.0
@@ -92,7 +92,7 @@ class UpSettings:
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)
+        self.profile = get_profile(self.profile).ref      # a rig file's path means the same to every child
         if self.detector not in BACKENDS:
             raise ValueError(f"--detector {self.detector!r}: choose one of {', '.join(BACKENDS)}")
         if self.inpaint not in INPAINT_MODES:
@@ -146,7 +146,7 @@ class UpSettings:
             return None
         from common.model_paths import locate, occluded_detector_name
 
-        return locate(occluded_detector_name(self.profile)).path
+        return locate(occluded_detector_name(get_profile(self.profile).name)).path
 
     @property
     def inpaint_mode(self) -> str:
@@ -182,7 +182,7 @@ class UpSettings:
         if self.out:
             return Path(os.path.abspath(self.out))
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        return Path(os.path.abspath(Path("runs") / f"{stamp}-{self.profile}"))
+        return Path(os.path.abspath(Path("runs") / f"{stamp}-{get_profile(self.profile).name}"))
 
 
 @dataclass
@@ -228,7 +228,7 @@ def find_goal(client: GoalClient, s: UpSettings, picture: Goal | None = None) ->
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
-    meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode,
+    meta = {"profile": profile.name, "detector": s.detector, "inpaint": s.inpaint_mode,
             "detector_model": "occlusion-trained" if s.occlusion_model is not None else
             ("given" if s.model else "default"), "track": s.track,
             "background": s.background, "camera_offset": json.dumps(list(parse_camera_offset(s.camera_offset))),

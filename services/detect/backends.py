@@ -9,6 +9,7 @@ from typing import Protocol
 import numpy as np
 
 from common.model_paths import detector_name, resolve
+from common.profiles import get_profile
 
 
 @dataclass
@@ -37,10 +38,12 @@ TRAIN_HINT = "keyservo train detector --data DIR"
 
 
 def model_path(profile: str, model: str = "") -> Path:
-    """The detector weights to load: ``model`` when given, else ``<profile>/detector.pt`` from
+    """The detector weights to load: ``model`` when given, else ``<rig name>/detector.pt`` from
     ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
-    :class:`~common.model_paths.ModelNotFoundError` naming where it looked."""
-    return resolve(detector_name(profile), model or None, what="detector model", flag="--model", train=TRAIN_HINT)
+    :class:`~common.model_paths.ModelNotFoundError` naming where it looked. ``profile``: a built-in
+    name or a rig file's path."""
+    name = detector_name(get_profile(profile).name)
+    return resolve(name, model or None, what="detector model", flag="--model", train=TRAIN_HINT)
 
 
 def default_model_path(profile: str) -> Path:

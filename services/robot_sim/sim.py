@@ -85,7 +85,7 @@ class ArmSim:
         self.profile = profile = get_profile(profile) if isinstance(profile, str) else profile
         self.settings = s = settings or SimSettings()
         self.qdot_max = float(s.qdot_max if s.qdot_max is not None else profile.qdot_max)
-        spec = build_spec(SceneSettings(profile=profile.name, markers=False))
+        spec = build_spec(SceneSettings(profile=profile.ref, markers=False))
         spec.option.timestep = 1.0 / s.physics_hz
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
         lo, hi = [], []
