@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import sys
+import tomllib
 import types
 
 import cv2
@@ -17,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from common.dataset import load_dataset  # noqa: E402
 from common.profiles import get_profile  # noqa: E402
+from common.rig_toml import dumps  # noqa: E402
 from keyservo.data import datagen  # noqa: E402
 from keyservo.data.datagen import DatagenError, DatagenSettings, run_datagen  # noqa: E402
 from keyservo.data.labels import (  # noqa: E402
@@ -160,6 +162,15 @@ def test_datagen_takes_a_rig_files_path(tiny_rig, tmp_path):
     assert meta["undetected"] == {str(k): 0 for k in range(5)}
     q = np.array([label["q"] for label in _labels(out).values()])
     assert (q[:, 0] == 0.3).all() and (q[:, 1:].std(axis=0) > 0).all()    # joint 1 held at home, 2 and 3 swept
+
+
+def test_images_take_the_rig_cameras_size_unless_told(tiny_rig):
+    doc = tomllib.loads(tiny_rig.read_text())
+    doc["camera"].update(width=200, height=150)
+    tiny_rig.write_text(dumps(doc))
+    s = _settings("x", profile=str(tiny_rig))
+    assert (s.width, s.height) == (200, 150) and (s.scene_settings().width, s.scene_settings().height) == (200, 150)
+    assert (_settings("x", profile=str(tiny_rig), width=64).width, _settings("x").width) == (64, 480)
 
 
 def test_resume_skips_done_frames_and_redoes_missing_ones_identically(tmp_path):

@@ -128,12 +128,14 @@ class DatagenSettings:
     material_jitter: str = field(default="off", metadata={"help": "on: a random arm tint and specularity per draw"})
     scene_every: int = field(default=1, metadata={"help": "frames per random scene draw (room, jitters)"})
     occluder: str = field(default="none", metadata={"help": "none|small|large|moving (static scene occluders)"})
-    width: int = 480
-    height: int = 480
+    width: int | None = field(default=None, metadata={"help": "image width, px (default: the rig camera's)"})
+    height: int | None = field(default=None, metadata={"help": "image height, px (default: the rig camera's)"})
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)   # ProfileError names the valid ones
+        camera = get_profile(self.profile).camera   # ProfileError names the valid ones
+        self.width = camera.width if self.width is None else self.width
+        self.height = camera.height if self.height is None else self.height
         if not self.out:
             raise DatagenError("--out DIR is required (the dataset folder to write or resume)")
         if not 1 <= self.frames <= MAX_FRAMES:
