@@ -15,8 +15,10 @@ A rig file::
     [arm]
     mjcf = "planar3.xml"             # relative to the rig file; pkg:PACKAGE/PATH is PATH in an installed package
     base = "world"                   # the body the arm is mounted on
-    rename = {}                      # MJCF joint and body name prefix -> the name on the wire (and in this file)
-    decimate = []                    # mesh files (globs) the renderer may thin (SceneSettings.mesh_reduction)
+    rename = {}                      # MJCF joint and body name prefix -> the name on the wire and in this file
+                                     # (the first prefix that matches applies)
+    decimate = []                    # binary-STL mesh files, as the MJCF names them (globs), that the renderer
+                                     # may thin (SceneSettings.mesh_reduction)
 
     [joints]
     reported = [...]                 # what robot/state carries, chain order
