@@ -52,7 +52,7 @@ from common.dataset import (
     write_image,
     write_label,
 )
-from common.profiles import get_profile
+from common.profiles import PROFILES, get_profile
 from common.settings import parse_settings
 from keyservo.data.errors import DatagenError
 from keyservo.data.labels import (
@@ -68,7 +68,7 @@ from keyservo.data.labels import (
     undetected_counts,
 )
 from keyservo.data.removal import NET_TARGET, Remover, apply_remover, load_remover, parse_removal
-from keyservo.data.traversal import OUT_OF_PLANE_JOINTS, Traversal, find_state
+from keyservo.data.traversal import Traversal, find_state
 
 BBOX_MODES = ("auto", "square", "tight")
 MASK_UNDETECTED = ("projected", "none")
@@ -128,12 +128,14 @@ class DatagenSettings:
     material_jitter: str = field(default="off", metadata={"help": "on: a random arm tint and specularity per draw"})
     scene_every: int = field(default=1, metadata={"help": "frames per random scene draw (room, jitters)"})
     occluder: str = field(default="none", metadata={"help": "none|small|large|moving (static scene occluders)"})
-    width: int = 480
-    height: int = 480
+    width: int | None = field(default=None, metadata={"help": "image width, px (default: the rig camera's)"})
+    height: int | None = field(default=None, metadata={"help": "image height, px (default: the rig camera's)"})
     quiet: bool = field(default=False, metadata={"help": "no progress bar"})
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)   # ProfileError names the valid ones
+        camera = get_profile(self.profile).camera   # ProfileError names the valid ones
+        self.width = camera.width if self.width is None else self.width
+        self.height = camera.height if self.height is None else self.height
         if not self.out:
             raise DatagenError("--out DIR is required (the dataset folder to write or resume)")
         if not 1 <= self.frames <= MAX_FRAMES:
@@ -221,7 +223,8 @@ class DatagenSettings:
     @property
     def tight_boxes(self) -> bool:
         if self.bbox == "auto":
-            return any(j in get_profile(self.profile).active for j in OUT_OF_PLANE_JOINTS)
+            profile = get_profile(self.profile)
+            return any(j in profile.active for j in profile.out_of_plane)
         return self.bbox == "tight"
 
 
@@ -353,7 +356,8 @@ def output_folders(s: DatagenSettings) -> list[str]:
 
 def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:
     """The meta.json fields that fix every frame's content; a resumed run must match them."""
-    return {"profile": s.profile, "frames": s.frames, "seed": s.seed, "markers": s.markers,
+    rig = {} if s.profile in PROFILES else {"rig": traversal.profile.source}    # a rig file: where it was
+    return {"profile": traversal.profile.name, **rig, "frames": s.frames, "seed": s.seed, "markers": s.markers,
             "mask_scale": s.mask_scale, "mask_undetected": s.mask_undetected if s.markers == "on" else None,
             "removal": s.removal if s.markers == "on" else "none",
             "traversal": {"res": s.res, "dt": s.dt, "v_max": s.v_max, "jitter": s.jitter,
@@ -463,7 +467,7 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
     scene = Scene(s.scene_settings(OCCLUDER_POOL if s.occlusion == "on" else 0))
     detector = ArucoBackend(len(traversal.profile.markers))
     drawn: tuple[int, dict[str, Any]] | None = None      # (group, summary) of the draw applied last
-    bar = tqdm(total=s.frames, desc=f"datagen {s.profile}", unit="frame", disable=s.quiet, file=sys.stderr)
+    bar = tqdm(total=s.frames, desc=f"datagen {traversal.profile.name}", unit="frame", disable=s.quiet, file=sys.stderr)
     try:
         for i in range(s.frames):
             if _frame_done(out, frame_id(i), folders):
@@ -524,7 +528,7 @@ def run_datagen(s: DatagenSettings) -> dict[str, Any]:
 
 
 def format_summary(s: DatagenSettings, summary: dict[str, Any]) -> str:
-    lines = [f"keyservo datagen: {s.profile} markers={s.markers} -> {s.out}",
+    lines = [f"keyservo datagen: {get_profile(s.profile).name} markers={s.markers} -> {s.out}",
              f"frames: {summary['written']} written, {summary['skipped']} skipped "
              f"({summary['frames_total']}/{s.frames} on disk)"
              + (f", {summary['s_per_frame']:.3f} s/frame" if summary["s_per_frame"] else "")]
