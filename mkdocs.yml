@@ -65,6 +65,7 @@ nav:
   - Concepts:
       - Architecture: architecture.md
       - Wire protocol: protocol.md
+      - Rig files: rig-files.md
       - Servo and tracker: servo-and-tracker.md
   - Guides:
       - Running across machines: across-machines.md

@@ -1,4 +1,4 @@
-"""Rig profiles: the table in docs/architecture.md ("Rigs and profiles"), the built-in rig files, the loader's
+"""Rig profiles: the built-in rigs of docs/rig-files.md, the built-in rig files, the loader's
 one-line errors, round trips."""
 
 from __future__ import annotations
