@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from common.profiles import get_profile
+from common.zenoh_session import free_port, loopback
 
 COLUMNS = ("converged", "final_error_px", "final_truth_error_px", "final_joint_error_rad",
            "rise_s", "settling_s", "overshoot_pct", "ee_rise_s", "ee_settling_s", "ee_overshoot_pct", "frames")
@@ -27,10 +28,14 @@ COLUMNS = ("converged", "final_error_px", "final_truth_error_px", "final_joint_e
 def run_one(profile: str, seed: int, detector: str, out_root: Path, duration: float, extra: list[str]) -> dict:
     name = get_profile(profile).name           # a built-in name or a rig file's path
     out = out_root / f"{name}-s{seed}"
+    # a free port of its own, not up's default 7447, so that the matrix runs beside another rig on this host
     cmd = [sys.executable, "-m", "keyservo.cli", "up", "--profile", profile, "--detector", detector, "--goal",
            "random", "--seed", str(seed), "--duration", str(duration), "--out", str(out), "--quiet",
-           "--no-report", *extra]
-    subprocess.run(cmd, check=True, capture_output=True)
+           "--no-report", "--listen", loopback(free_port()), *extra]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"control_matrix: `keyservo up` for {profile} seed {seed} exited {done.returncode}: "
+                         f"{done.stderr.strip().splitlines()[-1] if done.stderr.strip() else 'no message'}")
     s = json.loads((out / "summary.json").read_text())
     return {"profile": name, "seed": seed, **{k: s.get(k) for k in COLUMNS[:4]}, **s["control"],
             "frames": s["frames"]}
