@@ -56,6 +56,13 @@ def camera_restarted(seq: int, last_seq: int, capture_ns: int | None = None,
     return capture_ns is not None and last_capture_ns is not None and capture_ns > last_capture_ns
 
 
+def source_time_ns(m: Message, log_ns: int) -> int:
+    """A message's capture stamp, else its earliest stamp, else ``log_ns`` (its recording time)."""
+    if "capture" in m.stamps:
+        return int(m.stamps["capture"])
+    return int(min(m.stamps.values())) if m.stamps else int(log_ns)
+
+
 def encode_array(a: np.ndarray) -> dict[str, Any]:
     a = np.ascontiguousarray(a)
     if a.dtype.name not in _ALLOWED_DTYPES:

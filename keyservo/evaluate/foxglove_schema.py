@@ -23,6 +23,7 @@ from foxglove import messages as fm
 
 from common import keys
 from common import messages as msg
+from common.messages import source_time_ns
 from keyservo.evaluate.score import reported
 from keyservo.evaluate.video import DETECT_BGR, GOAL_BGR, TRACK_BGR, TRUTH_BGR
 
@@ -42,13 +43,6 @@ def kind_of(stream: str) -> str:
 
 def topic_of(rig: str, stream: str) -> str:
     return f"/{keys.key(rig, stream)}"
-
-
-def source_time_ns(m: msg.Message, log_ns: int) -> int:
-    """A message's capture stamp, else its earliest stamp, else its recording time."""
-    if "capture" in m.stamps:
-        return int(m.stamps["capture"])
-    return int(min(m.stamps.values())) if m.stamps else int(log_ns)
 
 
 def timestamp(ns: int) -> fm.Timestamp:
