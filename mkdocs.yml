@@ -71,6 +71,7 @@ nav:
       - Running across machines: across-machines.md
       - Secure mode: secure.md
       - Real hardware: hardware.md
+      - ROS 2 bags: ros2.md
       - Scenes and datasets: scenes-datasets.md
       - Training and models: training-models.md
       - Occlusion: occlusion.md

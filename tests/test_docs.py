@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from common.zenoh_session import free_port
 from keyservo.evaluate import results
 from keyservo.rig.pipeline import REPO_ROOT
 
@@ -45,7 +46,8 @@ def test_the_docs_have_runnable_blocks():
 @pytest.mark.parametrize("where, block", runnable_blocks(), ids=[w for w, _ in runnable_blocks()])
 def test_runnable_block_runs_as_written(where, block, tmp_path):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "PORT": str(free_port())}      # a block that listens takes $PORT, its written default otherwise
     t0 = time.monotonic()
     proc = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=tmp_path, env=env, capture_output=True,
                           text=True, timeout=BLOCK_S)
