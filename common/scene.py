@@ -163,10 +163,39 @@ def arm_spec(profile: Profile) -> mujoco.MjSpec:
     one_dof = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
     joints = {j.name: _joint_range(spec, j) for j in spec.joints if j.type in one_dof}
     check_model(profile, Path(profile.arm.mjcf).name, joints, {b.name for b in spec.bodies})
+    removed = {j.name for j in spec.joints if j.name not in profile.joints}
     for joint in list(spec.joints):
-        if joint.name not in profile.joints:
+        if joint.name in removed:
             spec.delete(joint)
+    _drop_model_drives(spec, removed)
+    _draw_visual_geoms(spec)
     return spec
+
+
+def _drop_model_drives(spec: mujoco.MjSpec, removed: set[str]) -> None:
+    """Remove what the arm's own MJCF adds around its joints that the scene does not use: every actuator and
+    sensor (robot_sim drives the joints itself), keyframe (their qpos no longer fits) and tendon, and the joint
+    and tendon equalities (a joint equality is kept when both its joints are)."""
+    for element in (*spec.actuators, *spec.sensors, *spec.keys, *spec.tendons):
+        spec.delete(element)
+    for eq in list(spec.equalities):
+        if eq.type == mujoco.mjtEq.mjEQ_TENDON or (eq.type == mujoco.mjtEq.mjEQ_JOINT and
+                                                    {eq.name1, eq.name2} & removed):
+            spec.delete(eq)
+
+
+def _draw_visual_geoms(spec: mujoco.MjSpec) -> None:
+    """Put the arm's geoms in the scene's groups, whichever groups its MJCF used: on a body that has visual-only
+    geoms (contype = conaffinity = 0) those are drawn (``ARM_VISUAL_GROUP``) and its colliding geoms are
+    collision-only (``COLLISION_GROUP``, never drawn); a body without visual-only geoms keeps its groups (its
+    colliding geoms are what it looks like)."""
+    for body in spec.bodies:
+        geoms = list(body.geoms)
+        visual = [g for g in geoms if g.contype == 0 and g.conaffinity == 0]
+        if not visual:
+            continue
+        for g in geoms:
+            g.group = ARM_VISUAL_GROUP if (g.contype == 0 and g.conaffinity == 0) else COLLISION_GROUP
 
 
 def read_mjcf(ref: str, where: str) -> mujoco.MjSpec:
@@ -222,9 +251,49 @@ def read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return verts, faces.reshape(-1, 3).astype(np.int32)
 
 
+def read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) float32 and faces (F, 3) int32 of a Wavefront OBJ (every object in it; polygons as fans of
+    triangles, as MuJoCo reads them), shared vertices merged."""
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            if line.startswith("v "):
+                verts.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("f "):
+                idx = [int(t.split("/")[0]) for t in line.split()[1:]]
+                idx = [i - 1 if i > 0 else len(verts) + i for i in idx]
+                faces.extend([idx[0], idx[k], idx[k + 1]] for k in range(1, len(idx) - 1))
+    v = np.asarray(verts, np.float32).reshape(-1, 3)
+    fc = np.asarray(faces, np.int64).reshape(-1, 3)
+    merged, inverse = np.unique(v, axis=0, return_inverse=True)
+    return merged, inverse.ravel()[fc].astype(np.int32)
+
+
+def is_binary_stl(path: Path) -> bool:
+    """Whether ``path`` is a binary STL (its size is 84 bytes plus 50 a triangle)."""
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(84)
+    except OSError:
+        return False
+    return len(head) == 84 and size == 84 + 50 * int(np.frombuffer(head, np.uint32, count=1, offset=80)[0])
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of a binary STL (:func:`read_stl`) or an OBJ (:func:`read_obj`) mesh file."""
+    if path.suffix.lower() == ".obj":
+        return read_obj(path)
+    if is_binary_stl(path):
+        return read_stl(path)
+    raise SceneError(f"mesh {path}: only binary STL and OBJ meshes can be decimated; "
+                     "leave it out of the rig's arm.decimate")
+
+
 def decimate_visual_meshes(spec: mujoco.MjSpec, reduction: float, patterns: tuple[str, ...]) -> None:
-    """Quadric-error decimation of the meshes whose file matches one of ``patterns`` (binary STL; the rig's
-    ``arm.decimate``), which only the renderer sees.
+    """Quadric-error decimation of the meshes whose file matches one of ``patterns`` (binary STL or OBJ;
+    the rig's ``arm.decimate``), which only the renderer sees.
 
     The Panda's visual STLs have 136k triangles; software rasterisation (EGL on a CPU) spends
     ~19 ms a 480x480 frame on them. Removing 80 % of the triangles renders in ~6 ms with a mean
@@ -236,7 +305,7 @@ def decimate_visual_meshes(spec: mujoco.MjSpec, reduction: float, patterns: tupl
     for mesh in spec.meshes:
         if not any(fnmatch(mesh.file, p) for p in patterns):
             continue
-        verts, faces = read_stl(root / mesh.file)
+        verts, faces = read_mesh(root / mesh.file)
         verts, faces = fast_simplification.simplify(verts, faces, target_reduction=reduction)
         mesh.file = ""
         mesh.uservert = verts.astype(np.float64).ravel().tolist()
