@@ -296,8 +296,13 @@ def arm_add(s: ArmAddSettings) -> Path:
                 trial = {a: keypoints.kappa(np.delete(views.jac, k, axis=3), chosen)[1]
                          for k, a in enumerate(active)}
                 weak = min(trial, key=trial.get)
+                if trial[weak] > 1e6:    # rank-deficient whichever goes: the last joint that no keypoint sees
+                    cols = np.median(np.linalg.norm(views.jac[:, chosen], axis=(1, 2)), axis=0)
+                    blind = [k for k in range(len(active)) if cols[k] <= 1e-3 * cols.max()]
+                    weak = active[blind[-1] if blind else int(np.argmin(cols))]
                 say(f"  {weak}: held at home; with it the keypoints' image Jacobian has a median condition number of "
-                    f"{cond:.0f} over the goal box (over {keypoints.KAPPA_MAX:g}), without it {trial[weak]:.0f}")
+                    f"{min(cond, 1e9):.3g} over the goal box (over {keypoints.KAPPA_MAX:g}), without it "
+                    f"{min(trial[weak], 1e9):.3g}")
                 active = tuple(a for a in active if a != weak)
                 idx = [chain.joints.index(a) for a in active]
                 moving = bench.moved_by(active)
@@ -307,7 +312,7 @@ def arm_add(s: ArmAddSettings) -> Path:
                 continue
             chosen_c = [cands[i] for i in chosen]
 
-            def box_ok(q: np.ndarray, chosen_c=chosen_c, dof=dof) -> bool:
+            def box_ok(q: np.ndarray, chosen_c=chosen_c, dof=dof, size=size) -> bool:
                 if not goalbox.free(scene, q):
                     return False
                 return bool(keypoints.look(scene, chosen_c, dof, size)[0].all())
