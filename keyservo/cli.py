@@ -33,6 +33,7 @@ COMMANDS = {
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
     "figures": "figures readme | show NAME: the docs' figures from bench/results (the README's results table)",
+    "arm": "arm add NAME --mjcf FILE: a rig file for any MJCF arm; arm check RIG.toml: the rig in its scene",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -113,6 +114,15 @@ def _record(argv: list[str]) -> int:
     return 0
 
 
+def _arm(argv: list[str]) -> int:
+    """``keyservo arm add|train``: ``train`` (a new rig's detector) is not in this build yet."""
+    if argv and argv[0] == "train":
+        print("keyservo arm train: error: not yet in this version; make a rig's detector with keyservo datagen "
+              "--profile RIG.toml, then keyservo train detector", file=sys.stderr)
+        return 2
+    return _sub("arm", {"add": "keyservo.arm.add", "check": "keyservo.arm.check", "train": ""})(argv)
+
+
 def _module_main(module: str):
     return lambda argv: importlib.import_module(module).main(argv)
 
@@ -139,6 +149,7 @@ HANDLERS = {
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),
     "figures": _module_main("keyservo.evaluate.results"),
+    "arm": _arm,
 }
 
 
