@@ -9,9 +9,10 @@ What it does, in order (each step's rule is in its module):
 3. the home pose and a first goal box, free of contacts (:mod:`keyservo.arm.goalbox`);
 4. the camera, framed over that box (:mod:`keyservo.arm.camera`);
 5. keypoint candidates on the link surfaces facing the camera, their visibility over the box, and K of them
-   (:mod:`keyservo.arm.keypoints`); in 3D, a chain joint whose image-Jacobian column is below the largest
-   singular value over ``KAPPA_MAX`` can never be part of a well-conditioned Jacobian, so it is held at home
-   (reported, not active) and the keypoints are chosen again;
+   (:mod:`keyservo.arm.keypoints`); in 3D, while the chosen keypoints' image Jacobian has a median condition
+   number over ``KAPPA_MAX``, one joint is held at home (reported, not active) and the keypoints are chosen
+   again: the last joint that no keypoint sees, else the out-of-plane joint (an in-plane one when none is
+   left) whose removal lowers the condition number most;
 6. the goal box again, now with every keypoint visible, then the camera framed over it, and the visibility
    fractions measured with that camera (a keypoint under ``VIS_MIN`` is replaced);
 7. the plates (:mod:`keyservo.arm.plates`), the rig file (:func:`common.profiles.dump_rig`), read back with
@@ -293,8 +294,9 @@ def arm_add(s: ArmAddSettings) -> Path:
                 raise ArmError(f"{ref}: no keypoint candidate is visible in {keypoints.VIS_MIN:.0%} of the goal "
                                "box's poses; narrow --active or check the model")
             if not s.active and not s.planar and cond > keypoints.KAPPA_MAX and len(active) > 2:
+                pool = [a for a in active if a in out_of_plane] or list(active)   # out-of-plane joints first
                 trial = {a: keypoints.kappa(np.delete(views.jac, k, axis=3), chosen)[1]
-                         for k, a in enumerate(active)}
+                         for k, a in enumerate(active) if a in pool}
                 weak = min(trial, key=trial.get)
                 if trial[weak] > 1e6:    # rank-deficient whichever goes: the last joint that no keypoint sees
                     cols = np.median(np.linalg.norm(views.jac[:, chosen], axis=(1, 2)), axis=0)

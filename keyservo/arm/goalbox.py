@@ -3,12 +3,13 @@
 A pose is **free** when MuJoCo finds no contact in it (``mj_forward``, then ``data.ncon``: the arm against
 itself or the floor; MuJoCo leaves out a body's contacts with its parent and the bodies welded to it).
 
-Home (:func:`choose_home`): of ``HOME_SAMPLES`` poses drawn for the in-plane joints within ``HOME_SPAN`` of
-a quarter turn either side of the middle of each joint's range (of the reference pose when the range is
-wider than a half turn; less when the range is narrower), the other joints at the reference pose, the free one, with the end effector between ``REACH`` (a half and 0.85) of the chain's length from the
-first in-plane joint (bent, neither folded nor stretched), whose chain is best conditioned in the
-image plane: the largest ratio of smallest to largest singular value of the Jacobian of the chain's body
-origins and centres of mass, projected on the plane the camera sees.
+Home (:func:`choose_home`): ``HOME_SAMPLES`` poses are drawn for the in-plane joints, each within ``HOME_SPAN``
+of a quarter turn either side of the middle of its range (of the reference pose when the range is wider than
+a half turn; within the range when it is narrower), the other joints at the reference pose. Home is the free
+one, with the end effector between ``REACH`` (a half and 0.85) of the chain's length from the first in-plane
+joint (bent, neither folded nor stretched), whose chain is best conditioned in the image plane: the largest
+ratio of smallest to largest singular value of the Jacobian of the chain's body origins and centres of mass,
+projected on the plane the camera sees.
 
 Goal box (:func:`fit_box`): centred on home, each active joint's half-width starts at
 ``min(HALF_MAX, HALF_SHARE x its range)`` and stays ``EDGE`` inside the range; each joint alone is then walked
