@@ -66,6 +66,7 @@ nav:
       - Architecture: architecture.md
       - Wire protocol: protocol.md
       - Rig files: rig-files.md
+      - Your own arm: your-own-arm.md
       - Servo and tracker: servo-and-tracker.md
   - Guides:
       - Running across machines: across-machines.md

@@ -17,8 +17,8 @@ A rig file::
     base = "world"                   # the body the arm is mounted on
     rename = {}                      # MJCF joint and body name prefix -> the name on the wire and in this file
                                      # (the first prefix that matches applies)
-    decimate = []                    # binary-STL mesh files, as the MJCF names them (globs), that the renderer
-                                     # may thin (SceneSettings.mesh_reduction)
+    decimate = []                    # binary-STL or OBJ mesh files, as the MJCF names them (globs), that the
+                                     # renderer may thin (SceneSettings.mesh_reduction)
 
     [joints]
     reported = [...]                 # what robot/state carries, chain order
