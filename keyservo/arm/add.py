@@ -302,6 +302,7 @@ def arm_add(s: ArmAddSettings) -> Path:
                     cols = np.median(np.linalg.norm(views.jac[:, chosen], axis=(1, 2)), axis=0)
                     blind = [k for k in range(len(active)) if cols[k] <= 1e-3 * cols.max()]
                     weak = active[blind[-1] if blind else int(np.argmin(cols))]
+                    trial[weak] = keypoints.kappa(np.delete(views.jac, active.index(weak), axis=3), chosen)[1]
                 say(f"  {weak}: held at home; with it the keypoints' image Jacobian has a median condition number of "
                     f"{min(cond, 1e9):.3g} over the goal box (over {keypoints.KAPPA_MAX:g}), without it "
                     f"{min(trial[weak], 1e9):.3g}")
