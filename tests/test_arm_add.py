@@ -121,6 +121,22 @@ def test_3d_rig_drives_the_out_of_plane_joint_or_says_why(tmp_path: Path) -> Non
     assert set(p.active) >= {"lift", "elbow"}
 
 
+def test_3d_joint_no_keypoint_sees_is_held(tmp_path: Path) -> None:
+    # the fingers replaced by a last joint whose link is a small sphere: no plate fits on it, so no keypoint
+    # sees that joint
+    # a last joint whose link is a small sphere: no plate fits on it, so no keypoint sees that joint
+    flange = ('<body name="flange" pos="0 0 0.06"><joint name="flange_joint" axis="0 1 0" range="-1 1"/>'
+              '<geom type="sphere" size="0.004" rgba=".2 .2 .2 1"/></body>')
+    start, end = TINY.index('<body name="finger_l"'), TINY.index("</body>\n            </body>\n          </body>")
+    text = (TINY[:start] + flange + "\n" + TINY[end + len("</body>\n"):]).replace(
+        '<position joint="finger_l_joint"/>', "")
+    out = _cli("arm", "add", "flange", "--mjcf", str(_write(tmp_path, text)), "--out", str(tmp_path / "rig"))
+    assert out.returncode == 0, out.stderr
+    assert "flange_joint: held at home" in out.stdout
+    p = get_profile(str(tmp_path / "rig" / "flange.toml"))
+    assert "flange_joint" in p.joints and "flange_joint" not in p.active
+
+
 def test_active_override_and_its_refusal(tmp_path: Path) -> None:
     mjcf = _write(tmp_path, TINY)
     out = _cli("arm", "add", "t", "--mjcf", str(mjcf), "--out", str(tmp_path / "a"), "--active", "lift", "nope")
