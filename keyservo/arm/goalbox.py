@@ -12,7 +12,7 @@ ratio of smallest to largest singular value of the Jacobian of the chain's body 
 projected on the plane the camera sees.
 
 Goal box (:func:`fit_box`): centred on home, each active joint's half-width starts at
-``min(HALF_MAX, HALF_SHARE x its range)`` and stays ``EDGE`` inside the range; each joint alone is then walked
+``min(HALF_MAX, HALF_SHARE x its range)`` and stays ``EDGE`` (a tenth of a narrower range) inside the range; each joint alone is then walked
 outward from home in ``STEP`` steps until a pose fails the check (free and, once keypoints exist, every
 keypoint visible), and the box as a whole shrinks about home until at least ``PASS_MIN`` of ``n`` poses drawn
 in it pass.
@@ -95,8 +95,9 @@ def choose_home(scene, q_ref: np.ndarray, ranges: np.ndarray, plane_idx: list[in
 def start_box(home: np.ndarray, ranges: np.ndarray, idx: list[int]) -> tuple[np.ndarray, np.ndarray]:
     width = ranges[idx, 1] - ranges[idx, 0]
     half = np.minimum(HALF_MAX, HALF_SHARE * width)
-    lo = np.maximum(home[idx] - half, ranges[idx, 0] + EDGE)
-    hi = np.minimum(home[idx] + half, ranges[idx, 1] - EDGE)
+    edge = np.minimum(EDGE, 0.1 * width)
+    lo = np.maximum(home[idx] - half, ranges[idx, 0] + edge)
+    hi = np.minimum(home[idx] + half, ranges[idx, 1] - edge)
     return lo, hi
 
 
