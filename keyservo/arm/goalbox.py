@@ -12,10 +12,10 @@ ratio of smallest to largest singular value of the Jacobian of the chain's body 
 projected on the plane the camera sees.
 
 Goal box (:func:`fit_box`): centred on home, each active joint's half-width starts at
-``min(HALF_MAX, HALF_SHARE x its range)`` and stays ``EDGE`` (a tenth of a narrower range) inside the range; each joint alone is then walked
-outward from home in ``STEP`` steps until a pose fails the check (free and, once keypoints exist, every
-keypoint visible), and the box as a whole shrinks about home until at least ``PASS_MIN`` of ``n`` poses drawn
-in it pass.
+``min(HALF_MAX, HALF_SHARE x its range)`` and stays ``EDGE`` (a tenth of a narrower range) inside the range;
+each joint alone is then walked outward from home in ``STEP`` steps until a pose fails the check (free and,
+once keypoints exist, every keypoint visible), and the box as a whole shrinks about home until at least
+``PASS_MIN`` of ``n`` poses drawn in it pass.
 """
 
 from __future__ import annotations
