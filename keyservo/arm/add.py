@@ -250,7 +250,7 @@ def arm_add(s: ArmAddSettings) -> Path:
         if ratio < 0:
             raise ArmError(f"{ref}: no pose of the chain in {goalbox.HOME_SAMPLES} draws is free of contacts "
                            "(self or floor); check the model's collision geometry")
-        say(f"  home: {_fmt(chain.joints, home)} (the freest-conditioned open pose of the in-plane joints, "
+        say(f"  home: {_fmt(chain.joints, home)} (the best-conditioned open pose of the in-plane joints, "
             f"singular-value ratio {ratio:.2f})")
         idx = [chain.joints.index(j) for j in active]
         moving = bench.moved_by(active)

@@ -9,7 +9,7 @@ so that the plate clears its link. The keypoint is the centre of that front face
 the footprint's rays that meet the plate's own body.
 
 Plate side: ``PLATE_PX`` (32 px: 4 px a marker cell, 8 cells with the white ring, as the Panda profiles' plates
-appear) at the median home depth of the keypoints.
+appear) at the median depth of the arm's visual geometry at home.
 """
 
 from __future__ import annotations
