@@ -161,7 +161,7 @@ def arm_spec(profile: Profile) -> mujoco.MjSpec:
                 element.name = new + element.name.removeprefix(old)
                 break
     one_dof = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
-    joints = {j.name: _joint_range(spec, j) for j in spec.joints if j.type in one_dof}
+    joints = {j.name: joint_range(spec, j) for j in spec.joints if j.type in one_dof}
     check_model(profile, Path(profile.arm.mjcf).name, joints, {b.name for b in spec.bodies})
     removed = {j.name for j in spec.joints if j.name not in profile.joints}
     for joint in list(spec.joints):
@@ -231,7 +231,7 @@ def read_mjcf(ref: str, where: str) -> mujoco.MjSpec:
     return spec
 
 
-def _joint_range(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> tuple[float, float] | None:
+def joint_range(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> tuple[float, float] | None:
     """The joint's range when it is limited (``limited="auto"``: when it has one, under ``autolimits``)."""
     lo, hi = float(joint.range[0]), float(joint.range[1])
     auto = joint.limited == mujoco.mjtLimited.mjLIMITED_AUTO and spec.compiler.autolimits and lo < hi

@@ -137,6 +137,23 @@ def test_3d_joint_no_keypoint_sees_is_held(tmp_path: Path) -> None:
     assert "flange_joint" in p.joints and "flange_joint" not in p.active
 
 
+def test_unlimited_joint_gets_a_working_range_and_the_sim_takes_it(tmp_path: Path) -> None:
+    from services.robot_sim.sim import ArmSim
+
+    text = TINY.replace('<joint name="yaw" axis="0 0 1" range="-2 2"/>', '<joint name="yaw" axis="0 0 1"/>')
+    out = _cli("arm", "add", "free-yaw", "--mjcf", str(_write(tmp_path, text)), "--out", str(tmp_path / "rig"),
+               "--active", "yaw", "lift", "elbow")
+    assert out.returncode == 0, out.stderr
+    assert "yaw: not limited in the model; working range [-3.14, 3.14]" in out.stdout
+    p = get_profile(str(tmp_path / "rig" / "free-yaw.toml"))
+    assert p.active == ("yaw", "lift", "elbow")
+    sim = ArmSim(p)                                                   # an unlimited joint has no limit there
+    q0 = sim.q
+    sim.command(list(p.active), [0.2, 0.0, 0.0], 0.0)
+    sim.advance(0.5)
+    assert sim.q[0] - q0[0] > 0.02 and np.isfinite(sim.q).all()
+
+
 def test_active_override_and_its_refusal(tmp_path: Path) -> None:
     mjcf = _write(tmp_path, TINY)
     out = _cli("arm", "add", "t", "--mjcf", str(mjcf), "--out", str(tmp_path / "a"), "--active", "lift", "nope")

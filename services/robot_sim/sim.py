@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from common.profiles import Profile, get_profile
-from common.scene import SceneSettings, build_spec, joint_addresses
+from common.scene import SceneSettings, build_spec, joint_addresses, joint_range
 from common.settings import SettingsError
 
 
@@ -97,8 +97,9 @@ class ArmSim:
             joint.damping = joint.damping * 0.0   # a float before MuJoCo 4, a 3-vector since
             joint.frictionloss = 0.0
             joint.armature = s.armature
-            lo.append(joint.range[0] + s.limit_margin)
-            hi.append(joint.range[1] - s.limit_margin)
+            limits = joint_range(spec, joint)             # None: the model leaves the joint unlimited
+            lo.append(limits[0] + s.limit_margin if limits else -math.inf)
+            hi.append(limits[1] - s.limit_margin if limits else math.inf)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         m = self.model
