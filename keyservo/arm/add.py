@@ -347,8 +347,8 @@ def arm_add(s: ArmAddSettings) -> Path:
         say("  goal box: " + ", ".join(f"{j} [{a:.2f}, {b:.2f}]" for j, a, b in zip(active, lo, hi))
             + f" ({rate:.0%} of its poses free with every keypoint visible)")
         say(f"  camera: at {np.round(cam_pos, 3).tolist()} looking along {np.round(direction, 3).tolist()}, "
-            f"fovy {cam_rules.FOVY:g} deg, {cam_rules.IMAGE}x{cam_rules.IMAGE}: framed so that the arm over the goal box spans "
-            f"{cam_rules.FILL:.0%} of the frame")
+            f"fovy {cam_rules.FOVY:g} deg, {cam_rules.IMAGE}x{cam_rules.IMAGE}: framed so that the arm over the goal "
+            f"box spans {cam_rules.FILL:.0%} of the frame")
         order = sorted(range(len(chosen)), key=lambda k: (_depth(scene.model, chosen_c[k].body),
                                                           float(np.linalg.norm(chosen_c[k].local))))
         ee_last = [k for k in order if chosen_c[k].body in ee]
