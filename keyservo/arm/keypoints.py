@@ -16,8 +16,9 @@ end); then, one at a time, the usable candidate that most raises the median
 (over the sampled poses) of the smallest singular value of the stacked image Jacobian of the active joints,
 at most ``MAX_PER_BODY`` on one body, none within ``sep_px`` of a chosen one in any sampled pose. It stops at
 the first K of at least ``max(3, n + 1)`` (one more keypoint than joints) whose median condition number is at
-most ``KAPPA_MAX`` (the shipped Panda profiles are so conditioned), or at ``n + 3``. No two keypoints are ever
-closer than ``sep_px`` (one and a half plate sides: ArUco needs each plate's white ring clear).
+most ``KAPPA_MAX`` (the shipped Panda profiles are so conditioned), or at ``n + 3``. No two chosen keypoints
+come closer than ``sep_px`` in any sampled pose (one and a half plate sides: ArUco needs each plate's white ring
+clear; :mod:`keyservo.arm.add` then replaces one that comes within two detector cells over the final box).
 """
 
 from __future__ import annotations
