@@ -559,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                                   args.planar, args.keypoints, args.seed, args.force)
         try:
             arm_add(settings)
-        except ProfileError:
+        except SettingsError:       # the profile, scene and option checks: already one line
             raise
         except ValueError as exc:     # MuJoCo's own errors on a model it cannot use
             raise ArmError(f"--mjcf {args.mjcf}: {' '.join(str(exc).split())}") from None
