@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from common.profiles import _NAME, PKG, ArmSpec, CameraSpec, MarkerSpec, Profile, ProfileError, dump_rig, get_profile
+from common.profiles import _NAME, PKG, ArmSpec, CameraSpec, MarkerSpec, Profile, dump_rig, get_profile
 from common.settings import ArgumentParser, SettingsError, settings_errors
 
 from . import camera as cam_rules
