@@ -225,3 +225,12 @@ def test_keypoint_never_visible_is_refused(planar_rig: Path, tmp_path: Path) -> 
 def test_arm_train_says_not_yet() -> None:
     out = _cli("arm", "train", "tiny")
     assert out.returncode == 2 and "not yet" in out.stderr and out.stderr.count("\n") == 1
+
+
+def test_existing_rig_file_is_kept(planar_rig: Path) -> None:
+    before = planar_rig.read_text()
+    out = _cli("arm", "add", "tiny", "--mjcf", str(planar_rig.parent.parent / "tiny.xml"), "--out",
+               str(planar_rig.parent), "--planar")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1
+    assert out.stderr.startswith(f"keyservo arm add: error: {planar_rig} exists; give another NAME")
+    assert planar_rig.read_text() == before
