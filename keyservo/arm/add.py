@@ -129,8 +129,8 @@ def _profile(name: str, ref: str, chain: Chain, active: tuple[str, ...], home: n
 
 def _camera_spec(pos: np.ndarray, direction: np.ndarray) -> CameraSpec:
     right, up = cam_rules.view_axes(direction)
-    r = [round(float(v), 6) for v in (*right, *up)]
-    return CameraSpec(tuple(round(float(v), 4) for v in pos), tuple(r), cam_rules.FOVY, cam_rules.IMAGE,
+    r = [round(float(v), 6) + 0.0 for v in (*right, *up)]          # + 0.0: no -0.0 in the file
+    return CameraSpec(tuple(round(float(v), 4) + 0.0 for v in pos), tuple(r), cam_rules.FOVY, cam_rules.IMAGE,
                       cam_rules.IMAGE)
 
 
