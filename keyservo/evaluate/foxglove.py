@@ -53,6 +53,7 @@ from keyservo.evaluate.foxglove_schema import (
     source_time_ns,
     timestamp,
 )
+from keyservo.ros2.identify import NotOursError, require_recording
 
 __all__ = ["ExportError", "ExportResult", "ExportSettings", "annotations", "as_json", "export_foxglove",
            "json_schema", "main", "service_warnings", "shown_keypoints", "source_time_ns"]
@@ -135,9 +136,11 @@ def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str],
                     settings: ExportSettings | None = None) -> ExportResult:
     """Write the Foxglove recording of ``src`` (a .mcap, or a run directory holding session.mcap) to ``dst``."""
     s = settings or ExportSettings()
-    src_p, dst_p = Path(src), Path(dst)
-    if src_p.is_dir():
-        src_p = src_p / "session.mcap"
+    try:
+        src_p = require_recording(src, "keyservo export foxglove")
+    except NotOursError as exc:
+        raise ExportError(str(exc)) from None
+    dst_p = Path(dst)
     if dst_p.exists() and src_p.exists() and dst_p.resolve() == src_p.resolve():
         raise ExportError(f"OUT.mcap {dst_p} is the input; write the export to another file")
     if not dst_p.parent.is_dir():

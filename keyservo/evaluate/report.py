@@ -34,6 +34,7 @@ from matplotlib.patches import Patch
 from keyservo.evaluate.html_report import PageFigure, write_html
 from keyservo.evaluate.score import REPORTED_STATUS, RunLog, ScoreError, load_run, summarize_log
 from keyservo.evaluate.video import VideoError, VideoResult, VideoSettings, write_video
+from keyservo.ros2.identify import NotOursError, require_recording
 
 PHASE_COLORS = {"idle": "#dddddd", "excite": "#ffd59e", "servo": "#c6dbef", "converged": "#c7e9c0",
                 "hold": "#fcbba1"}
@@ -223,12 +224,12 @@ def write_index(out: Path, summary: dict[str, Any], figures: Sequence[Path], vid
 
 def _locate(run: Path, out: str | Path | None) -> tuple[Path, Path, Path | None]:
     """(recording, report folder, summary.json or None) of a run directory or a recording file."""
+    try:
+        session = require_recording(run, "keyservo report")
+    except NotOursError as exc:
+        raise ReportError(str(exc)) from None
     if run.is_file():
-        return run, Path(out) if out is not None else run.parent / "report", None
-    session = run / "session.mcap"
-    if not session.is_file():
-        raise ReportError(f"{session} not found; pass a run directory written by `keyservo up` "
-                          "(runs/<stamp>-<profile>) or the path of a .mcap recording")
+        return session, Path(out) if out is not None else run.parent / "report", None
     return session, Path(out) if out is not None else run / "report", run / "summary.json"
 
 
@@ -241,7 +242,7 @@ def make_report(run_dir: str | Path, *, video: bool = True, out: str | Path | No
     """
     session, out_dir, sj = _locate(Path(run_dir), out)
     try:
-        log = load_run(session)
+        log = load_run(session, verb="keyservo report")
     except ScoreError as exc:
         raise ReportError(str(exc)) from None
     summary: dict[str, Any] | None = None

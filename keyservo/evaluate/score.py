@@ -40,6 +40,7 @@ from common import keys
 from common import messages as msg
 from common.mcap_io import McapReadError, read_messages, read_metadata
 from common.metrics import control_metrics, jacobian_metrics, keypoint_metrics, latency_ms
+from keyservo.ros2.identify import NotOursError, require_recording
 
 DEFAULT_CONVERGED_HOLD_S = 1.0    # hold of a recording whose metadata has no converged_hold_s (older runs)
 REPORTED_STATUS = (msg.KP_MEASURED, msg.KP_PREDICTED, msg.KP_GATED)
@@ -147,15 +148,18 @@ class RunLog:
         return None
 
 
-def load_run(path: str | Path, *, rig: str | None = None) -> RunLog:
+def load_run(path: str | Path, *, rig: str | None = None, verb: str = "keyservo score") -> RunLog:
     """Decode one rig's streams from an MCAP log (``path`` or a run directory holding session.mcap).
 
     The rig: the ``rig`` argument, else the metadata "rig" when it has streams, else the rig with the most
-    servo/status messages (noted in ``warnings``).
+    servo/status messages (noted in ``warnings``). A file that is not a keyservo recording with messages (a ROS 2
+    bag, an MCAP of another encoding, a truncated or empty file) is a :class:`ScoreError` whose one line says what
+    it is and what ``verb`` (the command, for the advice) needs instead.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / "session.mcap"
+    try:
+        p = require_recording(path, verb)
+    except NotOursError as exc:
+        raise ScoreError(str(exc)) from None
     try:
         metadata = read_metadata(p)
         logs: dict[str, RunLog] = {}
