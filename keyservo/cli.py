@@ -17,7 +17,7 @@ COMMANDS = {
     "run": "run one service (for spreading services over machines)",
     "router": "a Zenoh router process",
     "record": "record a rig's streams to MCAP",
-    "replay": "republish an MCAP recording with its timing",
+    "replay": "republish an MCAP recording (or a ROS 2 bag, with --map) with its timing",
     "score": "compute summary.json from a recording",
     "report": "plots, the annotated video (run.mp4) and an offline page (index.html) for a run",
     "goal": "publish goal keypoints detected in an image",
@@ -30,6 +30,7 @@ COMMANDS = {
     "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
     "check": "check driver: the conformance check a real arm driver must pass",
     "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
+    "import": "import rosbag BAG OUT.mcap --map TOPIC=KEY: a ROS 2 bag (MCAP or sqlite3) as a keyservo recording",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
 }
@@ -38,6 +39,7 @@ TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyse
             "inpainter": "keyservo.training.inpainter"}
 EVALUATORS = {"detector": "keyservo.evaluate.detector"}
 EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove"}
+IMPORTERS = {"rosbag": "keyservo.ros2.importer"}
 
 
 def _sub(verb: str, table: dict[str, str]):
@@ -136,6 +138,7 @@ HANDLERS = {
     "secure": _module_main("keyservo.deploy.secure"),
     "check": _module_main("keyservo.deploy.check"),
     "export": _sub("export", EXPORTERS),
+    "import": _sub("import", IMPORTERS),
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),
 }

@@ -1,6 +1,6 @@
-"""Files that are not keyservo recordings: ``score``, ``report`` and ``export foxglove`` each say in one line what
-the file is and what to do, and exit non-zero, before any work (no empty table). The bags are real rosbags files;
-the other files are real MCAP, SQLite or text files, some cut short."""
+"""Files that are not keyservo recordings: ``score``, ``report``, ``replay`` and ``export foxglove`` each say in
+one line what the file is and what to do, and exit non-zero, before any work (no Zenoh session, no empty table).
+The bags are real rosbags files; the other files are real MCAP, SQLite or text files, some cut short."""
 
 from __future__ import annotations
 
@@ -114,6 +114,7 @@ def advice(case: str, command: str) -> str:
 COMMANDS = {
     "score": lambda f, out: ["score", str(f)],
     "report": lambda f, out: ["report", str(f), "--out", str(out / "report")],
+    "replay": lambda f, out: ["replay", str(f), "--connect", "tcp/127.0.0.1:1"],
     "export foxglove": lambda f, out: ["export", "foxglove", str(f), str(out / "fox.mcap")],
 }
 
@@ -146,7 +147,19 @@ def test_a_file_that_is_not_ours_gets_one_line_and_a_non_zero_exit(files, case, 
     assert not (tmp_path / "bag").exists() and not (tmp_path / "fox.mcap").exists()
 
 
-def test_a_ros2_bag_is_not_for_score_even_as_json(files, capsys):
-    """The user's first try: score the bag."""
+def test_a_ros2_bag_with_a_map_is_not_for_score_and_a_recording_takes_no_map(files, capsys):
+    """The user's first two tries: score the bag; replay their own recording with a --map."""
     rc, out, err = run_cli(["score", str(files["ros2 bag, mcap storage"][0]), "--json"], capsys)
     assert rc == 2 and out == "" and "keyservo import rosbag" in err
+    ours = files["text file"][0].with_name("ours.mcap")
+    rc, out, err = run_cli(["replay", str(ours), "--map", "/camera/color/image_raw=camera/image"], capsys)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "--map is for ROS 2 bags" in err
+
+
+def test_import_rosbag_of_a_file_that_is_not_a_bag_is_one_line(files, capsys, tmp_path):
+    for case in ("mcap of json", "text file", "missing", "ros2 mcap cut short"):
+        path, what = files[case]
+        rc, out, err = run_cli(["import", "rosbag", str(path), str(tmp_path / "o.mcap"), "--map", "/a=camera/image"],
+                               capsys)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and what in err, (case, err)
+        assert not (tmp_path / "o.mcap").exists()
