@@ -29,7 +29,7 @@ COMMANDS = {
     "models": "which weight files are found, and from where",
     "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
     "check": "check driver: the conformance check a real arm driver must pass",
-    "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
+    "export": "export foxglove RUN.mcap OUT.mcap | ros2 RUN.mcap OUT: the recording for Foxglove, or as a ROS 2 bag",
     "import": "import rosbag BAG OUT.mcap --map TOPIC=KEY: a ROS 2 bag (MCAP or sqlite3) as a keyservo recording",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
@@ -38,7 +38,7 @@ COMMANDS = {
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
             "inpainter": "keyservo.training.inpainter"}
 EVALUATORS = {"detector": "keyservo.evaluate.detector"}
-EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove"}
+EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove", "ros2": "keyservo.ros2.exporter"}
 IMPORTERS = {"rosbag": "keyservo.ros2.importer"}
 
 

@@ -1,6 +1,7 @@
-"""Files that are not keyservo recordings: ``score``, ``report``, ``replay`` and ``export foxglove`` each say in
-one line what the file is and what to do, and exit non-zero, before any work (no Zenoh session, no empty table).
-The bags are real rosbags files; the other files are real MCAP, SQLite or text files, some cut short."""
+"""Files that are not keyservo recordings: ``score``, ``report``, ``replay``, ``export foxglove`` and ``export ros2``
+each say in one line what the file is and what to do, and exit non-zero, before any work (no Zenoh session, no
+empty table). The bags are real rosbags files; the other files are real MCAP, SQLite or
+text files, some cut short."""
 
 from __future__ import annotations
 
@@ -116,6 +117,7 @@ COMMANDS = {
     "report": lambda f, out: ["report", str(f), "--out", str(out / "report")],
     "replay": lambda f, out: ["replay", str(f), "--connect", "tcp/127.0.0.1:1"],
     "export foxglove": lambda f, out: ["export", "foxglove", str(f), str(out / "fox.mcap")],
+    "export ros2": lambda f, out: ["export", "ros2", str(f), str(out / "bag")],
 }
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
