@@ -31,6 +31,7 @@ COMMANDS = {
     "check": "check driver: the conformance check a real arm driver must pass",
     "export": "export foxglove RUN.mcap OUT.mcap | ros2 RUN.mcap OUT: the recording for Foxglove, or as a ROS 2 bag",
     "import": "import rosbag BAG OUT.mcap --map TOPIC=KEY: a ROS 2 bag (MCAP or sqlite3) as a keyservo recording",
+    "inspect": "what a file holds: a keyservo recording (profile, streams, duration) or a ROS 2 bag (topics, --map)",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
 }
@@ -139,6 +140,7 @@ HANDLERS = {
     "check": _module_main("keyservo.deploy.check"),
     "export": _sub("export", EXPORTERS),
     "import": _sub("import", IMPORTERS),
+    "inspect": _module_main("keyservo.ros2.inspect"),
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),
 }

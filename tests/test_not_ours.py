@@ -1,6 +1,6 @@
-"""Files that are not keyservo recordings: ``score``, ``report``, ``replay``, ``export foxglove`` and ``export ros2``
-each say in one line what the file is and what to do, and exit non-zero, before any work (no Zenoh session, no
-empty table). The bags are real rosbags files; the other files are real MCAP, SQLite or
+"""Files that are not keyservo recordings: ``score``, ``report``, ``replay``, ``export foxglove``, ``export ros2``
+and ``inspect`` each say in one line what the file is and what to do, and exit non-zero, before any work (no
+Zenoh session, no empty table). The bags are real rosbags files; the other files are real MCAP, SQLite or
 text files, some cut short."""
 
 from __future__ import annotations
@@ -118,7 +118,11 @@ COMMANDS = {
     "replay": lambda f, out: ["replay", str(f), "--connect", "tcp/127.0.0.1:1"],
     "export foxglove": lambda f, out: ["export", "foxglove", str(f), str(out / "fox.mcap")],
     "export ros2": lambda f, out: ["export", "ros2", str(f), str(out / "bag")],
+    "inspect": lambda f, out: ["inspect", str(f)],
 }
+INSPECTABLE = ("ros2 bag, mcap storage", "ros2 bag, sqlite3 storage", "bare ros2 mcap file", "bare ros2 db3 file",
+               "mcap of json")
+
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
     try:
@@ -138,6 +142,8 @@ CASES = ["ros2 bag, mcap storage", "ros2 bag, sqlite3 storage", "bare ros2 mcap 
 @pytest.mark.parametrize("command", list(COMMANDS))
 @pytest.mark.parametrize("case", CASES)
 def test_a_file_that_is_not_ours_gets_one_line_and_a_non_zero_exit(files, case, command, capsys, tmp_path):
+    if command == "inspect" and case in INSPECTABLE:
+        pytest.skip("inspect describes this file (tests/test_ros2_inspect.py)")
     path, what = files[case]
     rc, out, err = run_cli(COMMANDS[command](path, tmp_path), capsys)
     lines = err.strip().splitlines()
