@@ -228,7 +228,7 @@ class BagSource:
                 except Exception:  # noqa: BLE001 - any CDR failure: look at the next one
                     continue
                 try:
-                    route.convert(ros, 0, t, None, names)
+                    from_ros.payload(route.convert(ros, 0, t, None, names))
                 except from_ros.Unsupported as exc:
                     raise BagError(f"--map {route.map}: {exc}") from None
                 except from_ros.ConvertError:
@@ -260,12 +260,12 @@ class BagSource:
 
         def state(ros, seq, t, stamps, _names):
             names, q, qd = from_ros.state_from_joint_state(ros, joints, m.topic)
-            return from_ros.validated(msg.JointState(seq=seq, stamps=stamps or {"capture": header_time(ros, t)},
-                                                     names=names, q=q, qdot=qd))
+            return msg.JointState(seq=seq, stamps=stamps or {"capture": header_time(ros, t)}, names=names, q=q,
+                                  qdot=qd)
 
         def command(ros, seq, t, stamps, names):
             names, qd = from_ros.command_from_array(ros, names or active, m.topic)
-            return from_ros.validated(msg.JointCommand(seq=seq, stamps=stamps or {}, names=names, qdot=qd))
+            return msg.JointCommand(seq=seq, stamps=stamps or {}, names=names, qdot=qd)
 
         def keypoints(ros, _seq, _t, _stamps, _names):
             return from_ros.keypoints_from_msg(ros)
@@ -355,14 +355,15 @@ class BagSource:
                 return None
         try:
             m = route.convert(ros, seq, t, stamps, names)
+            if span or seq_shift:
+                m.seq += seq_shift
+                m.stamps = {k: v + span for k, v in m.stamps.items()}
+            data = from_ros.payload(m)
         except from_ros.ConvertError as exc:
             count.skip(str(exc))
             return None
-        if span or seq_shift:
-            m.seq += seq_shift
-            m.stamps = {k: v + span for k, v in m.stamps.items()}
         count.converted += 1
-        return RecordedMessage(route.key, t + span, m.encode(), t + span)
+        return RecordedMessage(route.key, t + span, data, t + span)
 
     def _span(self) -> int:
         """One pass over the bag in ns: its duration plus one mean interval between its messages."""

@@ -140,7 +140,7 @@ def stamps_of(stages: Sequence[str], ns: Sequence[int]) -> dict[str, int]:
 
 
 def keypoints_from_msg(m) -> msg.Keypoints:
-    """A ``keyservo_msgs/msg/Keypoints`` → :class:`common.messages.Keypoints` (validated)."""
+    """A ``keyservo_msgs/msg/Keypoints`` → :class:`common.messages.Keypoints` (check it with :func:`payload`)."""
     x, y = np.asarray(m.x, np.float64), np.asarray(m.y, np.float64)
     k = len(x)
     fields = {"y": len(y), "visible": len(m.visible), "confidence": len(m.confidence), "status": len(m.status)}
@@ -158,11 +158,11 @@ def keypoints_from_msg(m) -> msg.Keypoints:
                         xy=np.stack([x, y], axis=1) if k else np.zeros((0, 2)),
                         visible=np.asarray(m.visible, bool), confidence=np.asarray(m.confidence, np.float32),
                         status=np.asarray(m.status, np.uint8), jacobian=jac, image_size=size)
-    return validated(out)
+    return out
 
 
 def status_from_msg(m) -> msg.ServoStatus:
-    """A ``keyservo_msgs/msg/ServoStatus`` → :class:`common.messages.ServoStatus` (validated; empty = not sent)."""
+    """A ``keyservo_msgs/msg/ServoStatus`` → :class:`common.messages.ServoStatus` (an empty array: not sent)."""
     jhat = None
     j = np.asarray(m.jhat, np.float64)
     if j.size:
@@ -175,12 +175,16 @@ def status_from_msg(m) -> msg.ServoStatus:
     out = msg.ServoStatus(seq=int(m.seq), stamps=stamps_of(m.stamp_stages, m.stamp_ns), phase=str(m.phase),
                           error_px=float(m.error_px), cond=float(m.cond), reason=str(m.reason), jhat=jhat,
                           dq=dq if dq.size else None, feature_error=fe if fe.size else None)
-    return validated(out)
+    return out
 
 
-def validated(m: msg.Message) -> msg.Message:
-    """``m`` after a round through its own decoder, so that a bad value is a :class:`ConvertError` here."""
-    try:
-        return type(m).decode(m.encode())
-    except msg.MessageError as exc:
-        raise ConvertError(str(exc)) from None
+def payload(m: msg.Message) -> bytes:
+    """``m`` encoded, and checked by its own decoder (a frame, built here from checked pixels, is not decoded
+    again), so that a bad value is a :class:`ConvertError`."""
+    data = m.encode()
+    if not isinstance(m, msg.Frame):
+        try:
+            type(m).decode(data)
+        except msg.MessageError as exc:
+            raise ConvertError(str(exc)) from None
+    return data
