@@ -19,6 +19,7 @@ skipped; a storage that breaks off ends the stream there, with a note.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from collections import deque
@@ -383,25 +384,30 @@ class BagSource:
 
 def store_for(conn: Connection) -> tuple[Typestore | None, str]:
     """The typestore that decodes ``conn``: its stored definition, else the shipped ROS 2 interfaces."""
-    fmt, text = conn.msgdef.format, conn.msgdef.data
+    return _store(conn.msgtype, conn.msgdef.format, conn.msgdef.data)
+
+
+@functools.cache
+def _store(msgtype: str, fmt: MessageDefinitionFormat, text: str) -> tuple[Typestore | None, str]:
+    """One typestore per definition (the topics of one type share it)."""
     try:
         if fmt == MessageDefinitionFormat.NONE or not text:
             store = msgs.typestore()
-            if conn.msgtype not in store.fielddefs:
-                return None, f"the bag stores no definition of {conn.msgtype} and rosbags does not know it"
+            if msgtype not in store.fielddefs:
+                return None, f"the bag stores no definition of {msgtype} and rosbags does not know it"
             return store, ""
         store = get_typestore(Stores.EMPTY)
         if fmt == MessageDefinitionFormat.MSG:
-            store.register(get_types_from_msg(text, conn.msgtype))
+            store.register(get_types_from_msg(text, msgtype))
         else:
             sep = "=" * 80 + "\n"
             parts = text.split(sep)[1:] if text.startswith(f"{sep}IDL: ") else [text]
             for part in parts:
                 store.register(get_types_from_idl(part.split("\n", 1)[1] if part.startswith("IDL: ") else part))
-        store.get_msgdef(conn.msgtype)
+        store.get_msgdef(msgtype)
         return store, ""
     except Exception as exc:  # noqa: BLE001 - a definition that does not parse: its messages are skipped
-        return None, f"its stored definition of {conn.msgtype} does not parse ({_one_line(exc)})"
+        return None, f"its stored definition of {msgtype} does not parse ({_one_line(exc)})"
 
 
 def _custom_data(path: Path) -> dict[str, str]:

@@ -19,6 +19,7 @@ from common import messages as msg
 COLOUR_ENCODINGS = ("bgr8", "rgb8", "mono8", "bgra8", "rgba8", "8uc1", "8uc3", "8uc4")
 DEPTH_ENCODINGS = ("16uc1", "mono16", "16sc1", "32fc1", "bgr16", "rgb16", "bgra16", "rgba16")
 MAX_SIDE = 4096           # common.messages' limit on an image side
+MAX_JOINTS = 32           # and on a joint state's or command's joints
 
 
 class ConvertError(msg.MessageError):
@@ -125,6 +126,8 @@ def state_from_joint_state(m, joints: Sequence[str] | None, topic: str) -> tuple
 def command_from_array(m, names: Sequence[str] | None, topic: str) -> tuple[list[str], np.ndarray]:
     """(names, q̇) of a ``std_msgs/msg/Float64MultiArray`` velocity command, its values taken from data_offset."""
     data = np.asarray(m.data, np.float64)[int(m.layout.data_offset):]
+    if not np.isfinite(data).all():
+        raise ConvertError("a velocity is NaN or inf")
     if names is None:
         raise Unsupported(f"{topic}: a Float64MultiArray does not name its joints; pass --profile so that its "
                           "values are read as the profile's active joints")
@@ -179,10 +182,16 @@ def status_from_msg(m) -> msg.ServoStatus:
 
 
 def payload(m: msg.Message) -> bytes:
-    """``m`` encoded, and checked by its own decoder (a frame, built here from checked pixels, is not decoded
-    again), so that a bad value is a :class:`ConvertError`."""
+    """``m`` encoded, and checked by its own decoder so that a bad value is a :class:`ConvertError`.
+
+    Frames, joint states and commands are built here from values already checked (pixels, finite values,
+    matching lengths), so only their joint count is looked at; keypoints and status take the full decode.
+    """
     data = m.encode()
-    if not isinstance(m, msg.Frame):
+    if isinstance(m, (msg.JointState, msg.JointCommand)):
+        if len(m.qdot) > MAX_JOINTS:
+            raise ConvertError(f"{len(m.qdot)} joints, at most {MAX_JOINTS}")
+    elif not isinstance(m, msg.Frame):
         try:
             type(m).decode(data)
         except msg.MessageError as exc:
