@@ -118,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with open_session(zsettings) as session:
             n = play(session, passes, rate=settings.rate, loop=settings.loop)
+    except KeyboardInterrupt:                  # the way a --loop ends
+        print(f"{prog}: stopped", file=sys.stderr)
+        return 130
     finally:
         if source is not None:
             source.close()

@@ -95,7 +95,8 @@ class _Route:
 
 
 class BagSource:
-    """An open bag and its maps; use as a context manager. ``counts``: per mapped topic, after :meth:`messages`."""
+    """An open bag and its maps; use as a context manager. ``counts``: per mapped topic, over every pass of
+    :meth:`messages`."""
 
     def __init__(self, path: str | os.PathLike[str], settings: BagSettings) -> None:
         info = identify(path)
@@ -108,7 +109,7 @@ class BagSource:
         self.path = info.path
         self.info = info
         self.settings = settings
-        self.notes: list[str] = []
+        self._notes: list[str] = []
         self._unstamped = 0
         try:
             self._reader = Reader(self.path)
@@ -141,6 +142,15 @@ class BagSource:
         self.close()
 
     @property
+    def notes(self) -> list[str]:
+        """What the user should know about the reading: a storage that broke off, zero header stamps, ..."""
+        out = list(self._notes)
+        if self._unstamped:
+            out.append(f"{self._unstamped} message(s) had a zero header stamp; their capture stamp is the time the "
+                       "bag recorded them")
+        return out
+
+    @property
     def maps(self) -> tuple[TopicMap, ...]:
         return tuple(r.map for r in self._routes)
 
@@ -158,7 +168,7 @@ class BagSource:
                     return dict(meta)
             except ValueError:
                 pass
-            self.notes.append(f"custom_data {RUN_KEY} is not a JSON map of strings; ignored")
+            self._notes.append(f"custom_data {RUN_KEY} is not a JSON map of strings; ignored")
         meta = {"rig": self.settings.rig, "source": "rosbag", "bag": str(self.path)}
         if self.settings.profile:
             meta["profile"] = self.settings.profile
@@ -288,8 +298,6 @@ class BagSource:
         """
         match = topic_matcher(keys_glob)
         routes = [r for r in self._routes if match is None or match.match(r.key)]
-        self.counts = {r.map.topic: TopicCount() for r in self._routes}
-        self._unstamped = 0
         span = self._span() * loop
         by_conn: dict[int, tuple[_Route, bool]] = {}
         for r in routes:
@@ -324,14 +332,11 @@ class BagSource:
                     if out is not None:
                         yield out
         except Exception as exc:  # noqa: BLE001 - a damaged storage: keep what was read
-            self.notes.append(f"the bag's storage broke off ({_one_line(exc)}); the messages before it are kept")
+            self._notes.append(f"the bag's storage broke off ({_one_line(exc)}); the messages before it are kept")
         for topic, left in waiting.items():
             for _ in left:
                 self.counts[topic].read += 1
                 self.counts[topic].skip(f"no {topic}{msgs.STAMPS_SUFFIX} message for it")
-        if self._unstamped:
-            self.notes.append(f"{self._unstamped} message(s) had a zero header stamp; their capture stamp is the "
-                              "time the bag recorded them")
 
     def _convert(self, route: _Route, raw: bytes, t: int, i: int, side: bytes | None, span: int,
                  seq_shift: int) -> RecordedMessage | None:
