@@ -5,7 +5,10 @@ A weights file has a *name* relative to a models folder (``panda-3j5kp/detector.
 
 1. an explicit path (``--model``/``--inpainter``); when one is given it is the only place looked at;
 2. ``$KEYSERVO_MODELS/<name>``, when the environment variable names a folder;
-3. the weights installed with the package: ``<name>`` inside the ``keyservo_models`` data package,
+3. the rig's own folder, for a rig read from a rig file that is not built in (``rig=``): ``<name>`` in
+   the folder that holds the rig file, so ``<rig folder>/<rig name>/detector.pt`` (where
+   ``keyservo arm train`` writes), and a user's own arm keeps its models beside its rig, outside the repo;
+4. the weights installed with the package: ``<name>`` inside the ``keyservo_models`` data package,
    found with :mod:`importlib.resources` (the wheel ships the repository's ``models/`` folder as
    ``keyservo_models``; an editable install maps it to the checkout's ``models/``).
 
@@ -19,10 +22,11 @@ import importlib.resources
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 ENV = "KEYSERVO_MODELS"
 PACKAGE = "keyservo_models"
-SOURCES = ("explicit", ENV, "package")
+SOURCES = ("explicit", ENV, "rig", "package")
 
 OCCLUSION_INPAINTER = "occlusion_inpainter_shift.pt"   # the default: cpu-fast trained on moved samples too (its card)
 OCCLUSION_INPAINTER_FAST = "occlusion_inpainter_fast.pt"   # the same network, unmoved samples only (the default before)
@@ -68,8 +72,26 @@ def package_dir() -> Path | None:
     return Path(str(root)) if isinstance(root, Path) else None   # a zipped install has no file paths
 
 
-def locate(name: str, explicit: str | os.PathLike[str] | None = None, *, flag: str = "--model") -> ModelLocation:
-    """Search for ``name`` in the order of the module docstring; never raises for a miss."""
+def rig_dir(rig: Any) -> Path | None:
+    """The models folder of ``rig`` (a built-in name, a rig file's path, a :class:`~common.profiles.Profile`
+    or None): the folder of its rig file when that rig is not built in, else None."""
+    if rig is None or rig == "":
+        return None
+    from common.profiles import PROFILES, Profile, get_profile
+
+    profile = rig if isinstance(rig, Profile) else get_profile(os.fspath(rig))
+    if PROFILES.get(profile.name) is profile or not profile.source:
+        return None
+    return Path(profile.source).parent
+
+
+def locate(name: str, explicit: str | os.PathLike[str] | None = None, *, flag: str = "--model",
+           rig: Any = None) -> ModelLocation:
+    """Search for ``name`` in the order of the module docstring; never raises for a miss.
+
+    ``rig`` (a built-in name, a rig file's path or a Profile) adds the rig file's folder (:func:`rig_dir`)
+    after ``$KEYSERVO_MODELS``.
+    """
     if explicit:
         path = Path(explicit)
         if path.is_file():
@@ -84,6 +106,12 @@ def locate(name: str, explicit: str | os.PathLike[str] | None = None, *, flag: s
         looked.append(f"${ENV}: {path} (no such file)")
     else:
         looked.append(f"${ENV} (not set)")
+    folder = rig_dir(rig)
+    if folder is not None:
+        path = folder / name
+        if path.is_file():
+            return ModelLocation(name, path, "rig", (*looked, f"rig folder: {path}"))
+        looked.append(f"rig folder: {path} (no such file)")
     root = package_dir()
     if root is None:
         looked.append(f"package {PACKAGE} (not installed)")
@@ -95,13 +123,13 @@ def locate(name: str, explicit: str | os.PathLike[str] | None = None, *, flag: s
 
 
 def resolve(name: str, explicit: str | os.PathLike[str] | None = None, *, what: str = "model",
-            flag: str = "--model", train: str = "") -> Path:
+            flag: str = "--model", train: str = "", rig: Any = None) -> Path:
     """The path of ``name`` per the search order; :class:`ModelNotFoundError` in one line otherwise.
 
     ``what`` names the weights in the message, ``flag`` the option that passes an explicit path and
-    ``train`` the command that makes the file (optional).
+    ``train`` the command that makes the file (optional); ``rig`` as in :func:`locate`.
     """
-    loc = locate(name, explicit, flag=flag)
+    loc = locate(name, explicit, flag=flag, rig=rig)
     if loc.path is not None:
         return loc.path
     if explicit:

@@ -44,6 +44,24 @@ def test_explicit_then_env_then_package(places, tmp_path, monkeypatch):
     assert (loc.path, loc.source) == (pkg / NAME, "package") and "no such file" in loc.looked[1]
 
 
+def test_a_rig_files_folder_comes_after_the_env_and_before_the_package(places, tmp_path, monkeypatch, tiny_rig):
+    pkg, env = places
+    name = mp.detector_name("tiny")
+    for folder in (pkg, env, tiny_rig.parent):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(b"x")
+    assert mp.locate(name, rig=str(tiny_rig)).source == "rig" == mp.locate(name, rig=tiny_rig).source
+    assert mp.locate(name, rig=str(tiny_rig)).path == tiny_rig.parent / name
+    assert mp.locate(name).source == "package"                     # no rig given: its folder is not searched
+    assert mp.rig_dir("planar3") is None                           # a built-in rig's folder is not a models folder
+    monkeypatch.setenv(mp.ENV, str(env))
+    assert mp.locate(name, rig=str(tiny_rig)).source == mp.ENV
+    monkeypatch.delenv(mp.ENV)
+    (tiny_rig.parent / name).unlink()
+    loc = mp.locate(name, rig=str(tiny_rig))
+    assert loc.source == "package" and f"rig folder: {tiny_rig.parent / name} (no such file)" in loc.looked
+
+
 def test_an_explicit_path_that_is_missing_is_an_error_not_a_fallback(places, tmp_path):
     with pytest.raises(mp.ModelNotFoundError) as err:
         mp.resolve(NAME, tmp_path / "typo.pt", what="detector model", flag="--model")

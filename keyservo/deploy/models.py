@@ -2,7 +2,8 @@
 
 Each file is searched for as the services search for it (:mod:`common.model_paths`): the explicit path
 (``--model`` for the profile's detector, ``--inpainter`` for the occlusion inpainter), then
-``$KEYSERVO_MODELS``, then the weights installed with the package. Exits 1 when one is missing.
+``$KEYSERVO_MODELS``, then (for a rig file that is not built in, ``--profile RIG.toml``) the rig file's
+folder, then the weights installed with the package. Exits 1 when one is missing.
 """
 
 from __future__ import annotations
@@ -31,13 +32,15 @@ class DefaultModel:
     profile: str = ""
     flag: str = ""            # the option that passes it explicitly
     used_by: str = ""
+    rig: str = ""             # the rig it belongs to (a built-in name or a rig file): its folder is searched too
 
 
 def default_models(profiles: Iterable[str] = tuple(PROFILES)) -> tuple[DefaultModel, ...]:
-    """The table: each profile's detector (``profiles``: rig names; the built-ins unless given), the
-    occlusion-trained detector and both inpainters."""
-    detectors = tuple(DefaultModel("detector", mp.detector_name(p), p, "--model", f"detect --backend learned "
-                                   f"--profile {p}") for p in profiles)
+    """The table: each profile's detector (``profiles``: built-in names or rig files; the built-ins unless
+    given), the occlusion-trained detector and both inpainters."""
+    rigs = [get_profile(p) for p in profiles]
+    detectors = tuple(DefaultModel("detector", mp.detector_name(r.name), r.name, "--model", f"detect --backend learned "
+                                   f"--profile {r.ref}", rig=r.ref) for r in rigs)
     return (*detectors,
             DefaultModel("occlusion-trained detector", mp.occluded_detector_name(OCCLUSION_PROFILE), OCCLUSION_PROFILE,
                          "--occlusion-model", "keyservo ablation"),
@@ -64,9 +67,9 @@ class ModelsSettings:
 def survey(s: ModelsSettings) -> list[dict[str, Any]]:
     """One row per default weights file: where it was found (path, source, size) or where it was looked for."""
     rows = []
-    for m in default_models((get_profile(s.profile).name,) if s.profile else tuple(PROFILES)):
+    for m in default_models((s.profile,) if s.profile else tuple(PROFILES)):
         explicit = (s.model if m.what == "detector" else s.inpainter if m.what == "occlusion inpainter" else "")
-        loc = mp.locate(m.name, explicit or None, flag=m.flag)
+        loc = mp.locate(m.name, explicit or None, flag=m.flag, rig=m.rig or None)
         rows.append({"what": m.what, "profile": m.profile, "name": m.name, "found": loc.found, "source": loc.source,
                      "path": str(loc.path) if loc.path else None,
                      "size_bytes": loc.path.stat().st_size if loc.path else None,
@@ -84,7 +87,8 @@ def format_table(rows: list[dict[str, Any]], env: str, package: str) -> str:
              r["path"] or "looked at " + "; ".join(r["looked"])) for r in rows]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]
     line = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()
-    return "\n".join([f"search order: --model/--inpainter, ${mp.ENV} ({env}), package {mp.PACKAGE} ({package})",
+    return "\n".join([f"search order: --model/--inpainter, ${mp.ENV} ({env}), the rig file's folder (a rig "
+                      f"that is not built in), package {mp.PACKAGE} ({package})",
                       line(head), *map(line, body)])
 
 

@@ -192,9 +192,9 @@ def build_stages(s: AblationSettings) -> Stages:
     # every weights file through common.model_paths (the flag, then $KEYSERVO_MODELS, then the package)
     name = get_profile(s.profile).name
     model = resolve(detector_name(name), s.model or None, what="detector model", flag="--model",
-                    train="keyservo train detector --data DIR")
+                    train="keyservo train detector --data DIR", rig=s.profile)
     occ_model = resolve(occluded_detector_name(name), s.occlusion_model or None,
-                        what="occlusion-trained detector", flag="--occlusion-model",
+                        what="occlusion-trained detector", flag="--occlusion-model", rig=s.profile,
                         train="keyservo train detector --data DIR --variant occluded --out PATH")
     inpainter = resolve(OCCLUSION_INPAINTER, s.inpainter or None, what="occlusion inpainter", flag="--inpainter",
                         train="keyservo train inpainter --data DIR")

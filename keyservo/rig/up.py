@@ -137,9 +137,9 @@ class UpSettings:
         """The occlusion-trained detector that ``--inpaint auto`` runs, or None.
 
         ``auto`` recovers hidden keypoints in keypoint space where it can: with the learned detector,
-        no ``--model`` and an occlusion-trained detector shipped for the profile
-        (``<profile>/detector_occluded.pt``, found as every model is), that detector reads the raw
-        frames and no inpainter runs. It beats pixel inpainting in the ablation on black and far more
+        no ``--model`` and an occlusion-trained detector for the profile (``<profile>/detector_occluded.pt``,
+        found as every model is, in the rig file's folder too), that detector reads the raw frames and no
+        inpainter runs. It beats pixel inpainting in the ablation on black and far more
         on clutter, where the inpainter repaints the backdrop badly (docs/occlusion.md). Otherwise
         ``auto`` is the clean detector behind the confidence-gated inpainter.
         """
@@ -147,7 +147,7 @@ class UpSettings:
             return None
         from common.model_paths import locate, occluded_detector_name
 
-        return locate(occluded_detector_name(get_profile(self.profile).name)).path
+        return locate(occluded_detector_name(get_profile(self.profile).name), rig=self.profile).path
 
     @property
     def inpaint_mode(self) -> str:

@@ -8,7 +8,7 @@ from typing import Protocol
 
 import numpy as np
 
-from common.model_paths import detector_name, resolve
+from common.model_paths import detector_name, resolve, rig_dir
 from common.profiles import get_profile
 
 
@@ -39,11 +39,13 @@ TRAIN_HINT = "keyservo train detector --data DIR"
 
 def model_path(profile: str, model: str = "") -> Path:
     """The detector weights to load: ``model`` when given, else ``<rig name>/detector.pt`` from
-    ``$KEYSERVO_MODELS`` or the installed weights (:mod:`common.model_paths`); a miss raises
-    :class:`~common.model_paths.ModelNotFoundError` naming where it looked. ``profile``: a built-in
-    name or a rig file's path."""
-    name = detector_name(get_profile(profile).name)
-    return resolve(name, model or None, what="detector model", flag="--model", train=TRAIN_HINT)
+    ``$KEYSERVO_MODELS``, the rig file's folder (a rig that is not built in) or the installed weights
+    (:mod:`common.model_paths`); a miss raises :class:`~common.model_paths.ModelNotFoundError` naming
+    where it looked. ``profile``: a built-in name or a rig file's path."""
+    rig = get_profile(profile)
+    train = f"keyservo arm train {rig.source}" if rig_dir(rig) is not None else TRAIN_HINT
+    return resolve(detector_name(rig.name), model or None, what="detector model", flag="--model", train=train,
+                   rig=rig)
 
 
 def default_model_path(profile: str) -> Path:
