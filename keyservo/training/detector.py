@@ -318,10 +318,27 @@ def _train(settings: TrainSettings, argv: Sequence[str] | None) -> dict[str, Any
         from keyservo.evaluate.detector import EvalSettings, evaluate
         if not plan.ds.profile:
             raise TrainError("--eval-frames needs the dataset's meta.json to name its profile")
-        summary["eval"] = evaluate(EvalSettings(profile=plan.ds.profile, model=str(plan.out),
+        summary["eval"] = evaluate(EvalSettings(profile=dataset_rig(plan.ds.meta), model=str(plan.out),
                                                 frames=settings.eval_frames, threads=settings.threads))
     write_model_card(plan.out, settings, plan.recipe, plan.ds.meta, summary, argv)
     return summary
+
+
+def dataset_rig(meta: dict[str, Any]) -> str:
+    """What ``--profile`` takes for a dataset's rig: its built-in name, or the rig file that datagen recorded in
+    meta.json's ``rig`` (a rig that is not built in); TrainError when that file is gone."""
+    from common.profiles import PROFILES
+
+    name, rig = str(meta.get("profile", "")), meta.get("rig")
+    if name in PROFILES and not rig:
+        return name
+    if not rig:
+        raise TrainError(f"the dataset's rig {name!r} is not built in and its meta.json names no rig file; "
+                         "evaluate with keyservo eval detector --profile RIG.toml instead")
+    if not Path(rig).is_file():
+        raise TrainError(f"the dataset's rig file {rig} (meta.json's rig) is gone; put it back or evaluate with "
+                         "keyservo eval detector --profile RIG.toml")
+    return str(rig)
 
 
 def _another_recipe(path: Path, state: dict[str, Any]) -> str:
