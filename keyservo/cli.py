@@ -29,6 +29,7 @@ COMMANDS = {
     "models": "which weight files are found, and from where",
     "secure": "secure init DIR: a certificate authority, one certificate per service, a router policy",
     "check": "check driver: the conformance check a real arm driver must pass",
+    "arm": "arm train NAME: a rig's markerless detector from its rig file (datagen, training, evaluation)",
     "export": "export foxglove RUN.mcap OUT.mcap: the recording in Foxglove's schemas",
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
@@ -39,6 +40,7 @@ TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyse
             "inpainter": "keyservo.training.inpainter"}
 EVALUATORS = {"detector": "keyservo.evaluate.detector"}
 EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove"}
+ARM = {"train": "keyservo.arm.train"}
 
 
 def _sub(verb: str, table: dict[str, str]):
@@ -135,6 +137,7 @@ HANDLERS = {
     "models": _module_main("keyservo.deploy.models"),
     "secure": _module_main("keyservo.deploy.secure"),
     "check": _module_main("keyservo.deploy.check"),
+    "arm": _sub("arm", ARM),
     "export": _sub("export", EXPORTERS),
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),

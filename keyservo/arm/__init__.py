@@ -1,0 +1,1 @@
+"""``keyservo arm``: a rig for any MJCF arm, and its detector (``arm train``: :mod:`keyservo.arm.train`)."""
