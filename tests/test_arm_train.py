@@ -47,11 +47,12 @@ def trained(myarm):
 
     settings = arm_train.ArmTrainSettings(rig=str(myarm), frames=16, config="smoke", epochs=2, eval_frames=2,
                                           threads=1, progress=False)
-    real, calls = detector._epoch, []
+    real, calls, stop = detector._epoch, [], [True]
 
     def counted(*args, **kwargs):            # the epochs each sitting trains; the first stops in its second
         calls.append(args[2])
-        if calls == [0, 1]:
+        if stop[0] and len(calls) == 2:
+            stop[0] = False
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
