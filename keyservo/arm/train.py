@@ -309,7 +309,7 @@ def write_card(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], command
             ["train", _minutes(tr["wall_s"]), f"`{s.config}`, {tr['epochs']} epochs, {tr['steps']} steps of "
              f"{recipe.batch}, loading included"],
             ["eval", _minutes(ev["wall_s"]), f"{ev['frames']} frames on each of {', '.join(BACKGROUNDS)}"],
-            ["total", _minutes(total), f"on {s.threads} threads of {card.host()} ({os.cpu_count()} CPUs)"],
+            ["total", _minutes(total), f"{s.threads} torch thread(s), {card.host()} host with {os.cpu_count()} CPUs"],
         ]),
         "",
         "## Data",
