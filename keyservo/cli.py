@@ -35,7 +35,7 @@ COMMANDS = {
     "view": "a live Foxglove WebSocket bridge of a running rig (ws://127.0.0.1:8765)",
     "keep-awake": "keep this host's idle CPUs from halting (lowest-priority spinners) for lower latency",
     "figures": "figures readme | show NAME: the docs' figures from bench/results (the README's results table)",
-    "arm": "arm add NAME --mjcf FILE: a rig file for any MJCF arm; arm check RIG.toml: the rig in its scene",
+    "arm": "arm add NAME --mjcf FILE: a rig file for any MJCF arm; arm check RIG.toml; arm train NAME: its detector",
 }
 
 TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyservo.training.marker_inpainter",
@@ -43,6 +43,7 @@ TRAINERS = {"detector": "keyservo.training.detector", "marker-inpainter": "keyse
 EVALUATORS = {"detector": "keyservo.evaluate.detector"}
 EXPORTERS = {"foxglove": "keyservo.evaluate.foxglove", "ros2": "keyservo.ros2.exporter"}
 IMPORTERS = {"rosbag": "keyservo.ros2.importer"}
+ARM = {"add": "keyservo.arm.add", "check": "keyservo.arm.check", "train": "keyservo.arm.train"}
 
 
 def _sub(verb: str, table: dict[str, str]):
@@ -117,15 +118,6 @@ def _record(argv: list[str]) -> int:
     return 0
 
 
-def _arm(argv: list[str]) -> int:
-    """``keyservo arm add|train``: ``train`` (a new rig's detector) is not in this build yet."""
-    if argv and argv[0] == "train":
-        print("keyservo arm train: error: not yet in this version; make a rig's detector with keyservo datagen "
-              "--profile RIG.toml, then keyservo train detector", file=sys.stderr)
-        return 2
-    return _sub("arm", {"add": "keyservo.arm.add", "check": "keyservo.arm.check", "train": ""})(argv)
-
-
 def _module_main(module: str):
     return lambda argv: importlib.import_module(module).main(argv)
 
@@ -154,7 +146,7 @@ HANDLERS = {
     "view": _module_main("keyservo.rig.view"),
     "keep-awake": _module_main("keyservo.rig.keep_awake"),
     "figures": _module_main("keyservo.evaluate.results"),
-    "arm": _arm,
+    "arm": _sub("arm", ARM),
 }
 
 

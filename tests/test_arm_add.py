@@ -222,11 +222,6 @@ def test_keypoint_never_visible_is_refused(planar_rig: Path, tmp_path: Path) -> 
     assert f"keypoint {p.marker_names[0]} is never visible" in out.stderr
 
 
-def test_arm_train_says_not_yet() -> None:
-    out = _cli("arm", "train", "tiny")
-    assert out.returncode == 2 and "not yet" in out.stderr and out.stderr.count("\n") == 1
-
-
 def test_existing_rig_file_is_kept(planar_rig: Path) -> None:
     before = planar_rig.read_text()
     out = _cli("arm", "add", "tiny", "--mjcf", str(planar_rig.parent.parent / "tiny.xml"), "--out",

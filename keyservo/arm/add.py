@@ -42,6 +42,7 @@ from common.settings import ArgumentParser, SettingsError, settings_errors
 from . import camera as cam_rules
 from . import goalbox, keypoints, plates
 from .chain import ArmError, Chain, joint_axes, load_model, read_chain
+from .paths import rigs_dir
 
 DECIMATE_MIN_FACES = 2000        # visual meshes with at least this many triangles are thinned for rendering
 DETECTOR_CELL_PX = 4 * 480 / 256  # the learned detector's heatmap cell on a 480-px frame (stride 4 at 256 px)
@@ -70,12 +71,6 @@ class ArmAddSettings:
             raise SettingsError(f"NAME {self.name!r} names folders: use letters, digits, '.', '_' and '-' only")
         if not (isinstance(self.keypoints, int) and 0 <= self.keypoints <= 50):
             raise SettingsError(f"--keypoints {self.keypoints} must be 0 (the rule) or 1..50")
-
-
-def rigs_dir() -> Path:
-    """The user's rig folders: ``$XDG_DATA_HOME/keyservo/rigs`` (``~/.local/share`` when it is unset)."""
-    base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local", "share")
-    return Path(base) / "keyservo" / "rigs"
 
 
 @dataclass
