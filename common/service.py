@@ -45,13 +45,17 @@ from common.zenoh_session import LinkError, ZenohSettings, add_zenoh_args, open_
 
 @dataclass
 class Counters:
+    """The four counters every service keeps, and any a stage adds by name (:meth:`Service.count`)."""
+
     received: int = 0
     dropped: int = 0
     bad: int = 0
     published: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, int]:
-        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published)
+        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published,
+                    **self.extra)
 
 
 class RateLimitedLog:
@@ -309,6 +313,11 @@ class Service:
             self._resources.append(pub)
         pub.put(msg.encode())
         self.counters.published += 1
+
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to the stage's own counter ``name``, reported with the others on ``stats/<service>``."""
+        with self._wake:
+            self.counters.extra[name] = self.counters.extra.get(name, 0) + n
 
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
         """Call ``fn()`` on the run thread every ``period_s`` seconds, from the first round of :meth:`run` on."""
