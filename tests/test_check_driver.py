@@ -1,5 +1,6 @@
-"""``keyservo check driver`` against real driver processes: robot_sim passes on every profile; a driver
-without a watchdog and one that accepts NaN each fail with their own row; bad arguments get one line."""
+"""``keyservo check driver`` against real driver processes: robot_sim passes on every profile, and behind
+position servos; a driver without a watchdog and one that accepts NaN each fail with their own row; bad
+arguments get one line."""
 
 from __future__ import annotations
 
@@ -21,9 +22,9 @@ def _check(hub: str, *args: str, timeout_s: float = 60.0) -> subprocess.Complete
                           env=child_env(), capture_output=True, text=True, timeout=timeout_s)
 
 
-def _run_against(rig_net, module: str | None, profile: str) -> tuple[subprocess.CompletedProcess, dict]:
+def _run_against(rig_net, module: str | None, profile: str, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
     session, pipe, network = rig_net
-    pipe.start("robot_sim", ["--profile", profile], module=module)
+    pipe.start("robot_sim", ["--profile", profile, *extra], module=module)
     pipe.wait_ready(session)
     out = _check(network.hub(), "--profile", profile, "--json")
     pipe.check_alive()
@@ -44,6 +45,13 @@ def test_robot_sim_passes_on_every_profile(rig_net, profile: str) -> None:
                  "refuse NaN", "refuse inf", "refuse unknown joint", "refuse wrong length",
                  *(f"follow {j}" for j in get_profile(profile).active)):
         assert want in checks, f"no row {want!r} in {checks}"
+
+
+def test_robot_sim_behind_position_servos_passes_through_the_position_interface(rig_net) -> None:
+    """robot_sim's position-servo arm (20 ms latency, 50 ms lag) driven through the driver layer's position
+    interface keeps every rule a velocity driver keeps, the watchdog's 0.3 s included."""
+    out, report = _run_against(rig_net, None, "panda-3j5kp", "--interface", "position")
+    assert out.returncode == 0 and report["passed"], _failed(report)
 
 
 def test_a_driver_without_a_watchdog_fails_the_watchdog_rows(rig_net) -> None:
