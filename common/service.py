@@ -416,11 +416,16 @@ class ServiceSpec:
     settings_cls: type
     build: Callable[[Any], Any]
     per_rig: Callable[[Any], Any] | None = None
+    prog: str = ""          # the command that runs it, in help and errors; default ``keyservo run <name>``
+
+    @property
+    def command(self) -> str:
+        return self.prog or f"keyservo run {self.name}"
 
 
 def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tuple[ServiceOptions, Any]:
     """Service and settings options from ``argv``; a bad value exits with one line saying what to change."""
-    parser = ArgumentParser(prog=f"keyservo run {spec.name}", description=spec.description)
+    parser = ArgumentParser(prog=spec.command, description=spec.description)
     add_service_args(parser)
     add_settings_args(parser, spec.settings_cls)
     args = parser.parse_args(argv)
@@ -428,7 +433,7 @@ def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tupl
         options = options_from_args(args, several=spec.per_rig is not None)
         return options, settings_from_namespace(args, spec.settings_cls)
     except ValueError as exc:
-        parser.exit(2, f"keyservo run {spec.name}: error: {exc}\n")
+        parser.exit(2, f"{spec.command}: error: {exc}\n")
 
 
 def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
@@ -443,7 +448,7 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
         for _ in options.rigs[1:]:
             stages.append(spec.per_rig(stages[0]))   # type: ignore[misc]  # parse_service_args refused it if None
     except (ValueError, FileNotFoundError) as exc:
-        sys.exit(f"keyservo run {spec.name}: error: {exc}")
+        sys.exit(f"{spec.command}: error: {exc}")
     try:
         with Service(spec.name, options) as service:
             if len(stages) == 1:
@@ -454,5 +459,5 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
             service.log.info("serving rigs %s from one process", ", ".join(options.rigs))
             service.run()
     except LinkError as exc:  # no router, or a certificate or endpoint the router refuses: one line
-        sys.exit(f"keyservo run {spec.name}: error: {exc}")
+        sys.exit(f"{spec.command}: error: {exc}")
     return 0
