@@ -8,3 +8,6 @@ fault with the reason and recovers or reconnects. A driver is the small part tha
 Franka through franky (``python -m services.driver.franky``, ``keyservo run driver franky``); robot_sim is built
 on the same layer.
 """
+
+# ``keyservo run driver KIND`` and ``keyservo up --driver KIND``: each kind is a module with ``main(argv)``.
+KINDS: dict[str, str] = {"franky": "services.driver.franky"}
