@@ -1,0 +1,98 @@
+"""franky-sim for tests: the libfranka-protocol simulator as its own process, on a loopback address of its own.
+
+``FrankySim(host)`` runs ``franky-sim -s mujoco --hostname HOST`` (its ``auto`` choice tries Genesis first and
+fails without it), or, with ``faults=True``, ``python -m tests.drivers.franky_sim_faults`` (the same server,
+which raises a reflex on SIGUSR1). franky-sim keeps its 1 kHz loop in Python; under SCHED_FIFO (when this
+process may ask for it) it keeps up with real time on a busy 2-core machine, where it falls well behind
+otherwise, and an arm that runs slow in wall time fails velocity checks that are not the driver's fault.
+:func:`free_host` finds a 127.x.y.z address whose FCI port (1337) is free, so runs do not meet.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+FCI_PORT = 1337
+READY_LINE = "Press Ctrl+C to stop the server"
+
+
+def franky_available() -> str:
+    """"" when franky and franky-sim are installed, else why the franky tests skip."""
+    try:
+        import franky  # noqa: F401
+        import franky_sim  # noqa: F401
+    except ImportError as exc:
+        return f"the franka extra is not installed ({exc.name}): pip install -e '.[franka-sim]'"
+    return ""
+
+
+def free_host() -> str:
+    rng = random.Random()
+    for _ in range(50):
+        host = f"127.{rng.randint(1, 254)}.{rng.randint(0, 255)}.{rng.randint(1, 254)}"
+        with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, FCI_PORT))
+            except OSError:
+                continue
+            return host
+    raise RuntimeError("no free loopback address for franky-sim")
+
+
+def _realtime() -> None:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except (PermissionError, OSError, AttributeError):
+        pass
+
+
+class FrankySim:
+    """One franky-sim server process; :meth:`start` again after :meth:`kill` is a restarted arm."""
+
+    def __init__(self, host: str, log_dir: Path, *, faults: bool = False) -> None:
+        self.host, self.log_dir, self.faults = host, Path(log_dir), faults
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0
+
+    def command(self) -> list[str]:
+        if self.faults:
+            return [sys.executable, "-m", "tests.drivers.franky_sim_faults", "--hostname", self.host]
+        return [str(Path(sys.executable).with_name("franky-sim")), "-s", "mujoco", "--hostname", self.host]
+
+    def start(self, timeout_s: float = 60.0) -> FrankySim:
+        from keyservo.rig.pipeline import child_env
+
+        self.starts += 1
+        log = self.log_dir / f"franky-sim-{self.starts}.log"
+        self.proc = subprocess.Popen(self.command(), stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+                                     env=child_env(), preexec_fn=_realtime)
+        deadline = time.monotonic() + timeout_s
+        while READY_LINE not in log.read_text(errors="replace"):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"franky-sim did not start: {log.read_text(errors='replace')[-2000:]}")
+            time.sleep(0.1)
+        return self
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+    def reflex(self) -> None:
+        """Make the arm report a reflex now (``faults=True`` only)."""
+        assert self.faults and self.proc is not None
+        self.proc.send_signal(signal.SIGUSR1)
+
+    def __enter__(self) -> FrankySim:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.kill()
