@@ -28,10 +28,15 @@ class ArmDisconnected(ArmFault):
 
 @dataclass(frozen=True)
 class Reading:
-    """The arm's measured state of every profile joint, in the profile's order: q (rad), qdot (rad/s)."""
+    """The arm's measured state of every profile joint, in the profile's order: q (rad), qdot (rad/s).
+
+    ``fresh`` is False when the arm has sent nothing new since the last reading (the layer publishes only
+    fresh ones: a state is stamped when it arrives, not re-stamped).
+    """
 
     q: np.ndarray
     qdot: np.ndarray
+    fresh: bool = True
 
 
 class Arm(ABC):

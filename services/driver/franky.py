@@ -14,7 +14,8 @@ this file is the part that talks to the arm:
 * **limits:** franky's joint limits are set on every connection to the velocity limit (the profile's, at most
   Franka's) and to ``dynamics`` times Franka's published acceleration and jerk limits
   (:mod:`services.driver.franka_limits`); franky plans every motion within them;
-* **state:** the measured q and q̇ (``Robot.current_joint_state``), read at ``state_hz``;
+* **state:** the measured q and q̇ (``Robot.state``), read at ``state_hz``; a reading whose arm clock has not
+  advanced is not published again, and none for ``link_timeout_s`` is a lost link;
 * **faults:** a franky ``ControlException`` or ``CommandException`` (a reflex, an aborted motion) is an
   :class:`ArmFault`: the layer stops and calls :meth:`FrankyArm.recover` (franky's automatic error recovery);
   a ``NetworkException`` (or a lost socket) is :class:`ArmDisconnected`: the layer reconnects;
@@ -57,6 +58,7 @@ class FrankySettings(DriverSettings):
     hold_gain: float = _opt(2.0, "1/s: the inactive joints are pulled back to home at this rate")
     hold_max: float = _opt(0.05, "rad/s: at most this fast")
     stop_margin_s: float = _opt(0.05, "added to the computed stop time for the arm's own lag, s")
+    link_timeout_s: float = _opt(0.5, "no new state from the arm for this long is a lost link, s")
     realtime: bool = _opt(True, "require a real-time kernel (libfranka's RealtimeConfig.Enforce); "
                                 "--no-realtime for a simulator or a machine without one")
 
@@ -74,6 +76,8 @@ class FrankySettings(DriverSettings):
         if self.qdot_max > min(FRANKA.velocity):
             raise ValueError(f"--qdot-max {self.qdot_max} is above Franka's joint velocity limit "
                              f"({min(FRANKA.velocity)} rad/s)")
+        if not (math.isfinite(self.link_timeout_s) and self.link_timeout_s > 0):
+            raise ValueError("--link-timeout-s must be a positive number of seconds")
         for name in ("hold_gain", "hold_max", "home_tol", "home_settle_s"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be a number >= 0")
@@ -111,6 +115,8 @@ class FrankyArm(Arm):
         self._home_target = self._home
         self._home_ended: float | None = None       # when franky's motion to the start pose ended
         self._q: np.ndarray | None = None
+        self._t_arm: int | None = None              # the arm's own clock (ms) in the newest reading
+        self._t_fresh = 0.0                         # when it last advanced (monotonic s)
 
     # ---- errors
     def _error(self, exc: Exception) -> ArmFault:
@@ -171,12 +177,18 @@ class FrankyArm(Arm):
         return self._homing
 
     def read(self) -> Reading:
-        js = self._call(lambda: self.robot.current_joint_state)
+        st = self._call(lambda: self.robot.state)
         if not self._homing:
             self._call(self.robot.poll_motion)          # raises what the motion under way ran into
-        q, qdot = np.array(js.position, float), np.array(js.velocity, float)
+        now, t_arm = time.monotonic(), st.time.to_msec()
+        fresh = t_arm != self._t_arm
+        if fresh or self._t_arm is None:
+            self._t_arm, self._t_fresh = t_arm, now
+        elif now - self._t_fresh > self.s.link_timeout_s:     # before libfranka's own, longer, UDP timeout
+            raise ArmDisconnected(f"no state from the arm for {now - self._t_fresh:.2f} s")
+        q, qdot = np.array(st.q, float), np.array(st.dq, float)
         self._q = q
-        return Reading(q, qdot)
+        return Reading(q, qdot, fresh)
 
     def send(self, qdot: np.ndarray) -> None:
         v = np.zeros(7)
@@ -206,7 +218,7 @@ class FrankyArm(Arm):
             raise ArmFault("franky's automatic error recovery did not clear the error")
 
     def close(self) -> None:
-        self.robot, self._homing = None, False      # franky closes the link when the Robot goes
+        self.robot, self._homing, self._t_arm = None, False, None   # franky closes the link when the Robot goes
 
     def stop_time(self, qdot: np.ndarray) -> float:
         t = stop_time(qdot, self._acc[self._active], self._jerk[self._active])

@@ -8,7 +8,8 @@ On the rig it
   (``clipped``); a command that comes while the arm cannot move (connecting, moving to its start pose, after a
   failed recovery) is dropped and counted (``refused_not_ready``);
 * publishes ``robot/state`` (the arm's measured q and q̇ of every profile joint, stamped ``robot`` when the
-  reading arrives) every ``1/state_hz`` s while it has a link to the arm;
+  reading arrives) every ``1/state_hz`` s while it has a link to the arm, when the arm has sent a new state
+  (``stale_readings`` counts the ticks it had not);
 * keeps the watchdog: when no valid command has come for ``watchdog_s`` (0.25 s) it commands zero velocity. An
   arm that needs time to stop (:meth:`Arm.stop_time`) is told earlier, so that it is at rest ``rest_by_s``
   (0.3 s) after the last command; ``watchdog_stops`` counts the stops;
@@ -223,6 +224,9 @@ class DriverLayer:
             raise
         stamp = time.time_ns()
         self._last = reading
+        if not reading.fresh:
+            self._count("stale_readings")
+            return
         if self._service is None:
             return
         self._state_seq += 1
