@@ -25,9 +25,9 @@ from common import keys
 from common.messages import JointState, RobotStatus
 from common.profiles import get_profile
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
+from keyservo.rig.franky_sim import FrankySim, franky_available, free_host
 from keyservo.rig.pipeline import REPO_ROOT, child_env, query_stats
 from tests.conftest import Tap
-from tests.franky_sim import FrankySim, franky_available, free_host
 
 pytestmark = pytest.mark.skipif(bool(franky_available()), reason=franky_available() or "franky is installed")
 
@@ -150,7 +150,9 @@ def rig(tmp_path_factory):
     """franky-sim (the reflex-injecting server) + the franky driver on panda-3j5kp, ready."""
     tmp = tmp_path_factory.mktemp("franky")
     network = LocalNetwork(hub_port=free_port())
-    sim = FrankySim(free_host(), tmp, faults=True).start()
+    host = free_host()
+    sim = FrankySim(host, tmp, command=[sys.executable, "-m", "tests.drivers.franky_sim_faults", "--hostname", host])
+    sim.start()
     with open_session(ZenohSettings(listen=(network.hub(),))) as session:
         tap = Tap(session, RIG, (keys.ROBOT_STATE, keys.ROBOT_STATUS))
         driver = Driver(network, sim.host, "panda-3j5kp", tmp)
@@ -173,16 +175,18 @@ def test_nan_and_unknown_joint_commands_move_nothing_and_are_counted(rig) -> Non
     for k in range(20):
         qdot = np.array([0.3, np.nan if k % 2 else np.inf, 0.3])
         pub.put(JointCommand(seq=k, names=active, qdot=qdot).encode())
+        time.sleep(0.03)                                  # apart: servo/command's inbox keeps the newest only
         pub.put(JointCommand(seq=k, names=[*active[:2], "panda_joint9"], qdot=np.full(3, 0.3)).encode())
-        time.sleep(0.02)
+        time.sleep(0.03)
     time.sleep(0.5)
     pub.undeclare()
     got = rig.states(t0)
     q = np.array([st.q for _, st in got])
     assert len(got) > 50 and np.abs(q - q[0]).max() <= 2e-3, np.abs(q - q[0]).max()
     after = rig.stats()
-    assert after.get("refused_nonfinite", 0) - before.get("refused_nonfinite", 0) == 20, after
-    assert after.get("refused_joint", 0) - before.get("refused_joint", 0) == 20, after
+    dropped = after["dropped"] - before.get("dropped", 0)        # replaced in the inbox before it was read
+    refused = [after.get(k, 0) - before.get(k, 0) for k in ("refused_nonfinite", "refused_joint")]
+    assert sum(refused) + dropped == 40 and min(refused) >= 15, after
 
 
 def test_the_servo_killed_mid_motion_leaves_the_arm_at_rest_within_0_3_s(rig) -> None:
@@ -211,7 +215,7 @@ def test_a_reflex_stops_recovers_holds_with_the_reason_and_the_next_command_resu
     try:
         rig.wait_moving(speed=0.1)
         t0 = time.time_ns()
-        rig.sim.reflex()
+        rig.sim.signal()                                    # SIGUSR1: a reflex
         hold = rig.wait_status(lambda s: s.state == "hold" and "reflex" in s.reason, t0, 10, "hold: reflex")
         assert "recovered" in hold.reason, hold.reason
         rig.wait_status(lambda s: s.state == "moving", t0 + 1, 10, "moving again")

@@ -1,11 +1,12 @@
-"""franky-sim for tests: the libfranka-protocol simulator as its own process, on a loopback address of its own.
+"""franky-sim, the libfranka-protocol simulator, as its own process on a loopback address of its own: the arm
+the franky driver's tests and benchmarks drive (``keyservo run driver franky --host HOST --no-realtime``).
 
-``FrankySim(host)`` runs ``franky-sim -s mujoco --hostname HOST`` (its ``auto`` choice tries Genesis first and
-fails without it), or, with ``faults=True``, ``python -m tests.drivers.franky_sim_faults`` (the same server,
-which raises a reflex on SIGUSR1). franky-sim keeps its 1 kHz loop in Python; under SCHED_FIFO (when this
-process may ask for it) it keeps up with real time on a busy 2-core machine, where it falls well behind
-otherwise, and an arm that runs slow in wall time fails velocity checks that are not the driver's fault.
-:func:`free_host` finds a 127.x.y.z address whose FCI port (1337) is free, so runs do not meet.
+``FrankySim(host, log_dir)`` runs ``franky-sim -s mujoco --hostname HOST`` (its ``auto`` choice tries Genesis
+first and fails without it); ``command`` runs another server in its place (the tests' reflex-injecting one).
+franky-sim keeps its 1 kHz loop in Python; under SCHED_FIFO (when this process may ask for it) it keeps up with
+real time on a busy 2-core machine, where it falls well behind otherwise, and an arm that runs slow in wall
+time fails velocity checks that are not the driver's fault. :func:`free_host` finds a 127.x.y.z address whose
+FCI port (1337) is free, so runs do not meet.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ READY_LINE = "Press Ctrl+C to stop the server"
 
 
 def franky_available() -> str:
-    """"" when franky and franky-sim are installed, else why the franky tests skip."""
+    """"" when franky and franky-sim are installed, else why they cannot run (what to install)."""
     try:
         import franky  # noqa: F401
         import franky_sim  # noqa: F401
@@ -57,22 +58,20 @@ def _realtime() -> None:
 class FrankySim:
     """One franky-sim server process; :meth:`start` again after :meth:`kill` is a restarted arm."""
 
-    def __init__(self, host: str, log_dir: Path, *, faults: bool = False) -> None:
-        self.host, self.log_dir, self.faults = host, Path(log_dir), faults
+    def __init__(self, host: str, log_dir: Path, *, command: list[str] | None = None) -> None:
+        self.host, self.log_dir = host, Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.command = command or [str(Path(sys.executable).with_name("franky-sim")), "-s", "mujoco",
+                                   "--hostname", host]
         self.proc: subprocess.Popen | None = None
         self.starts = 0
-
-    def command(self) -> list[str]:
-        if self.faults:
-            return [sys.executable, "-m", "tests.drivers.franky_sim_faults", "--hostname", self.host]
-        return [str(Path(sys.executable).with_name("franky-sim")), "-s", "mujoco", "--hostname", self.host]
 
     def start(self, timeout_s: float = 60.0) -> FrankySim:
         from keyservo.rig.pipeline import child_env
 
         self.starts += 1
         log = self.log_dir / f"franky-sim-{self.starts}.log"
-        self.proc = subprocess.Popen(self.command(), stdout=open(log, "wb"), stderr=subprocess.STDOUT,
+        self.proc = subprocess.Popen(self.command, stdout=open(log, "wb"), stderr=subprocess.STDOUT,
                                      env=child_env(), preexec_fn=_realtime)
         deadline = time.monotonic() + timeout_s
         while READY_LINE not in log.read_text(errors="replace"):
@@ -86,10 +85,10 @@ class FrankySim:
             self.proc.kill()
             self.proc.wait()
 
-    def reflex(self) -> None:
-        """Make the arm report a reflex now (``faults=True`` only)."""
-        assert self.faults and self.proc is not None
-        self.proc.send_signal(signal.SIGUSR1)
+    def signal(self, sig: int = signal.SIGUSR1) -> None:
+        """Send the server a signal (the tests' reflex-injecting server raises a reflex on SIGUSR1)."""
+        if self.proc is not None:
+            self.proc.send_signal(sig)
 
     def __enter__(self) -> FrankySim:
         return self.start()
