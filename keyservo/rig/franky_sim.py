@@ -95,3 +95,38 @@ class FrankySim:
 
     def __exit__(self, *exc: object) -> None:
         self.kill()
+
+
+def restart_while_servoing(sim: FrankySim, endpoint: str, rig: str, *, after_s: float = 0.5, down_s: float = 1.0,
+                           timeout_s: float = 180.0) -> dict[str, float]:
+    """Kill ``sim`` ``after_s`` after the rig's servo first reports phase ``servo`` and start it again ``down_s``
+    later (a crashed and restarted arm, mid-motion); the rig's other services run on. Joins the rig at
+    ``endpoint``; returns the servo's error (px) at the kill and the kill's wall time. Blocks until restarted."""
+    import threading
+
+    from common import keys
+    from common.messages import MessageError, ServoStatus
+    from common.zenoh_session import ZenohSettings, open_session
+
+    servoing, last = threading.Event(), [float("nan")]
+
+    def on_status(sample) -> None:
+        try:
+            st = ServoStatus.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        last[0] = st.error_px
+        if st.phase == "servo":
+            servoing.set()
+
+    with open_session(ZenohSettings(connect=(endpoint,))) as session:
+        sub = session.declare_subscriber(keys.key(rig, keys.SERVO_STATUS), on_status)
+        if not servoing.wait(timeout_s):
+            raise RuntimeError(f"the servo did not start servoing within {timeout_s:g} s")
+        time.sleep(after_s)
+        killed = {"error_px": last[0], "killed_at": time.time()}
+        sim.kill()
+        time.sleep(down_s)
+        sim.start()
+        sub.undeclare()
+    return killed
