@@ -27,6 +27,7 @@ from common.profiles import get_profile
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, open_session
 from keyservo.rig.franky_sim import FrankySim, franky_available, free_host
 from keyservo.rig.pipeline import REPO_ROOT, child_env, query_stats
+from services.driver.franky import PANDA_MODEL_OFFSET
 from tests.conftest import Tap
 
 pytestmark = pytest.mark.skipif(bool(franky_available()), reason=franky_available() or "franky is installed")
@@ -271,3 +272,4 @@ def test_sigterm_mid_motion_stops_the_arm_before_the_driver_exits(rig) -> None:
     time.sleep(0.3)
     assert np.abs(robot.current_joint_velocities).max() <= STILL
     assert np.abs(robot.current_joint_positions - q0).max() <= 1e-3
+    np.testing.assert_allclose(q0 - last.q, PANDA_MODEL_OFFSET, atol=2e-3)   # in the profile's angles

@@ -23,7 +23,10 @@ this file is the part that talks to the arm:
   jerk-limited length plus ``stop_margin_s``, so the layer's watchdog has the arm at rest 0.3 s after the last
   command.
 
-Joint names: the profile's seven ``panda_joint1..7`` are franky's joints 1..7 in order.
+Joint names: the profile's seven ``panda_joint1..7`` are franky's joints 1..7 in order. Angles: the Franka's
+are the profile's plus ``joint_offset`` (the Panda profiles' model counts joint 6 from a zero π/2 away from
+Franka's), so ``robot/state`` and the start pose are in the profile's angles and the arm stands where the
+profile's model shows it.
 """
 
 from __future__ import annotations
@@ -42,6 +45,9 @@ from services.driver.franka_limits import FRANKA, stop_time
 from services.driver.layer import DriverLayer, DriverSettings
 
 INSTALL = "franky is not installed: pip install 'keyservo[franka]' (it installs franky-control)"
+# The Panda profiles' MJCF (gymnasium-robotics' kitchen_franka) counts joint 6 from a zero π/2 away from
+# Franka's: its q6 = 1.5 is the Franka's 3.07 (the links then coincide); the others share Franka's zero.
+PANDA_MODEL_OFFSET = (0.0, 0.0, 0.0, 0.0, 0.0, math.pi / 2, 0.0)
 
 
 def _opt(default, text: str):
@@ -61,6 +67,8 @@ class FrankySettings(DriverSettings):
     link_timeout_s: float = _opt(0.5, "no new state from the arm for this long is a lost link, s")
     realtime: bool = _opt(True, "require a real-time kernel (libfranka's RealtimeConfig.Enforce); "
                                 "--no-realtime for a simulator or a machine without one")
+    joint_offset: tuple[float, ...] = _opt(PANDA_MODEL_OFFSET, "rad, joints 1..7: the Franka's angle less the "
+                                           "profile's (its MJCF's zero); the Panda profiles' joint 6 is π/2 off")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -76,6 +84,9 @@ class FrankySettings(DriverSettings):
         if self.qdot_max > min(FRANKA.velocity):
             raise ValueError(f"--qdot-max {self.qdot_max} is above Franka's joint velocity limit "
                              f"({min(FRANKA.velocity)} rad/s)")
+        if len(self.joint_offset) != 7 or not all(math.isfinite(x) and abs(x) <= 2 * math.pi
+                                                  for x in self.joint_offset):
+            raise ValueError(f"--joint-offset needs 7 angles within ±2π rad, got {self.joint_offset}")
         if not (math.isfinite(self.link_timeout_s) and self.link_timeout_s > 0):
             raise ValueError("--link-timeout-s must be a positive number of seconds")
         for name in ("hold_gain", "hold_max", "home_tol", "home_settle_s"):
@@ -106,6 +117,7 @@ class FrankyArm(Arm):
         self._active = np.array(self.profile.active_index, np.intp)
         self._inactive = np.array([i for i in range(7) if i not in set(self._active)], np.intp)
         self._home = np.asarray(self.profile.home, float)
+        self._off = np.asarray(settings.joint_offset, float)      # Franka's angles = the profile's + this
         lim = settings.limits
         self._acc, self._jerk = np.asarray(lim.acceleration), np.asarray(lim.jerk)
         self._vel = np.asarray(lim.velocity)
@@ -152,7 +164,7 @@ class FrankyArm(Arm):
             self.recover()
 
     def start_home(self, q: np.ndarray) -> None:
-        self._home_target = np.asarray(q, float).copy()
+        self._home_target = np.asarray(q, float) + self._off     # in Franka's angles
         motion = self.franky.JointMotion(self._home_target, relative_dynamics_factor=self.s.home_speed)
         self._call(self.robot.move, motion, asynchronous=True)
         self._homing, self._home_ended = True, None
@@ -186,7 +198,7 @@ class FrankyArm(Arm):
             self._t_arm, self._t_fresh = t_arm, now
         elif now - self._t_fresh > self.s.link_timeout_s:     # before libfranka's own, longer, UDP timeout
             raise ArmDisconnected(f"no state from the arm for {now - self._t_fresh:.2f} s")
-        q, qdot = np.array(st.q, float), np.array(st.dq, float)
+        q, qdot = np.array(st.q, float) - self._off, np.array(st.dq, float)
         self._q = q
         return Reading(q, qdot, fresh)
 
