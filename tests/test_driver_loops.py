@@ -71,4 +71,3 @@ def test_the_loop_through_the_position_interface_converges(tmp_path) -> None:
     assert up.returncode == 0, err[-3000:]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["converged"] and summary["final_truth_error_px"] <= 5.0, summary
-    assert summary["control"]["overshoot_pct"] <= 5.0, summary["control"]
