@@ -30,7 +30,7 @@ def run(*args):
     (["run", "driver"], "franky"),
     (["run", "driver", "ur5"], "name a driver: franky"),
     (["run", "driver", "franky"], "--host is required"),
-    (["run", "driver", "franky", "--host", "h", "--profile", "planar3"], "not a Franka arm"),
+    (["run", "driver", "franky", "--host", "h", "--profile", "planar3"], "a Franka has 7"),
     (["run", "driver", "franky", "--host", "h", "--dynamics", "1.5"], "--dynamics"),
     (["score", "/no/such/file.mcap"], "file"),
     (["replay", "/no/such/file.mcap"], "no such file"),

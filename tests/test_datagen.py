@@ -3,9 +3,11 @@ counts."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
+import tomllib
 import types
 
 import cv2
@@ -16,6 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from common.dataset import load_dataset  # noqa: E402
 from common.profiles import get_profile  # noqa: E402
+from common.rig_toml import dumps  # noqa: E402
 from keyservo.data import datagen  # noqa: E402
 from keyservo.data.datagen import DatagenError, DatagenSettings, run_datagen  # noqa: E402
 from keyservo.data.labels import (  # noqa: E402
@@ -75,6 +78,14 @@ def test_phase_two_adds_joint1_only_for_the_out_of_plane_profile():
     assert phase_last == 2
     t3 = Traversal.build(get_profile("panda-3j5kp"), DatagenSettings(frames=10, out="x"))
     assert len(t3.phases) == 1 and t3.phase_frames == (10,)
+
+
+def test_the_out_of_plane_joints_are_the_rig_files():
+    """Phase II is the rig's data (``joints.out_of_plane``), not a joint name in code."""
+    p = dataclasses.replace(get_profile("planar3"), out_of_plane=("planar_joint1",))
+    t = Traversal.build(p, _settings("x", frames=10))
+    assert [ph.index for ph in t.phases] == [(1, 2), (0, 1, 2)]
+    assert len(Traversal.build(get_profile("planar3"), _settings("x", frames=10)).phases) == 1
 
 
 def test_frame_state_is_deterministic_and_inside_the_box():
@@ -141,6 +152,25 @@ def test_round_trip_markers_on(tmp_path):
     np.testing.assert_array_equal(load_dataset(out, variant="removed_none")[1].load_image(), raw)
     for fid, ks in enumerate(s.keypoints):
         assert mask[int(round(ks[1])), int(round(ks[0]))] == fid + 1                # each centre in its own mask
+
+
+def test_datagen_takes_a_rig_files_path(tiny_rig, tmp_path):
+    out = tmp_path / "dg"
+    assert datagen.main(["--profile", str(tiny_rig), "--frames", "3", "--out", str(out), "--quiet"]) == 0
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["profile"] == "tiny" and meta["rig"] == str(tiny_rig) and meta["complete"]
+    assert meta["undetected"] == {str(k): 0 for k in range(5)}
+    q = np.array([label["q"] for label in _labels(out).values()])
+    assert (q[:, 0] == 0.3).all() and (q[:, 1:].std(axis=0) > 0).all()    # joint 1 held at home, 2 and 3 swept
+
+
+def test_images_take_the_rig_cameras_size_unless_told(tiny_rig):
+    doc = tomllib.loads(tiny_rig.read_text())
+    doc["camera"].update(width=200, height=150)
+    tiny_rig.write_text(dumps(doc))
+    s = _settings("x", profile=str(tiny_rig))
+    assert (s.width, s.height) == (200, 150) and (s.scene_settings().width, s.scene_settings().height) == (200, 150)
+    assert (_settings("x", profile=str(tiny_rig), width=64).width, _settings("x").width) == (64, 480)
 
 
 def test_resume_skips_done_frames_and_redoes_missing_ones_identically(tmp_path):

@@ -14,8 +14,9 @@ and reads ``robot/state``. Each rule below is one row of the table, with the fig
 * **clip**: twice the velocity limit (``qdot_max``, the profile's unless given) moves each joint at the
   limit (within ``tolerance``), not faster;
 * **watchdog**: after the last command every active joint's reported ``qdot`` is at most ``still_rad_s``
-  within ``watchdog_s`` (0.3 s; the contract's watchdog is 0.25 s), and stays so; and again when refused
-  (NaN) commands keep arriving after the last valid one, which must not count as commands;
+  within ``watchdog_s`` (0.3 s; the watchdog rule of docs/protocol.md, "Safety rules", is 0.25 s), and
+  stays so; and again when refused (NaN) commands keep arriving after the last valid one, which must not
+  count as commands;
 * **refuse**: from rest, a command with a NaN, an inf, an unknown joint name or one velocity too few
   (the other joints asking for motion) moves no joint more than ``still_rad``, and ``robot/state``
   keeps coming.
@@ -459,10 +460,10 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     passed = all(r.passed for r in rows)
     if args.json:
-        print(json.dumps({"profile": settings.profile, "rig": options.rig, "passed": passed,
+        print(json.dumps({"profile": get_profile(settings.profile).name, "rig": options.rig, "passed": passed,
                           "rows": [dataclasses.asdict(r) for r in rows], "settings": dataclasses.asdict(settings)},
                          indent=2))
     else:
         where = ", ".join(options.zenoh.connect) or "the local network"
-        print(format_table(rows, f"{prog}: {settings.profile} on rig {options.rig} via {where}"))
+        print(format_table(rows, f"{prog}: {get_profile(settings.profile).name} on rig {options.rig} via {where}"))
     return 0 if passed else 1

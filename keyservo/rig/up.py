@@ -44,6 +44,7 @@ from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
 from common.messages import RobotStatus, ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
+from common.settings import SettingsError
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
@@ -79,7 +80,7 @@ class UpSettings:
     seed: int = 1
     goal: str = "random"          # "random" or a path to a goal image
     duration: float = 60.0
-    out: str = ""                 # the run directory itself; default runs/<UTC stamp>-<profile>
+    out: str = ""                 # the run directory itself; default runs/<UTC stamp>-<rig name>
     listen: str = "tcp/127.0.0.1:7447"
     rig: str = keys.DEFAULT_RIG
     camera_hz: float = 10.0
@@ -92,48 +93,48 @@ class UpSettings:
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
     driver: str = ""              # robot_sim's place: a driver kind (franky) or a module run with robot_sim's options
-    driver_args: str = ""         # more options for the driver, one string: "--host 172.16.0.2"
+    driver_args: str = ""         # more options for the driver, one string: "--host 172.16.0.2" (docs/hardware.md)
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
-        get_profile(self.profile)
+        self.profile = get_profile(self.profile).ref      # a rig file's path means the same to every child
         if self.detector not in BACKENDS:
-            raise ValueError(f"--detector {self.detector!r}: choose one of {', '.join(BACKENDS)}")
+            raise SettingsError(f"--detector {self.detector!r}: choose one of {', '.join(BACKENDS)}")
         if self.inpaint not in INPAINT_MODES:
-            raise ValueError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
+            raise SettingsError(f"--inpaint {self.inpaint!r}: choose one of {', '.join(INPAINT_MODES)}")
         if self.occluder not in OCCLUDERS:
-            raise ValueError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
+            raise SettingsError(f"--occluder {self.occluder!r}: choose one of {', '.join(OCCLUDERS)}")
         check_background(self.background)
         parse_camera_offset(self.camera_offset)
         if self.runtime:
             check_runtime(self.runtime)
         check_threads(self.threads)
         if self.inpaint == "on" and self.detector != "learned":
-            raise ValueError("--inpaint on repaints the markerless arm: use it with --detector learned")
+            raise SettingsError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
-            raise ValueError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
+            raise SettingsError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
         if self.duration <= 0:
-            raise ValueError("--duration must be positive seconds")
+            raise SettingsError("--duration must be positive seconds")
         if not (math.isfinite(self.converge_px) and self.converge_px > 0):
-            raise ValueError("--converge-px must be a positive number of px")
+            raise SettingsError("--converge-px must be a positive number of px")
         if not (math.isfinite(self.converged_hold_s) and self.converged_hold_s >= 0):
-            raise ValueError("--converged-hold-s must be a number of seconds >= 0")
+            raise SettingsError("--converged-hold-s must be a number of seconds >= 0")
         if self.goal != "random" and not Path(self.goal).is_file():
-            raise ValueError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
+            raise SettingsError(f"--goal {self.goal!r}: use 'random' or the path of a goal image")
         keys.check_rig(self.rig)
         ZenohSettings(listen=(self.listen,))  # validates the endpoint
         if not self.listen.rsplit(":", 1)[-1].isdigit():
-            raise ValueError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
+            raise SettingsError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
         if self.driver and self.driver not in DRIVER_KINDS and not _module_exists(self.driver):
-            raise ValueError(f"--driver {self.driver!r}: neither a driver kind ({', '.join(DRIVER_KINDS)}) nor a "
-                             "Python module (give a dotted name, e.g. tests.drivers.laggy, importable from this "
-                             "folder)")
+            raise SettingsError(f"--driver {self.driver!r}: neither a driver kind ({', '.join(DRIVER_KINDS)}) nor a "
+                                "Python module (give a dotted name, e.g. tests.drivers.laggy, importable from this "
+                                "folder)")
         try:
             shlex.split(self.driver_args)
         except ValueError as exc:
-            raise ValueError(f"--driver-args {self.driver_args!r}: {exc}") from None
+            raise SettingsError(f"--driver-args {self.driver_args!r}: {exc}") from None
         if not 0 <= self.view_port <= 65535:
-            raise ValueError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
+            raise SettingsError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
 
     @property
     def driver_module(self) -> str | None:
@@ -153,14 +154,14 @@ class UpSettings:
         no ``--model`` and an occlusion-trained detector shipped for the profile
         (``<profile>/detector_occluded.pt``, found as every model is), that detector reads the raw
         frames and no inpainter runs. It beats pixel inpainting in the ablation on black and far more
-        on clutter, where the inpainter repaints the backdrop badly (README, occlusion). Otherwise
+        on clutter, where the inpainter repaints the backdrop badly (docs/occlusion.md). Otherwise
         ``auto`` is the clean detector behind the confidence-gated inpainter.
         """
         if self.detector != "learned" or self.inpaint != "auto" or self.model:
             return None
         from common.model_paths import locate, occluded_detector_name
 
-        return locate(occluded_detector_name(self.profile)).path
+        return locate(occluded_detector_name(get_profile(self.profile).name)).path
 
     @property
     def inpaint_mode(self) -> str:
@@ -196,7 +197,7 @@ class UpSettings:
         if self.out:
             return Path(os.path.abspath(self.out))
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        return Path(os.path.abspath(Path("runs") / f"{stamp}-{self.profile}"))
+        return Path(os.path.abspath(Path("runs") / f"{stamp}-{get_profile(self.profile).name}"))
 
 
 @dataclass
@@ -242,7 +243,7 @@ def find_goal(client: GoalClient, s: UpSettings, picture: Goal | None = None) ->
 
 def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
-    meta = {"profile": s.profile, "detector": s.detector, "inpaint": s.inpaint_mode,
+    meta = {"profile": profile.name, "detector": s.detector, "inpaint": s.inpaint_mode,
             "detector_model": "occlusion-trained" if s.occlusion_model is not None else
             ("given" if s.model else "default"), "track": s.track,
             "background": s.background, "camera_offset": json.dumps(list(parse_camera_offset(s.camera_offset))),
@@ -432,7 +433,7 @@ def _run_up(s: UpSettings) -> Path:
         session = open_session(network.launcher(s.listen))  # secure: the operator's client of that router
     except Exception as exc:  # zenoh raises ZError for a port in use
         router.close()
-        raise ValueError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
+        raise SettingsError(f"cannot listen on {s.listen} ({exc}); is another `keyservo up` running? "
                          "Pick a free endpoint with --listen tcp/127.0.0.1:PORT") from None
     with router, session, Pipeline(network, rig=s.rig, log_dir=run_dir / "logs") as pipe, \
             view_beside(network, enabled=s.view, rig=s.rig, port=s.view_port,

@@ -40,6 +40,7 @@ import numpy as np
 
 from common.profiles import get_profile
 from common.service import ServiceSpec, run_spec
+from common.settings import SettingsError
 from services.driver.arm import Arm, ArmDisconnected, ArmFault, Reading
 from services.driver.franka_limits import FRANKA, stop_time
 from services.driver.layer import DriverLayer, DriverSettings
@@ -74,26 +75,27 @@ class FrankySettings(DriverSettings):
         super().__post_init__()
         prof = get_profile(self.profile)
         if not self.host:
-            raise ValueError("--host is required: the arm's FCI address (IP or hostname)")
-        if prof.arm != "panda" or len(prof.joints) != 7:
-            raise ValueError(f"profile {prof.name} is not a Franka arm (its arm is {prof.arm!r}): use a Panda profile")
+            raise SettingsError("--host is required: the arm's FCI address (IP or hostname)")
+        if len(prof.joints) != 7:
+            raise SettingsError(f"profile {prof.name} reports {len(prof.joints)} joints, a Franka has 7: use a Panda "
+                                "profile, or a rig file whose joints are the Franka's 1..7 in order")
         for name in ("dynamics", "home_speed"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 1):
-                raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {v}")
+                raise SettingsError(f"--{name.replace('_', '-')} must be in (0, 1], got {v}")
         if self.qdot_max > min(FRANKA.velocity):
-            raise ValueError(f"--qdot-max {self.qdot_max} is above Franka's joint velocity limit "
+            raise SettingsError(f"--qdot-max {self.qdot_max} is above Franka's joint velocity limit "
                              f"({min(FRANKA.velocity)} rad/s)")
         if len(self.joint_offset) != 7 or not all(math.isfinite(x) and abs(x) <= 2 * math.pi
                                                   for x in self.joint_offset):
-            raise ValueError(f"--joint-offset needs 7 angles within ±2π rad, got {self.joint_offset}")
+            raise SettingsError(f"--joint-offset needs 7 angles within ±2π rad, got {self.joint_offset}")
         if not (math.isfinite(self.link_timeout_s) and self.link_timeout_s > 0):
-            raise ValueError("--link-timeout-s must be a positive number of seconds")
+            raise SettingsError("--link-timeout-s must be a positive number of seconds")
         for name in ("hold_gain", "hold_max", "home_tol", "home_settle_s"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"--{name.replace('_', '-')} must be a number >= 0")
+                raise SettingsError(f"--{name.replace('_', '-')} must be a number >= 0")
         if not (math.isfinite(self.stop_margin_s) and 0 <= self.stop_margin_s < self.rest_by_s):
-            raise ValueError("--stop-margin-s must be >= 0 and below --rest-by-s")
+            raise SettingsError("--stop-margin-s must be >= 0 and below --rest-by-s")
 
     @property
     def limits(self):

@@ -42,6 +42,7 @@ from common import keys
 from common.messages import AnyValueJointCommand, JointCommand, JointState, RobotStatus
 from common.profiles import Profile, get_profile
 from common.service import Service
+from common.settings import SettingsError
 from services.driver.arm import Arm, ArmDisconnected, ArmFault, Reading
 from services.driver.commands import CommandFilter
 
@@ -75,11 +76,11 @@ class DriverSettings:
                      "reconnect_max_s", "exit_wait_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
+                raise SettingsError(f"--{name.replace('_', '-')} must be a positive number, got {v}")
         if self.rest_by_s < self.watchdog_s:
-            raise ValueError(f"--rest-by-s ({self.rest_by_s}) must be at least --watchdog-s ({self.watchdog_s})")
+            raise SettingsError(f"--rest-by-s ({self.rest_by_s}) must be at least --watchdog-s ({self.watchdog_s})")
         if self.reconnect_max_s < self.reconnect_min_s:
-            raise ValueError("--reconnect-max-s must be at least --reconnect-min-s")
+            raise SettingsError("--reconnect-max-s must be at least --reconnect-min-s")
 
 
 class Backoff:

@@ -39,9 +39,10 @@ import numpy as np
 
 from common.profiles import Profile, get_profile
 from common.scene import SceneSettings, build_spec, joint_addresses
+from common.settings import SettingsError
 
 
-class SimError(ValueError):
+class SimError(SettingsError):
     """Bad physics settings or start configuration."""
 
 
@@ -85,7 +86,7 @@ class ArmSim:
         self.profile = profile = get_profile(profile) if isinstance(profile, str) else profile
         self.settings = s = settings or SimSettings()
         self.qdot_max = float(s.qdot_max if s.qdot_max is not None else profile.qdot_max)
-        spec = build_spec(SceneSettings(profile=profile.name, markers=False))
+        spec = build_spec(SceneSettings(profile=profile.ref, markers=False))
         spec.option.timestep = 1.0 / s.physics_hz
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
         lo, hi = [], []

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from common.messages import JointCommand
 from common.profiles import get_profile
 from common.service import Service
+from common.settings import SettingsError
 from services.driver.layer import DriverLayer, DriverSettings
 from services.driver.position import PositionDriven
 from services.robot_sim.arm import SimArm
@@ -42,11 +43,12 @@ class RobotSimSettings(DriverSettings):
         super().__post_init__()
         prof = get_profile(self.profile)
         if self.q0 and len(self.q0) != len(prof.joints):
-            raise ValueError(f"--q0 needs {len(prof.joints)} values ({', '.join(prof.joints)})")
+            raise SettingsError(f"--q0 needs {len(prof.joints)} values ({', '.join(prof.joints)})")
         if self.interface not in INTERFACES:
-            raise ValueError(f"--interface {self.interface!r}: choose one of {', '.join(INTERFACES)}")
+            raise SettingsError(f"--interface {self.interface!r}: choose one of {', '.join(INTERFACES)}")
         if not (0 < self.servo_lag_s <= 1 and 0 <= self.servo_latency_s <= 1):
-            raise ValueError("--servo-lag-s must be in (0, 1] and --servo-latency-s in [0, 1] seconds")
+            raise SettingsError("--servo-lag-s must be in (0, 1] and --servo-latency-s in [0, 1] seconds")
+        self.sim_settings()   # the physics' own checks (SimError), here so that a bad flag is refused before a start
 
     def sim_settings(self) -> SimSettings:
         # a position servo may run faster than the command limit while it catches up with its target

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.service import ServiceSpec, run_spec
+from common.settings import SettingsError
 from services.driver.arm import Reading
 from services.robot_sim.arm import SimArm
 from services.robot_sim.stage import RobotSimSettings, RobotSimStage
@@ -33,7 +34,7 @@ class LaggySettings(RobotSimSettings):
     def __post_init__(self) -> None:
         super().__post_init__()
         if not (0 <= self.latency_s <= 1 and 0 < self.lag_s <= 1 and 0 < self.lag_step_s <= self.lag_s):
-            raise ValueError("--latency-s must be in [0, 1], --lag-s in (0, 1], --lag-step-s in (0, lag_s]")
+            raise SettingsError("--latency-s must be in [0, 1], --lag-s in (0, 1], --lag-step-s in (0, lag_s]")
 
 
 class LaggyArm(SimArm):
