@@ -201,6 +201,7 @@ def test_the_servo_killed_mid_motion_leaves_the_arm_at_rest_within_0_3_s(rig) ->
         cmd.wait()
     time.sleep(1.0)
     took = rest_after(rig.states(int((t_kill - 1.0) * 1e9)), t_kill)
+    print(f"at rest {took:.3f} s after the servo's stand-in was killed")
     assert took <= 0.3, f"at rest {took:.3f} s after the kill"
     st = rig.wait_status(lambda s: "watchdog" in s.reason, int((t_kill - 0.5) * 1e9), 5, "watchdog")
     assert st.state == "ready"
