@@ -45,17 +45,13 @@ from common.zenoh_session import LinkError, ZenohSettings, add_zenoh_args, open_
 
 @dataclass
 class Counters:
-    """The four counters every service keeps, and any a stage adds by name (:meth:`Service.count`)."""
-
     received: int = 0
     dropped: int = 0
     bad: int = 0
     published: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, int]:
-        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published,
-                    **self.extra)
+        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published)
 
 
 class RateLimitedLog:
@@ -317,11 +313,6 @@ class Service:
         pub.put(msg.encode())
         self.counters.published += 1
 
-    def count(self, name: str, n: int = 1) -> None:
-        """Add ``n`` to the stage's own counter ``name``, reported with the others on ``stats/<service>``."""
-        with self._wake:
-            self.counters.extra[name] = self.counters.extra.get(name, 0) + n
-
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
         """Call ``fn()`` on the run thread every ``period_s`` seconds, from the first round of :meth:`run` on."""
         self._timers.append(_Timer(fn, period_s))
@@ -419,17 +410,12 @@ class ServiceSpec:
     settings_cls: type
     build: Callable[[Any], Any]
     per_rig: Callable[[Any], Any] | None = None
-    prog: str = ""          # the command that runs it, in help and errors; default ``keyservo run <name>``
-
-    @property
-    def command(self) -> str:
-        return self.prog or f"keyservo run {self.name}"
 
 
 def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tuple[ServiceOptions, Any]:
     """Service and settings options from ``argv``; a refused value exits 2 with one line saying what to change
     (:func:`~common.settings.settings_errors`)."""
-    parser = ArgumentParser(prog=spec.command, description=spec.description)
+    parser = ArgumentParser(prog=f"keyservo run {spec.name}", description=spec.description)
     add_service_args(parser)
     add_settings_args(parser, spec.settings_cls)
     args = parser.parse_args(argv)
@@ -450,7 +436,7 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
     no router (:class:`~common.zenoh_session.LinkError`: status 1).
     """
     options, settings = parse_service_args(spec, argv)
-    prog = spec.command
+    prog = f"keyservo run {spec.name}"
     try:
         with settings_errors(prog):
             stages = [spec.build(settings)]
@@ -468,5 +454,5 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
             service.log.info("serving rigs %s from one process", ", ".join(options.rigs))
             service.run()
     except LinkError as exc:  # no router, or a certificate or endpoint the router refuses: one line
-        sys.exit(f"{spec.command}: error: {exc}")
+        sys.exit(f"keyservo run {spec.name}: error: {exc}")
     return 0
