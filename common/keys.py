@@ -56,6 +56,12 @@ def all_streams(rig: str) -> str:
     return f"{PREFIX}/{check_rig(rig)}/**"
 
 
+def split_key(full_key: str) -> tuple[str, str] | None:
+    """``(rig, stream)`` of a full key ``keyservo/<rig>/<stream>``; None for a key outside keyservo/."""
+    parts = full_key.split("/", 2)
+    return (parts[1], parts[2]) if len(parts) == 3 and parts[0] == PREFIX else None
+
+
 def stream_of(rig: str, full_key: str) -> str:
     """Inverse of :func:`key`: the ``<stream>`` part of a full key."""
     head = f"{PREFIX}/{rig}/"

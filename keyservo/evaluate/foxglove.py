@@ -127,11 +127,6 @@ def service_warnings(folder: Path) -> Iterator[tuple[int, str, str, str, str]]:
 
 # --------------------------------------------------------------------------------------------- export
 
-def _split(topic: str) -> tuple[str, str] | None:
-    parts = topic.split("/", 2)
-    return (parts[1], parts[2]) if len(parts) == 3 and parts[0] == keys.PREFIX else None
-
-
 def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str],
                     settings: ExportSettings | None = None) -> ExportResult:
     """Write the Foxglove recording of ``src`` (a .mcap, or a run directory holding session.mcap) to ``dst``."""
@@ -166,7 +161,7 @@ def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str],
             if meta:
                 writer.write_metadata(RUN_METADATA, dict(meta))
             for rec in records:
-                where = _split(rec.topic)
+                where = keys.split_key(rec.topic)
                 if where is None or (s.rig is not None and where[0] != s.rig):
                     continue
                 rig, stream = where

@@ -182,9 +182,9 @@ class BagSource:
             table = {}
         out = []
         for topic, key in (table.items() if isinstance(table, dict) else ()):
-            parts = str(key).split("/", 2)
-            if len(parts) == 3 and parts[0] == keys.PREFIX:
-                out.append(TopicMap(str(topic), parts[2], parts[1]))
+            where = keys.split_key(str(key))
+            if where is not None:
+                out.append(TopicMap(str(topic), where[1], where[0]))
         return tuple(out)
 
     def _make_routes(self) -> list[_Route]:

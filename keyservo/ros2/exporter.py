@@ -165,10 +165,10 @@ def export_ros2(src: str | os.PathLike[str], dst: str | os.PathLike[str],
         out = _BagOut(writer)
         try:
             for rec in read_messages(src_p, topics=f"{keys.PREFIX}/**"):
-                parts = rec.topic.split("/", 2)
-                if len(parts) != 3 or (s.rig is not None and parts[1] != s.rig):
+                where = keys.split_key(rec.topic)
+                if where is None or (s.rig is not None and where[0] != s.rig):
                     continue
-                rig, stream = parts[1], parts[2]
+                rig, stream = where
                 cls = STREAM_CLASS.get(stream)
                 if cls is None:
                     result.not_exported[stream] = result.not_exported.get(stream, 0) + 1
