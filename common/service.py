@@ -9,7 +9,9 @@ never stops the service. The counters answer Zenoh queries on ``keyservo/<rig>/s
 as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly. A service started by a launcher that
 names itself in ``$KEYSERVO_PARENT_PID`` (:class:`keyservo.rig.pipeline.Pipeline` does) dies with it:
 Linux sends it SIGTERM when the launcher is gone, however it died (``prctl(PR_SET_PDEATHSIG)``), so a
-killed ``up`` leaves no services behind and the recorder still closes its file. With ``--secure DIR`` a service
+killed ``up`` leaves no services behind and the recorder still closes its file. A stop that has not ended the
+process :data:`STOP_DEADLINE_S` after the signal is stuck: the threads' tracebacks go to stderr (the log) and the
+process exits with status 1 (:func:`faulthandler.dump_traceback_later`, whose watchdog needs no GIL). With ``--secure DIR`` a service
 presents the certificate named after itself (``DIR/<name>.crt``), so the router grants it its own
 keys only.
 
@@ -24,6 +26,7 @@ once, the rig after the last round's first going first, so a busy rig never star
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import logging
 import os
@@ -95,6 +98,7 @@ class _Shared:
     stop: threading.Event = field(default_factory=threading.Event)
     members: list[Service] = field(default_factory=list)
     parent: int | None = None    # the launcher's pid while it is this process's parent
+    deadline: bool = False       # the hard-exit deadline of a stop is armed
 
 
 @dataclass
@@ -115,6 +119,7 @@ class ServiceOptions:
 
 
 PARENT_PID_ENV = "KEYSERVO_PARENT_PID"
+STOP_DEADLINE_S = 10.0       # from a stop signal (or the launcher's death) to a hard exit when the stop is stuck
 PR_SET_PDEATHSIG = 1
 
 
@@ -218,10 +223,10 @@ class Service:
         self._declare_presence()
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self.stop())
+                signal.signal(sig, lambda *_: self.stop_within_deadline())
             if not die_with_launcher():
                 self.log.warning("the launcher (pid %s) is gone: stopping", os.environ.get(PARENT_PID_ENV))
-                self.stop()
+                self.stop_within_deadline()
         if os.environ.get(PARENT_PID_ENV, "").isdigit():
             self._shared.parent = os.getppid()   # run() also stops when this changes (the signal's backstop)
         return self
@@ -265,6 +270,14 @@ class Service:
         self._stop.set()
         with self._wake:
             self._wake.notify_all()
+
+    def stop_within_deadline(self) -> None:
+        """:meth:`stop`, and end the process :data:`STOP_DEADLINE_S` later if it is still running then (a stop
+        signal, the launcher's death): a stage stuck in a call never outlives what stopped it."""
+        if not self._shared.deadline:
+            self._shared.deadline = True
+            faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True, file=sys.stderr)
+        self.stop()
 
     @property
     def stopping(self) -> bool:
@@ -370,7 +383,7 @@ class Service:
         while not self.stopping:
             if shared.parent is not None and os.getppid() != shared.parent:
                 self.log.warning("the launcher (pid %s) is gone: stopping", shared.parent)
-                self.stop()
+                self.stop_within_deadline()
                 break
             now = time.monotonic()
             if now >= next_stats:

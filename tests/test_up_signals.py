@@ -62,6 +62,22 @@ def _wait_gone(port: int, timeout_s: float) -> list[int]:
     return left
 
 
+def _describe(pid: int, log_dir: Path) -> str:
+    """A survivor for the failure message: its command line, process state and the end of its log."""
+    try:
+        cmd = (Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+        status = {k: v.strip() for k, _, v in (line.partition(":") for line in
+                                               Path(f"/proc/{pid}/status").read_text().splitlines())}
+        wchan = Path(f"/proc/{pid}/wchan").read_text()
+    except OSError as exc:
+        return f"{pid}: gone while looked at ({exc})"
+    name = next((c.removeprefix("services.") for c in cmd.split() if c.startswith("services.")), "?")
+    log = log_dir / f"{name}.log"
+    tail = log.read_text(errors="replace")[-1500:] if log.exists() else "(no log)"
+    return (f"{pid} {name}: state {status.get('State')}, ppid {status.get('PPid')}, threads {status.get('Threads')}, "
+            f"wchan {wchan}, SigCgt {status.get('SigCgt')}\n  {cmd}\n{tail}")
+
+
 def test_sigterm_ends_a_run_like_ctrl_c(tmp_path):
     proc, port, run_dir = _start_up(tmp_path)
     proc.send_signal(signal.SIGTERM)
@@ -80,9 +96,10 @@ def test_a_killed_launcher_takes_its_services_with_it(tmp_path):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
     left = _wait_gone(port, 20.0)
+    report = [_describe(pid, run_dir / "logs") for pid in left]
     for pid in left:                                        # never leave them behind, even when failing
         os.kill(pid, signal.SIGKILL)
-    assert left == [], f"services outlived their launcher: {left}"
+    assert left == [], "services outlived their launcher:\n" + "\n".join(report)
     topics = {m.topic.rsplit("/", 2)[-2] + "/" + m.topic.rsplit("/", 1)[-1]
               for m in read_messages(run_dir / "session.mcap")}
     assert {"camera/image", "servo/command", "robot/state"} <= topics
