@@ -84,9 +84,9 @@ def test_planar_rig_loads_and_drives_the_parallel_joints(planar_rig: Path) -> No
     assert len(p.markers) >= len(p.active) + 1 and p.control == tuple(range(len(p.markers)))
     assert p.markers[-1].body in ("hand", "finger_l", "finger_r")     # it ends at the end effector
     assert (planar_rig.parent / "tiny_home.png").is_file()
-    assert not Path(p.arm.mjcf).is_absolute() or Path(p.arm.mjcf).is_file()
     text = planar_rig.read_text()
-    assert re.search(r'^mjcf = "\.\./tiny\.xml"$', text, re.M)        # relative to the rig folder
+    mjcf = planar_rig.parent.parent / "tiny.xml"                     # outside the rig's folder: absolute
+    assert re.search(rf'^mjcf = "{re.escape(str(mjcf))}"$', text, re.M)
     for lo, hi, h in zip(p.goal_low, p.goal_high, p.home_active):
         assert lo <= h <= hi                                          # home inside the box
 
@@ -229,3 +229,13 @@ def test_existing_rig_file_is_kept(planar_rig: Path) -> None:
     assert out.returncode == 2 and out.stderr.count("\n") == 1
     assert out.stderr.startswith(f"keyservo arm add: error: {planar_rig} exists; give another NAME")
     assert planar_rig.read_text() == before
+
+
+def test_rig_file_names_its_model_relative_only_from_inside_its_folder(tmp_path: Path) -> None:
+    from keyservo.arm.add import mjcf_entry
+
+    rig = tmp_path / "rigs" / "arm"
+    assert mjcf_entry(str(rig / "model" / "arm.xml"), rig) == "model/arm.xml"      # they move together
+    outside = str(tmp_path / "site-packages" / "arm.xml")
+    assert mjcf_entry(outside, rig) == outside                                     # never ../../..
+    assert mjcf_entry("pkg:robosuite/models/arm.xml", rig) == "pkg:robosuite/models/arm.xml"

@@ -149,3 +149,23 @@ def test_train_detector_scores_a_rig_files_dataset_on_that_rig(trained, myarm, t
     assert dataset_rig({"profile": "planar3"}) == "planar3"
     with pytest.raises(TrainError, match="is gone"):
         dataset_rig({**meta, "rig": str(tmp_path / "gone.toml")})
+
+
+def test_an_occlusion_trained_detector_is_the_rigs_occlusion_model_too(trained, myarm):
+    """With an occluding recipe `arm train` links detector_occluded.pt to the detector, so `up --inpaint auto`
+    runs it on raw frames with no inpainter; a clean recipe leaves no such link (auto: the inpainter)."""
+    from keyservo.rig.up import UpSettings
+
+    layout = arm_train.Layout(find_rig(str(myarm)), trained[0].parent)
+    assert layout.folder == trained[0] and arm_train.DEFAULT_CONFIG == "room-lean-occ"
+    try:
+        arm_train.link_occlusion_model(layout, arm_train.ArmTrainSettings(rig=str(myarm)))
+        assert layout.occluded.is_symlink() and layout.occluded.read_bytes() == layout.weights.read_bytes()
+        up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
+        assert up.occlusion_model is not None and up.occlusion_model.samefile(layout.weights)
+        assert up.inpaint_mode == "off"
+    finally:
+        arm_train.link_occlusion_model(layout, arm_train.ArmTrainSettings(rig=str(myarm), config="smoke"))
+    assert not layout.occluded.is_symlink()
+    up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
+    assert up.occlusion_model is None and up.inpaint_mode == "auto"

@@ -305,3 +305,25 @@ def test_the_committed_lean_detectors_match_their_recipe_and_card_and_find_the_a
     errors = [np.linalg.norm(backend.detect(image).xy - truth, axis=1) for image, truth in
               render_frames("panda-3j5kp", 4, 910000)]
     assert np.isfinite(errors).all() and np.mean(errors) < 2.0
+
+
+def test_occlusion_augmentation_covers_keypoints_and_keeps_labels():
+    """occlude_p = 1 pastes occluders near the keypoints and keeps every label (the network learns hidden
+    keypoints); occlude_p = 0 draws nothing, so the other recipes keep their exact random streams."""
+    images = np.full((4, 64, 64, 3), 90, np.uint8)
+    xy = np.tile(np.array([[[40.0, 40.0], [80.0, 90.0]]]), (4, 1, 1))          # frame px, 128 x 128 frames
+    known = np.ones((4, 2), bool)
+    base = dataclasses.replace(RECIPES["default"], input_size=64, shift_p=0.0, blur_p=0.0, noise=0.0, gain=0.0,
+                               contrast=0.0, bias=0.0, channel_gain=0.0)
+    a, la = augment(images, xy, known, base, (128, 128), np.random.default_rng(3))
+    b, lb = augment(images, xy, known, dataclasses.replace(base, occlude_p=1.0), (128, 128),
+                    np.random.default_rng(3))
+    np.testing.assert_array_equal(la, lb)                             # hidden or not, each keypoint keeps its label
+    changed = np.abs(b - a).max(axis=3) > 0
+    assert changed.any(axis=(1, 2)).all()                             # every frame occluded
+    near = np.zeros((64, 64), bool)
+    near[8:32, 8:32] = near[33:57, 28:52] = True                      # around the two keypoints (input px)
+    assert (changed & near).any(axis=(1, 2)).all()                    # over or beside a keypoint
+    c, _ = augment(images, xy, known, dataclasses.replace(base, occlude_p=0.0), (128, 128), np.random.default_rng(3))
+    np.testing.assert_array_equal(a, c)
+    assert RECIPES["room-lean-occ"].occlude_p > 0 and RECIPES["room-lean"].occlude_p == 0

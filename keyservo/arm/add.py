@@ -82,6 +82,15 @@ class Report:
         print(text, flush=True)
 
 
+def mjcf_entry(ref: str, folder: Path) -> str:
+    """The rig file's ``mjcf``: relative to the rig's folder when the model lies inside it (the two move
+    together), else absolute (a relative path out of the folder breaks when either moves); ``pkg:`` as given."""
+    if ref.startswith(PKG):
+        return ref
+    rel = os.path.relpath(ref, folder.absolute())
+    return ref if rel.startswith(os.pardir) else rel
+
+
 def _mjcf_ref(mjcf: str) -> str:
     if mjcf.startswith(PKG):
         return mjcf
@@ -374,7 +383,7 @@ def arm_add(s: ArmAddSettings) -> Path:
         profile = _profile(s.name, ref, chain, active, home, lo, hi, _camera_spec(cam_pos, direction),
                            tuple(markers), out_of_plane, decimate)
     folder.mkdir(parents=True, exist_ok=True)
-    rel = ref if ref.startswith(PKG) else os.path.relpath(ref, folder)
+    rel = mjcf_entry(ref, folder)
     header = (f"{s.name}: made by keyservo arm add from {os.path.basename(ref)}"
               f" ({'planar' if s.planar else '3D'}); see docs/your-own-arm.md for the rules behind each number.")
     text = "# " + header + "\n" + dump_rig(replace(profile, arm=replace(profile.arm, mjcf=rel)))

@@ -44,7 +44,7 @@ RECORD = "arm_train.json"
 RECORD_FORMAT = "keyservo.ArmTrain/1"
 # the default recipe: sized so that the whole run fits 45 minutes on two quiet cores (docs/arm-train.md)
 DEFAULT_FRAMES = 3000
-DEFAULT_CONFIG = "room-lean"
+DEFAULT_CONFIG = "room-lean-occ"
 DEFAULT_EPOCHS = 16
 DEFAULT_SEED = 31
 BACKGROUNDS = ("black", "clutter", "room")
@@ -106,6 +106,13 @@ class Layout:
     @property
     def weights(self) -> Path:
         return self.folder / "detector.pt"
+
+    @property
+    def occluded(self) -> Path:
+        """The occlusion-trained detector that ``up --inpaint auto`` looks for (``occluded_detector_name``)."""
+        from common.model_paths import occluded_detector_name
+
+        return self.models / occluded_detector_name(self.rig.name)
 
     @property
     def state(self) -> Path:
@@ -234,6 +241,24 @@ def _stage_train(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], say: 
     _write_record(layout, rec)
 
 
+def occlusion_trained(config: str) -> bool:
+    """Whether the recipe occludes its training frames (and so makes a detector that sees through occluders)."""
+    from keyservo.training.detector import RECIPES
+
+    return RECIPES[config].occlude_p > 0
+
+
+def link_occlusion_model(layout: Layout, s: ArmTrainSettings) -> None:
+    """An occlusion-trained detector is the rig's occlusion model too: ``detector_occluded.pt`` links to
+    ``detector.pt``, so ``up --inpaint auto`` reads raw frames with it and runs no inpainter; a clean recipe
+    removes the link (``auto`` is then the clean detector behind the shipped inpainter)."""
+    link = layout.occluded
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    if occlusion_trained(s.config):
+        link.symlink_to(layout.weights.name)
+
+
 def _stage_eval(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], say: Any) -> None:
     from keyservo.evaluate.detector import EVAL_SEED, EvalSettings, evaluate
 
@@ -323,6 +348,10 @@ def write_card(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], command
         "",
         f"Recipe `{s.config}`, variant `clean`, labels `aruco`, seed {s.seed}:",
         "",
+        *([f"The recipe occludes {recipe.occlude_p:.0%} of the training frames with 1-3 2D occluders over the "
+           "keypoints and keeps every label, so the detector sees through occluders: it is also "
+           f"`{layout.occluded.name}` (a link to `{layout.weights.name}`), which `up --inpaint auto` runs on the "
+           "raw frames in place of the inpainter.", ""] if recipe.occlude_p > 0 else []),
         "```json",
         json.dumps(dataclasses.asdict(dataclasses.replace(recipe, epochs=s.epochs))),
         "```",
@@ -388,6 +417,7 @@ def run(s: ArmTrainSettings, argv: Sequence[str] = ()) -> dict[str, Any]:
 
     _stage_datagen(layout, s, rec, say)
     _stage_train(layout, s, rec, say)
+    link_occlusion_model(layout, s)
     _stage_eval(layout, s, rec, say)
     command = card.command_line(PROG, card.reproducing_argv(list(argv)))
     rec["card"] = str(write_card(layout, s, rec, command))

@@ -76,6 +76,7 @@ class Recipe:
     jpeg_quality: tuple[int, int] = (30, 90)
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
+    occlude_p: float = 0.0        # chance of 1-3 2D occluders over the keypoints, labels kept (keypoint-space recovery)
 
     def model_config(self, n_keypoints: int, image_wh: tuple[int, int], profile: str, labels: str) -> ModelConfig:
         return ModelConfig(n_keypoints=n_keypoints, input_size=self.input_size, image_size=image_wh,
@@ -97,6 +98,9 @@ RECIPES: dict[str, Recipe] = {
     # the default panda-3j5kp detector: `room-fast` with `room`'s 32-channel head, trained twice as long
     # (155 M multiply-accumulates at 256²)
     "room-lean": replace(ROOM_FAST, head_width=32, epochs=20),
+    # `room-lean` that also sees through occluders: 2D overlays on 40 % of the frames, every label kept, so one
+    # network reads clean and occluded frames (the default of `keyservo arm train`)
+    "room-lean-occ": replace(ROOM_FAST, head_width=32, epochs=20, occlude_p=0.4),
 }
 
 

@@ -22,6 +22,9 @@ Per step, a batch is augmented with labels kept consistent (:func:`augment`):
 
 * translation by a whole number of input pixels (|d| ≤ ``shift_px``, zero fill: the backdrop is black),
   the labels moved by d·W/S frame px; a keypoint moved off the frame becomes "absent" (no peak);
+* occlusion, with probability ``occlude_p``: 1-3 2D occluders of one kind (:func:`keyservo.data.occlusion.occlude`)
+  centred near the known keypoints, every label kept, so the network learns where a hidden keypoint is from
+  the links it can see;
 * light: I ← clip(g·c·(I − m) + g·m + b), gain g, contrast c about the image mean m, bias b, plus a
   per-channel gain (the white balance); Gaussian blur (σ drawn per image, with probability ``blur_p``);
   Gaussian sensor noise; and, with probability ``jpeg_p``, a JPEG round trip at a quality drawn from
@@ -38,6 +41,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from keyservo.data.occlusion import occlude
 from keyservo.data.removal import NET_TARGET, load_remover, telea
 from keyservo.training.skeleton import TrainError
 from services.detect.learned import resize_input
@@ -285,6 +289,8 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
             dx, dy = (int(v) for v in rng.integers(-recipe.shift_px, recipe.shift_px + 1, size=2))
             img = shift_image(img, dx, dy)
             labels[i] += np.array([dx, dy]) * px
+        if recipe.occlude_p > 0 and rng.random() < recipe.occlude_p:
+            img = occlude(img, rng, labels[i][known[i]] / px)[0]   # hidden keypoints keep their labels
         f = img.astype(np.float32) * (1.0 / 255.0)
         if rng.random() < recipe.blur_p:
             f = cv2.GaussianBlur(f, (0, 0), float(rng.uniform(0.3, recipe.blur_sigma)))
