@@ -95,7 +95,7 @@ def record_figure(args: argparse.Namespace, rows: list[dict]) -> None:
     from keyservo.evaluate.results import record
 
     out = []
-    for p in args.profiles:
+    for p in (get_profile(p).name for p in args.profiles):   # rows name a rig file's rig by its name
         sub = [r for r in rows if r["profile"] == p]
         key = " ".join([p, args.detector, args.up_args]).strip()
         out.append((key, {"run": f"{p}, {args.detector}{', ' + args.up_args if args.up_args else ''}",

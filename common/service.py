@@ -10,10 +10,10 @@ as JSON. SIGINT and SIGTERM end :meth:`Service.run` cleanly. A service started b
 names itself in ``$KEYSERVO_PARENT_PID`` (:class:`keyservo.rig.pipeline.Pipeline` does) dies with it:
 Linux sends it SIGTERM when the launcher is gone, however it died (``prctl(PR_SET_PDEATHSIG)``), so a
 killed ``up`` leaves no services behind and the recorder still closes its file. A stop that has not ended the
-process :data:`STOP_DEADLINE_S` after the signal is stuck: the threads' tracebacks go to stderr (the log) and the
-process exits with status 1 (:func:`faulthandler.dump_traceback_later`, whose watchdog needs no GIL). With ``--secure DIR`` a service
-presents the certificate named after itself (``DIR/<name>.crt``), so the router grants it its own
-keys only.
+process :data:`STOP_DEADLINE_S` after the signal is stuck: the threads' tracebacks go to stderr (the log) and
+the process exits with status 1 (:func:`faulthandler.dump_traceback_later`, whose watchdog needs no GIL).
+With ``--secure DIR`` a service presents the certificate named after itself (``DIR/<name>.crt``), so the
+router grants it its own keys only.
 
 One process may serve several rigs (``--rig sim0 --rig sim1``; only services whose :class:`ServiceSpec`
 has ``per_rig``: inpaint, detect, track). :meth:`Service.for_rig` adds a rig on the same session and run

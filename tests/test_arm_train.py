@@ -169,3 +169,18 @@ def test_an_occlusion_trained_detector_is_the_rigs_occlusion_model_too(trained, 
     assert not layout.occluded.is_symlink()
     up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
     assert up.occlusion_model is None and up.inpaint_mode == "auto"
+
+
+def test_results_records_the_run_as_a_figure_row(trained, tmp_path):
+    from keyservo.evaluate.results import load
+
+    rec = trained[2]
+    path = tmp_path / "arm_train.json"
+    arm_train.record_figure(rec, "myarm", str(path))
+    fig = load(path)
+    (row,) = fig.rows
+    assert row.key == "myarm" and row.cells["total"].endswith(" min")
+    assert set(arm_train.BACKGROUNDS) <= set(row.cells)
+    for bg, ev in rec["stages"]["eval"]["rows"].items():
+        score = "no detection" if ev["mean_px"] is None else f"{ev['within5_pct']:.1f} % / {ev['mean_px']:.2f} px"
+        assert row.cells[bg] == score + ("" if rec["acceptance"][bg] else " (not met)")

@@ -444,7 +444,31 @@ def _parser() -> ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in the folder (re-running does so too); "
                    "refused when there is none")
     p.add_argument("--no-progress", action="store_true", help="no bars or stage lines")
+    p.add_argument("--results", default="", metavar="FILE",
+                   help="also write the run as a row of a figure file (e.g. bench/results/arm_train.json)")
     return p
+
+
+def record_figure(rec: dict[str, Any], rig: str, path: str) -> None:
+    """The run as one row, keyed by the rig's name, of the figure file ``path`` (keyservo.evaluate.results)."""
+    from keyservo.evaluate.results import record
+
+    st, rows = rec["stages"], rec["stages"]["eval"]["rows"]
+    ok = acceptance(rows)
+    total = sum(st[k]["wall_s"] for k in ("datagen", "train", "eval"))
+    cells: dict[str, Any] = {"rig": rig, **{k: _minutes(st[k]["wall_s"]) for k in ("datagen", "train", "eval")},
+                             "total": _minutes(total)}
+    for bg in BACKGROUNDS:
+        r = rows[bg]
+        score = f"{r['within5_pct']:.1f} % / {r['mean_px']:.2f} px" if r["mean_px"] is not None else "no detection"
+        cells[bg] = score + ("" if ok[bg] else " (not met)")
+    record(path, name=Path(path).stem, title="`keyservo arm train`: from a rig file to a scored detector",
+           columns=[("rig", "rig"), ("datagen", "datagen"), ("train", "train"), ("eval", "eval"), ("total", "total"),
+                    *((bg, f"{bg}: within 5 px / mean") for bg in BACKGROUNDS)],
+           rows=[(rig, cells)],
+           note="Default options; wall times on the machine named under each row, the accuracy on fresh frames "
+                "of a seed no training data uses, against the sim truth. Acceptance: " + ", ".join(
+                    f"{bg} ≥ {a[0]:g} % and ≤ {a[1]:g} px" for bg, a in ACCEPTANCE.items()) + ".")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -458,6 +482,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:          # a rig, option, dataset or training state it cannot use
         print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    if args.results:
+        record_figure(rec, find_rig(args.rig).name, args.results)
     print(rec["summary"])
     return 0
 
