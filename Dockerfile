@@ -8,6 +8,7 @@ FROM python:3.11-slim AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY common common
+COPY sim sim
 COPY services services
 COPY keyservo keyservo
 COPY models models

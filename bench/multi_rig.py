@@ -40,8 +40,8 @@ from runtime_sweep import interleaved  # noqa: E402  (bench/ is on the path when
 
 def two_frames(profile: str, size: int) -> np.ndarray:
     """Two rigs' renders (scene seeds 0 and 1, marker-free, a random reachable pose each) at ``size``², (2, S, S, 3)."""
-    from common.scene import Scene, SceneSettings, sample_goal
     from services.detect.learned import resize_input
+    from sim.scene import Scene, SceneSettings, sample_goal
 
     out = []
     for seed in (0, 1):

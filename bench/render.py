@@ -12,7 +12,7 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from common.scene import Scene, SceneSettings  # noqa: E402
+from sim.scene import Scene, SceneSettings  # noqa: E402
 
 
 def median_ms(profile: str, reduction: float, frames: int) -> float:

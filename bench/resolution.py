@@ -27,9 +27,9 @@ import numpy as np  # noqa: E402
 
 from common.inference import DETECTOR_RUNTIME, INPAINTER_RUNTIME, set_process_threads  # noqa: E402
 from common.messages import Frame  # noqa: E402
-from common.scene import Scene, SceneSettings  # noqa: E402
 from common.views import plan_views  # noqa: E402
 from services.detect.stage import DetectSettings, DetectStage  # noqa: E402
+from sim.scene import Scene, SceneSettings  # noqa: E402
 
 SIZES = ((480, 480), (640, 480), (1280, 720))
 

@@ -68,7 +68,7 @@ def interleaved(fns: dict[str, Callable[[], Any]], calls: int, gap_s: float = 0.
 
 def occluded_pairs(profile: str, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """``n`` (occluded, clean twin, occluder mask) renders at random reachable poses, small and large sets."""
-    from common.scene import Scene, SceneSettings, sample_goal
+    from sim.scene import Scene, SceneSettings, sample_goal
 
     out = []
     for occluder, count in (("small", (n + 1) // 2), ("large", n // 2)):

@@ -1,1 +1,1 @@
-"""Shared pieces: keys, message codecs, Zenoh sessions, the service runner, MCAP I/O, metrics, rig profiles, scenes."""
+"""Shared pieces: keys, message codecs, Zenoh sessions, the service runner, MCAP I/O, metrics, rig profiles."""

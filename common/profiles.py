@@ -4,7 +4,7 @@ A profile names one robot-and-camera setup: the arm's MJCF, the joints it report
 servo drives, the keypoints, the camera, the home pose, the goal box and the velocity limit. It is read
 from a rig file (TOML, :func:`load_rig`); ``--profile`` takes a built-in name (the files in this
 package's ``rigs/`` folder, :data:`PROFILES`) or a rig file's path (:func:`get_profile`). This module
-does not need MuJoCo: the perception services read rigs too. The scene (:mod:`common.scene`) checks a
+does not need MuJoCo: the perception services read rigs too. The scene (:mod:`sim.scene`) checks a
 rig against its MJCF with :func:`check_model`.
 
 A rig file::
@@ -103,7 +103,7 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """Where the arm's model is and how the scene reads it (:func:`common.scene.build_spec`)."""
+    """Where the arm's model is and how the scene reads it (:func:`sim.scene.build_spec`)."""
 
     mjcf: str                                            # an absolute path, or pkg:PACKAGE/PATH
     base: str                                            # the body the arm is mounted on
@@ -229,7 +229,7 @@ def _problems(p: Profile) -> list[str]:
 
 def check_model(p: Profile, model: str, joints: Mapping[str, tuple[float, float] | None],
                 bodies: Collection[str]) -> None:
-    """The rig against its MJCF (:mod:`common.scene` calls this; names as renamed by ``arm.rename``).
+    """The rig against its MJCF (:mod:`sim.scene` calls this; names as renamed by ``arm.rename``).
 
     ``joints`` maps each hinge or slide joint of the model to its range, or None when it is not limited;
     ``bodies`` names every body. Raises :class:`ProfileError` for a joint, base or keypoint body the model

@@ -606,8 +606,8 @@ class Rig:
         rendered as ``up`` renders it (``UpSettings.goal_scene``) and put on goal/image as ``up`` puts it;
         detect's answer is on ``goal.keypoints``."""
         from common.profiles import get_profile
-        from common.scene import Scene
         from keyservo.rig.goal import missing_control, random_goals
+        from sim.scene import Scene
 
         profile = get_profile(self.s.profile)
         if self._scene is None:

@@ -92,8 +92,8 @@ def test_planar_rig_loads_and_drives_the_parallel_joints(planar_rig: Path) -> No
 
 
 def test_planar_rig_keeps_its_keypoints_seen_over_the_goal_box(planar_rig: Path) -> None:
-    from common.scene import Scene, SceneSettings, sample_goal
     from keyservo.arm.add import check_rig
+    from sim.scene import Scene, SceneSettings, sample_goal
 
     p = get_profile(str(planar_rig))
     report = check_rig(p, samples=60, seeds=(1, 2))

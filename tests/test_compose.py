@@ -29,10 +29,10 @@ import yaml
 
 from common import keys
 from common.messages import ServoStatus
-from common.scene import Scene, SceneSettings, sample_goal
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session
 from keyservo.cli import SERVICES
 from keyservo.rig.pipeline import START_TIMEOUT_S
+from sim.scene import Scene, SceneSettings, sample_goal
 from tests.conftest import Tap
 from tests.test_install import ROOT, Procs, assert_isolated, install_wheel, run
 
@@ -124,7 +124,7 @@ def build_from_dockerfile(dest: Path) -> tuple[Path, list[str]]:
 def test_the_image_installs_the_pinned_torch_then_only_the_wheel():
     wheel_stage, final = dockerfile_stages((ROOT / "Dockerfile").read_text())
     copied = {s for tokens in wheel_stage.copies for s in tokens[:-1] if not s.startswith("--")}
-    assert {"pyproject.toml", "README.md", "common", "services", "keyservo", "models"} <= copied, copied
+    assert {"pyproject.toml", "README.md", "common", "sim", "services", "keyservo", "models"} <= copied, copied
     assert all(any(t.startswith("--from=") for t in tokens) for tokens in final.copies), \
         "the final stage copies from the build context: an image must not need a checkout"
     (wheel_cmd,) = [c for c in pip_commands(wheel_stage) if c[0] == "wheel"]

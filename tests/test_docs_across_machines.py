@@ -27,10 +27,10 @@ import numpy as np  # noqa: E402
 
 from common import keys  # noqa: E402
 from common.messages import JointState, MessageError, ServoStatus  # noqa: E402
-from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session  # noqa: E402
 from keyservo.evaluate.score import summarize  # noqa: E402
 from keyservo.rig.pipeline import child_env  # noqa: E402
+from sim.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "across-machines.md"
 MARKER = "<!-- runnable: services -->"

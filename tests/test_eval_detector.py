@@ -10,10 +10,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
-from common.textures import HELD_OUT_PHOTOS  # noqa: E402
 from keyservo.evaluate import detector as eval_detector  # noqa: E402
 from keyservo.evaluate.detector import EVAL_SEED, SHIFT_SUITE, render_frames  # noqa: E402
+from sim.scene import Scene, SceneSettings, sample_goal  # noqa: E402
+from sim.textures import HELD_OUT_PHOTOS  # noqa: E402
 
 PLANAR = ["--profile", "planar3", "--threads", "1"]
 

@@ -11,10 +11,10 @@ import pytest
 from common import keys
 from common.messages import Keypoints
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
 from keyservo.rig.goal import Goal, GoalClient, GoalError, image_goal, random_goals, resolve_goal
 from keyservo.rig.pipeline import child_env
 from services.detect.aruco import ArucoBackend
+from sim.scene import Scene, SceneSettings
 from tests.conftest import Tap
 
 PLANAR = get_profile("planar3")

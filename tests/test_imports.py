@@ -1,7 +1,13 @@
 """The import rules, checked on every .py file of the checkout (with ast, imports inside functions included).
 
 * ``services/`` never imports ``keyservo`` (a service runs without the offline tools);
-* ``common/`` never imports ``keyservo`` or ``services`` (it is what both build on);
+* ``common/`` never imports ``keyservo``, ``services`` or ``sim`` (it is what they all build on, and hosts
+  without MuJoCo run it);
+* ``services/detect``, ``services/track``, ``services/servo`` and ``services/inpaint`` never import ``sim``
+  (perception and control hosts run without the simulator; ``services/camera`` and ``services/robot_sim`` do);
+* ``sim/`` never imports ``keyservo`` or ``services`` (the simulated world builds on ``common/`` only);
+* the room and the envelope (``sim/room.py``, ``sim/envelope.py``) never import the scene (``sim.scene``), not
+  even for type checking: they see it through ``sim.model``, which the scene imports, so no import circle;
 * ``keyservo/data`` never imports ``keyservo.training`` (data generation does not need the trainers);
 * nothing imports ``bench`` (benchmarks are scripts, run by hand);
 * the rig loader (``common/profiles.py``, ``common/rig_toml.py``) never imports ``mujoco`` (perception hosts
@@ -35,7 +41,12 @@ class Rule:
 
 RULES = (
     Rule("services/ never imports keyservo", "services", ("keyservo",)),
-    Rule("common/ never imports keyservo or services", "common", ("keyservo", "services")),
+    Rule("common/ never imports keyservo, services or sim", "common", ("keyservo", "services", "sim")),
+    *(Rule("detect, track, servo and inpaint never import sim", f"services/{name}", ("sim",))
+      for name in ("detect", "track", "servo", "inpaint")),
+    Rule("sim/ never imports keyservo or services", "sim", ("keyservo", "services")),
+    Rule("the room and the envelope never import the scene", "sim/room.py", ("sim.scene",)),
+    Rule("the room and the envelope never import the scene", "sim/envelope.py", ("sim.scene",)),
     Rule("keyservo/data never imports keyservo/training", "keyservo/data", ("keyservo.training",)),
     Rule("nothing imports bench/", "", ("bench",)),
     Rule("the rig loader never imports MuJoCo", "common/profiles.py", ("mujoco",)),
@@ -130,7 +141,7 @@ def test_the_import_rules_hold() -> None:
 
 def test_the_checker_sees_every_file_of_the_packages() -> None:
     rels = {p.relative_to(ROOT).as_posix() for p in python_files(ROOT)}
-    for folder in ("services", "common", "keyservo/data", "bench", "tests"):
+    for folder in ("services", "common", "sim", "keyservo/data", "bench", "tests"):
         assert any(r.startswith(folder + "/") for r in rels), folder
     assert "tests/test_imports.py" in rels
     assert not any(r.startswith(".venv/") for r in rels)
@@ -148,8 +159,25 @@ SYNTHETIC = {
         "    return up\n"),
     "services/detect.py": "import keyservo_extras\nimport importlib\nm = importlib.import_module('keyservo.cli')\n",
     "common/__init__.py": "",
-    "common/messages.py": "from services.servo import stage as s\nimport keyservo\n",
+    "services/track/__init__.py": "",
+    "services/track/stage.py": "import numpy as np\nfrom sim.scene import Scene\n",
+    "services/inpaint/__init__.py": "",
+    "services/inpaint/stage.py": "from . import sim\n",             # services.inpaint.sim, not the sim package
+    "services/camera/__init__.py": "",
+    "services/camera/stage.py": "from sim.scene import Scene\n",    # the camera renders the scene: allowed
+    "common/messages.py": "from services.servo import stage as s\nimport keyservo\nfrom sim import room\n",
     "common/keys.py": "from . import messages\n",
+    "sim/__init__.py": "",
+    "sim/model.py": "from common.profiles import Profile\n",            # sim builds on common: allowed
+    "sim/scene.py": "from sim.model import CAMERA_NAME\nfrom sim import room, envelope\n",   # allowed
+    "sim/room.py": (
+        "from typing import TYPE_CHECKING\n"
+        "from .model import SceneView\n"
+        "from .scene_objects import CameraFrame\n"                     # sim.scene_objects: allowed
+        "if TYPE_CHECKING:\n"
+        "    from .scene import Scene   # for type checking only still counts\n"),
+    "sim/envelope.py": "from sim import scene\nimport services.camera.stage\n",
+    "sim/textures.py": "def f():\n    from keyservo.data import datagen\n",
     "keyservo/__init__.py": "",
     "keyservo/data/__init__.py": "",
     "keyservo/data/datagen.py": (
@@ -177,12 +205,18 @@ def synthetic_tree(tmp_path: Path) -> Path:
 def test_the_checker_catches_violations_in_a_synthetic_tree(synthetic_tree: Path) -> None:
     assert violations(synthetic_tree) == [
         "bench/render.py:1: imports bench (nothing imports bench/)",
-        "common/messages.py:1: imports services.servo (common/ never imports keyservo or services)",
-        "common/messages.py:2: imports keyservo (common/ never imports keyservo or services)",
+        "common/messages.py:1: imports services.servo (common/ never imports keyservo, services or sim)",
+        "common/messages.py:2: imports keyservo (common/ never imports keyservo, services or sim)",
+        "common/messages.py:3: imports sim (common/ never imports keyservo, services or sim)",
         "keyservo/data/datagen.py:1: imports keyservo.training (keyservo/data never imports keyservo/training)",
         "keyservo/data/datagen.py:2: imports keyservo.training (keyservo/data never imports keyservo/training)",
         "services/detect.py:3: imports keyservo.cli (services/ never imports keyservo)",
         "services/servo/stage.py:5: imports keyservo.rig (services/ never imports keyservo)",
+        "services/track/stage.py:2: imports sim.scene (detect, track, servo and inpaint never import sim)",
+        "sim/envelope.py:1: imports sim.scene (the room and the envelope never import the scene)",
+        "sim/envelope.py:2: imports services.camera.stage (sim/ never imports keyservo or services)",
+        "sim/room.py:5: imports sim.scene (the room and the envelope never import the scene)",
+        "sim/textures.py:2: imports keyservo.data (sim/ never imports keyservo or services)",
         "tests/test_x.py:2: imports bench.watchdog (nothing imports bench/)",
     ]
 
@@ -191,12 +225,12 @@ def test_a_file_that_does_not_parse_is_reported(synthetic_tree: Path) -> None:
     (synthetic_tree / "services" / "broken.py").write_text("def f(:\n")
     found = violations(synthetic_tree)
     assert "services/broken.py:1: cannot be parsed, so its imports cannot be checked" in found
-    assert len(found) == 9
+    assert len(found) == 15
 
 
 def test_the_real_checker_fails_on_a_violating_file_in_a_copy(tmp_path: Path) -> None:
-    """The rules as written, on a copy of services/ and common/ with one violating import added."""
-    for folder in ("services", "common"):
+    """The rules as written, on a copy of services/, common/ and sim/ with one violating import added."""
+    for folder in ("services", "common", "sim"):
         for path in python_files(ROOT / folder):
             dest = tmp_path / path.relative_to(ROOT)
             dest.parent.mkdir(parents=True, exist_ok=True)

@@ -13,8 +13,8 @@ import numpy as np
 from common import keys
 from common.messages import Keypoints, ServoStatus
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
 from keyservo.rig.goal import GoalClient, random_goals, resolve_goal
+from sim.scene import Scene, SceneSettings
 from tests.conftest import Tap
 
 PROFILE = "panda-3j5kp"

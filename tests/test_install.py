@@ -31,7 +31,7 @@ from common.zenoh_session import ZenohSettings, free_port, loopback, open_sessio
 
 ROOT = Path(__file__).resolve().parents[1]          # the checkout under test (test code, not package code)
 DEPS_SITE = Path(sysconfig.get_paths()["purelib"])  # this venv's site-packages: the third-party dependencies
-PACKAGES = ("common", "services", "keyservo", "keyservo_models")
+PACKAGES = ("common", "sim", "services", "keyservo", "keyservo_models")
 SKIP_TOP = {".git", ".venv", "runs", "data", "build", "dist", ".pytest_cache", ".ruff_cache", ".hypothesis",
             ".mypy_cache"}   # a walk without git skips these top-level folders, and __pycache__ anywhere
 PROFILE = "panda-3j5kp"
@@ -198,7 +198,8 @@ def installed(tmp_path_factory) -> Venv:
 
 
 def test_the_wheel_carries_every_package_folder_the_rig_files_and_the_committed_models(installed):
-    for init in sorted(p for top in ("common", "services", "keyservo") for p in (ROOT / top).rglob("__init__.py")):
+    for init in sorted(p for top in ("common", "sim", "services", "keyservo")
+                       for p in (ROOT / top).rglob("__init__.py")):
         rel = init.parent.relative_to(ROOT)
         assert (installed.site_packages / rel / "__init__.py").is_file(), \
             f"{rel} is not in the wheel: list it in pyproject.toml [tool.setuptools] packages"

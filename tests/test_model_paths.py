@@ -153,6 +153,6 @@ FILE_DUNDER_ALLOWED = {"keyservo/rig/pipeline.py"}
 
 def test_no_package_module_derives_a_path_from_its_own_file():
     """An installed package has no repository around it: models come from common.model_paths, never __file__."""
-    readers = {str(p.relative_to(ROOT)) for top in ("common", "services", "keyservo", "models")
+    readers = {str(p.relative_to(ROOT)) for top in ("common", "sim", "services", "keyservo", "models")
                for p in (ROOT / top).rglob("*.py") if "__pycache__" not in p.parts and _reads_file_dunder(p)}
     assert readers <= FILE_DUNDER_ALLOWED, f"{sorted(readers - FILE_DUNDER_ALLOWED)} read __file__"

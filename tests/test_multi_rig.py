@@ -20,11 +20,11 @@ from common import keys
 from common.mcap_io import read_messages
 from common.messages import JointCommand, Keypoints, unpack
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
 from common.service import SEVERAL_RIGS, Service, ServiceOptions, ServiceSpec, parse_service_args
 from common.zenoh_session import LocalNetwork, ZenohSettings, free_port, loopback, open_session
 from keyservo.rig.goal import GoalClient, random_goals, resolve_goal
 from keyservo.rig.pipeline import Pipeline, query_stats
+from sim.scene import Scene, SceneSettings
 from tests.test_service import _wait
 
 SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recorder")

@@ -28,7 +28,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from common.messages import Frame, Keypoints  # noqa: E402
 from common.model_paths import detector_name, resolve  # noqa: E402
-from common.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 from common.views import AreaResize  # noqa: E402
 from services.camera.stage import CameraSettings, VideoCamera  # noqa: E402
 from services.detect.learned import (  # noqa: E402
@@ -43,6 +42,7 @@ from services.detect.learned import (  # noqa: E402
     resize_input,
 )
 from services.detect.stage import DetectSettings, DetectStage  # noqa: E402
+from sim.scene import Scene, SceneSettings, sample_goal  # noqa: E402
 
 PROFILE = "panda-3j5kp"
 SIZES = ((640, 480), (1280, 720))

@@ -1,4 +1,4 @@
-"""common.room and common.envelope: the randomised scene is seeded, stays in its ranges and never hides the arm."""
+"""sim.room and sim.envelope: the randomised scene is seeded, stays in its ranges and never hides the arm."""
 
 from __future__ import annotations
 
@@ -14,9 +14,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from common.envelope import MARGIN_M  # noqa: E402
-from common.room import DEFAULT_RANGES, HIDDEN_GEOM_GROUP, N_DISTRACTORS, RoomError, RoomRanges, kelvin_rgb  # noqa: E402
-from common.scene import BACKGROUND_GROUP, Scene, SceneError, SceneSettings, sample_goal  # noqa: E402
+from sim.envelope import MARGIN_M  # noqa: E402
+from sim.model import BACKGROUND_GROUP  # noqa: E402
+from sim.room import DEFAULT_RANGES, HIDDEN_GEOM_GROUP, N_DISTRACTORS, RoomError, RoomRanges, kelvin_rgb  # noqa: E402
+from sim.scene import Scene, SceneError, SceneSettings, sample_goal  # noqa: E402
 
 ROOM = dict(profile="planar3", markers=False, background="room")
 
@@ -86,7 +87,8 @@ def test_the_scene_draws_and_uploads_through_its_own_contexts(monkeypatch) -> No
             fresh.randomize(np.random.default_rng([0, 0]))
             np.testing.assert_array_equal(used.render(), fresh.render())
     private = re.compile(r"\._(mjr|gl)_context\b")
-    for path in sorted((Path(__file__).resolve().parents[1] / "common").glob("*.py")):
+    root = Path(__file__).resolve().parents[1]
+    for path in sorted(p for top in ("common", "sim") for p in (root / top).glob("*.py")):
         assert not private.search(path.read_text()), f"{path.name} reaches into a mujoco.Renderer's private context"
 
 def test_the_truth_follows_the_jittered_camera(jittered: Scene) -> None:

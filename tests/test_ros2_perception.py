@@ -20,9 +20,9 @@ from rosbags.typesys import Stores, get_typestore
 from common import keys
 from common.messages import Keypoints
 from common.profiles import get_profile
-from common.scene import Scene, SceneSettings
 from keyservo.cli import main as cli
 from keyservo.rig.pipeline import REPO_ROOT, child_env
+from sim.scene import Scene, SceneSettings
 from tests.conftest import Tap
 
 PROFILE = "panda-3j5kp"

@@ -45,7 +45,7 @@ def inpainter_path():
 @pytest.fixture(scope="module")
 def frames():
     """Three marker-free renders at random poses with the small occluders, and their unoccluded twins."""
-    from common.scene import Scene, SceneSettings, sample_goal
+    from sim.scene import Scene, SceneSettings, sample_goal
 
     rng = np.random.default_rng(5)
     out = []

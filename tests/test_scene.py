@@ -14,7 +14,7 @@ import pytest  # noqa: E402
 
 from common.profiles import ProfileError, builtin_dir, get_profile  # noqa: E402
 from common.rig_toml import dumps  # noqa: E402
-from common.scene import (  # noqa: E402
+from sim.scene import (  # noqa: E402
     BackgroundError,
     CameraOffsetError,
     Scene,

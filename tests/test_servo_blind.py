@@ -13,7 +13,7 @@ import numpy as np
 
 from common import keys
 from common.messages import JointState, Keypoints, ServoStatus
-from common.scene import Scene, SceneSettings, sample_goal
+from sim.scene import Scene, SceneSettings, sample_goal
 from tests.conftest import Tap
 
 PROFILE = ["--profile", "planar3"]

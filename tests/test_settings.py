@@ -95,10 +95,10 @@ def test_every_refusal_is_one_type():
     """One error type for a refused setting, whichever check refuses it; each is still a ValueError."""
     from common.checks import InvalidTimestep
     from common.profiles import ProfileError
-    from common.scene_options import BackgroundError, CameraOffsetError
     from common.settings import SettingsError
     from services.robot_sim.sim import SimError
     from services.servo.stage import ServoServiceSettings
+    from sim.scene_options import BackgroundError, CameraOffsetError
 
     for cls in (InvalidTimestep, ProfileError, BackgroundError, CameraOffsetError, SimError):
         assert issubclass(cls, SettingsError) and issubclass(cls, ValueError), cls

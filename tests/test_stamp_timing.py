@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 
 from common.messages import JointCommand, Keypoints
-from common.scene import Scene, SceneSettings, sample_goal
 from services.robot_sim.sim import ArmSim
 from services.servo.stage import ServoServiceSettings, ServoStage
 from services.track.stage import TrackServiceSettings, TrackStage
+from sim.scene import Scene, SceneSettings, sample_goal
 
 EPOCH_S = 1.7e9          # wall-clock-like times, so float precision is tested as it is on a rig
 PERIOD_S = 0.1

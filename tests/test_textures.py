@@ -1,4 +1,4 @@
-"""common.textures: procedural patterns, the scikit-image photographs (offline), image files."""
+"""sim.textures: procedural patterns, the scikit-image photographs (offline), image files."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from common import textures
-from common.textures import (
+from sim import textures
+from sim.textures import (
     HELD_OUT_PHOTOS,
     PROCEDURAL,
     TRAIN_PHOTOS,

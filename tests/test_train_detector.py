@@ -28,7 +28,7 @@ from services.detect.learned import ModelConfig, decode, load_model
 
 def write_dataset(out: Path, profile: str, n: int, seed: int) -> Path:
     """A marker-free dataset in the `keyservo datagen` layout: random poses in the profile's goal box."""
-    from common.scene import Scene, SceneSettings
+    from sim.scene import Scene, SceneSettings
 
     (out / "images").mkdir(parents=True)
     (out / "labels").mkdir()

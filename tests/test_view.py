@@ -28,10 +28,10 @@ from websockets.sync.client import connect
 
 from common import keys
 from common import messages as msg
-from common.scene import SceneSettings
 from common.zenoh_session import ZenohSettings, free_port, loopback
 from keyservo.rig.pipeline import REPO_ROOT, child_env
 from keyservo.rig.view import Bridge, ViewSettings, main, start_view
+from sim.scene import SceneSettings
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 MESSAGE_DATA = 0x01

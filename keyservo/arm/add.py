@@ -51,7 +51,7 @@ CHECK_SAMPLES = 200              # poses drawn to measure the final fractions
 QDOT_MAX = 0.5
 COVER_MIN = 0.5                  # a candidate's plate must lie on its own link over at least half its footprint
 SEP_PLATES = 1.5                 # keypoints at least one and a half plate sides apart in every sampled pose
-KEY_LIGHT_DIR = (-0.35, 0.6, -0.7)   # the scene's key light (common.scene.build_spec) shines this way
+KEY_LIGHT_DIR = (-0.35, 0.6, -0.7)   # the scene's key light (sim.scene.build_spec) shines this way
 
 
 @dataclass(frozen=True)
@@ -103,7 +103,7 @@ def _mjcf_ref(mjcf: str) -> str:
 def _visual_meshes(model, ref: str) -> list[str]:
     """Mesh files of the arm's visual-only geoms with at least DECIMATE_MIN_FACES triangles that the scene
     can thin (binary STL or OBJ)."""
-    from common.scene import is_binary_stl, read_mjcf
+    from sim.scene import is_binary_stl, read_mjcf
 
     spec = read_mjcf(ref, f"--mjcf {ref}")
     root = Path(spec.modelfiledir, spec.meshdir)
@@ -142,7 +142,8 @@ class _Bench:
     """The arm in an analysis scene (the scene the services build, from a provisional rig file)."""
 
     def __init__(self, profile: Profile, folder: str) -> None:
-        from common.scene import ARM_VISUAL_GROUP, Scene, SceneSettings, joint_addresses
+        from sim.model import ARM_VISUAL_GROUP, joint_addresses
+        from sim.scene import Scene, SceneSettings
 
         path = os.path.join(folder, "provisional.toml")
         Path(path).write_text(dump_rig(profile))
@@ -457,11 +458,11 @@ def _pair_sep(uv: np.ndarray) -> float:
 
 def check_rig(profile: Profile, samples: int = CHECK_SAMPLES, seeds: tuple[int, ...] = (1, 2, 3)) -> dict[str, Any]:
     """The rig in the scene the services build from it: per keypoint, the share of goal-box poses in which it is
-    inside the goal margin, facing the camera and unoccluded (:func:`common.scene.sample_goal`'s tests), the share
+    inside the goal margin, facing the camera and unoccluded (:func:`sim.scene.sample_goal`'s tests), the share
     of free poses, whether ``sample_goal`` finds a goal for each seed, and the marker baseline at home (ArUco ids
     found, worst distance to the truth). :class:`ArmError` when the camera sees none of the arm or a keypoint is
     never visible."""
-    from common.scene import Scene, SceneError, SceneSettings, sample_goal
+    from sim.scene import Scene, SceneError, SceneSettings, sample_goal
 
     lines = []
     rng = np.random.default_rng(0)
@@ -510,7 +511,7 @@ def check_rig(profile: Profile, samples: int = CHECK_SAMPLES, seeds: tuple[int, 
 def _aruco_at_home(scene) -> str:
     import cv2
 
-    from common.scene import ARUCO_DICT
+    from sim.scene import ARUCO_DICT
 
     img = scene.render(markers=True)
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(ARUCO_DICT), cv2.aruco.DetectorParameters())
@@ -529,7 +530,7 @@ def _home_picture(profile: Profile, path: Path) -> None:
     """The home pose with its plates, each keypoint circled and named."""
     import cv2
 
-    from common.scene import Scene, SceneSettings
+    from sim.scene import Scene, SceneSettings
 
     with Scene(SceneSettings(profile=profile.ref)) as scene:
         scene.set_q(profile.home)

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from common.profiles import ProfileError
-from common.scene import read_mjcf
+from sim.scene import read_mjcf
 
 ONE_DOF = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
 GRIPPER_WORDS = re.compile(r"gripper|finger|jaw|claw|grasp|knuckle|pinch|thumb", re.IGNORECASE)

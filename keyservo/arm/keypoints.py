@@ -6,7 +6,7 @@ between its normal and the direction to the camera at least ``FACE_HOME``); one 
 facing) is kept per ``CELL_PX`` square of the image.
 
 Visibility of a point in a pose: it is at least ``MARGIN_PX`` inside the image (the margin that
-:func:`common.scene.sample_goal` asks of goals), its surface faces the camera with a cosine of at least
+:func:`sim.scene.sample_goal` asks of goals), its surface faces the camera with a cosine of at least
 ``FACE_MIN`` (the plates' own limit there), and the ray from the camera reaches it before any of the arm's
 geometry. A candidate is usable when it is visible in at least ``VIS_MIN`` of the sampled goal-box poses.
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from common.scene import ARM_VISUAL_GROUP
+from sim.model import ARM_VISUAL_GROUP
 
 FACE_HOME = 0.8
 FACE_MIN = 0.6
@@ -129,7 +129,7 @@ def look(scene, cands: list[Candidate], dof: np.ndarray, size: float = 0.0,
          margin: float = MARGIN_PX) -> tuple[np.ndarray, ...]:
     """Visible (C,), uv (C, 2) and Jacobian (C, 2, n) of the candidates in the scene's current pose; with ``size``,
     a candidate is occluded when the arm hides its plate's centre or a corner (as
-    :meth:`common.scene.Scene.marker_occluded` tests)."""
+    :meth:`sim.scene.Scene.marker_occluded` tests)."""
     m, d = scene.model, scene.data
     origin, rot = _cam(scene)
     pts, nrm = world(scene, cands)

@@ -20,7 +20,8 @@ import mujoco
 import numpy as np
 
 from common.profiles import MarkerSpec
-from common.scene import ARM_VISUAL_GROUP, PLATE_THICKNESS
+from sim.model import ARM_VISUAL_GROUP
+from sim.scene import PLATE_THICKNESS
 
 from .keypoints import Candidate
 

@@ -15,7 +15,7 @@ and labels come from the truth (``v = 1`` inside the image and not hidden by the
 Folder layout and label format: :mod:`common.dataset` and docs/scenes-datasets.md.
 
 **Randomised scenes.** ``--background room`` and ``--camera-jitter``, ``--light-jitter`` and
-``--material-jitter on`` draw a new random scene (:mod:`common.room`) for every group of
+``--material-jitter on`` draw a new random scene (:mod:`sim.room`) for every group of
 ``--scene-every`` frames: frame ``i`` is rendered in the draw of ``default_rng([seed, i // scene_every,
 SCENE_SEED_SALT])``, applied in place before its state is found, so a resumed run writes the same frames.
 A draw whose camera admits no valid state for the frame (every plate inside the image, no contact) is
@@ -193,7 +193,7 @@ class DatagenSettings:
                                "use it with --markers off and --occluder none")
         if not 0 <= self.render3d_share <= 1:
             raise DatagenError(f"--render3d-share must be in [0, 1], got {self.render3d_share}")
-        from common.scene import OCCLUDERS, check_background, parse_camera_offset
+        from sim.scene import OCCLUDERS, check_background, parse_camera_offset
         check_background(self.background)
         parse_camera_offset(self.camera_offset)
         if self.occluder not in OCCLUDERS:
@@ -205,8 +205,8 @@ class DatagenSettings:
             raise DatagenError(f"--scene-every must be >= 1 frame, got {self.scene_every}")
 
     def scene_settings(self, occluder_pool: int = 0) -> Any:
-        """The :class:`common.scene.SceneSettings` this run renders with."""
-        from common.scene import SceneSettings, parse_camera_offset
+        """The :class:`sim.scene.SceneSettings` this run renders with."""
+        from sim.scene import SceneSettings, parse_camera_offset
         return SceneSettings(profile=self.profile, width=self.width, height=self.height, markers=self.markers == "on",
                              background=self.background, occluder=self.occluder, occluder_pool=occluder_pool,
                              seed=self.seed, camera_offset=parse_camera_offset(self.camera_offset),
@@ -282,7 +282,7 @@ def _markerless_frame(scene: Any, s: DatagenSettings, truth: np.ndarray, q: np.n
     images = {"images": scene.render(occluders=s.occlusion == "off")}
     w, h = s.width, s.height
     visible = (truth[:, 0] >= 0) & (truth[:, 0] <= w - 1) & (truth[:, 1] >= 0) & (truth[:, 1] <= h - 1)
-    if s.background != "black":      # a room never hides a marker (common.room); this says so if one did
+    if s.background != "black":      # a room never hides a marker (sim.room); this says so if one did
         visible &= ~scene.marker_occluded(background=True)
     xy = truth.copy()
     quads = plate_quads(scene, ARUCO_QUAD_SHARE)
@@ -323,7 +323,7 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
 def arm_anchors(scene: Any, rng: np.random.Generator, n: int) -> np.ndarray:
     """(n, 2) px on the arm's centre line: projections of random points between consecutive origins of the
     bodies that carry the arm's visible geoms (on a non-black backdrop bright pixels are not the arm)."""
-    from common.scene import ARM_VISUAL_GROUP
+    from sim.model import ARM_VISUAL_GROUP
 
     m = scene.model
     bodies = sorted({int(b) for b in m.geom_bodyid[m.geom_group == ARM_VISUAL_GROUP] if b > 0})
@@ -372,15 +372,15 @@ def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:
 def scene_recipe(s: DatagenSettings) -> dict[str, Any]:
     """The scene options beyond today's (only those in use, so older datasets still resume): the camera
     offset, the randomisation (parts, group size, ranges, photograph pools) and an image backdrop's hash."""
-    from common.scene import NO_OFFSET, SKIMAGE_PREFIX, background_kind, parse_camera_offset
+    from sim.scene import NO_OFFSET, SKIMAGE_PREFIX, background_kind, parse_camera_offset
 
     out: dict[str, Any] = {}
     offset = parse_camera_offset(s.camera_offset)
     if offset != NO_OFFSET:
         out["camera_offset"] = list(offset)
     if s.randomized:
-        from common.room import DEFAULT_RANGES
-        from common.textures import HELD_OUT_PHOTOS
+        from sim.room import DEFAULT_RANGES
+        from sim.textures import HELD_OUT_PHOTOS
         out["randomize"] = {"room": s.background == "room", "camera": s.camera_jitter == "on",
                             "lights": s.background == "room" or s.light_jitter == "on",
                             "material": s.material_jitter == "on", "scene_every": s.scene_every,
@@ -459,8 +459,8 @@ def _generate(s: DatagenSettings, traversal: Traversal, removers: dict[str, Remo
     """Write every frame not yet on disk; returns (written, skipped, seconds spent on the written ones)."""
     from tqdm import tqdm
 
-    from common.scene import Scene
     from services.detect.aruco import ArucoBackend
+    from sim.scene import Scene
 
     written = skipped = 0
     t_work = 0.0
@@ -545,7 +545,7 @@ def format_summary(s: DatagenSettings, summary: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     settings = parse_settings("keyservo datagen", __doc__.splitlines()[0], DatagenSettings, argv)
-    from common.scene import SceneError
+    from sim.scene import SceneError
 
     try:
         summary = run_datagen(settings)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.clutter import clutter_texture, random_bgr, to_u8
+from sim.clutter import clutter_texture, random_bgr, to_u8
 
 OVERLAY_KINDS = ("object", "shapes", "fragment")
 _AA = cv2.LINE_AA

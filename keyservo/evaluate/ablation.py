@@ -1,7 +1,7 @@
 """``keyservo ablation``: the paper's occlusion ablation (its ``tab:inpaint_ablation``) in simulation.
 
 1. **Record.** N sequences. Sequence k moves the arm through four reachable configurations
-   (:func:`common.scene.sample_goal` with ``default_rng([seed, k])``), each segment a minimum-jerk
+   (:func:`sim.scene.sample_goal` with ``default_rng([seed, k])``), each segment a minimum-jerk
    move q(τ) = q_a + (q_b − q_a)(10τ³ − 15τ⁴ + 6τ⁵) over ``frames / 3`` frames at ``rate_hz``.
    Every frame is rendered twice from the same state: with the occluders (``occluded.mcap``) and
    without them (``clean.mcap``, the unoccluded twin, matched by ``seq``). ``--occluder mixed``
@@ -76,7 +76,7 @@ class AblationSettings:
 
     def __post_init__(self) -> None:
         get_profile(self.profile)
-        from common.scene import check_background, parse_camera_offset
+        from sim.scene import check_background, parse_camera_offset
         if not 1 <= self.sequences <= 1000:
             raise AblationError(f"--sequences must be in 1..1000, got {self.sequences}")
         if self.occluder not in ABLATION_OCCLUDERS:
@@ -116,7 +116,7 @@ def min_jerk(tau: np.ndarray) -> np.ndarray:
 
 def trajectory(scene: Any, rng: np.random.Generator, frames: int) -> np.ndarray:
     """(frames, J) joint configurations: three minimum-jerk moves through four sampled goals."""
-    from common.scene import sample_goal
+    from sim.scene import sample_goal
 
     way = [sample_goal(scene, rng) for _ in range(4)]
     n = [frames // 3 + (1 if i < frames % 3 else 0) for i in range(3)]
@@ -129,7 +129,7 @@ def trajectory(scene: Any, rng: np.random.Generator, frames: int) -> np.ndarray:
 
 def record_sequence(s: AblationSettings, k: int, folder: Path) -> dict[str, Any]:
     """Render sequence ``k`` with and without its occluders into ``occluded.mcap`` and ``clean.mcap``."""
-    from common.scene import Scene, SceneSettings, parse_camera_offset
+    from sim.scene import Scene, SceneSettings, parse_camera_offset
 
     folder.mkdir(parents=True, exist_ok=True)
     occluder = s.occluder_of(k)

@@ -1,7 +1,7 @@
 """``keyservo eval detector``: score a learned detector on fresh marker-free renders against the sim truth.
 
-Frames: a :class:`common.scene.Scene` built with ``markers=False`` (the run-time look), posed at
-random reachable configurations from :func:`common.scene.sample_goal` with
+Frames: a :class:`sim.scene.Scene` built with ``markers=False`` (the run-time look), posed at
+random reachable configurations from :func:`sim.scene.sample_goal` with
 ``np.random.default_rng(seed)`` (every marker centre inside the image, facing the camera, not
 occluded, no contact). Each frame is scored against ``scene.truth()`` with
 :func:`common.metrics.keypoint_metrics` over all K keypoints (every one is expected);
@@ -49,7 +49,7 @@ class Condition:
     occluder: str = "none"
 
 
-# The standard shifts of ``--suite shift`` (the held-out photograph: common.textures.HELD_OUT_PHOTOS).
+# The standard shifts of ``--suite shift`` (the held-out photograph: sim.textures.HELD_OUT_PHOTOS).
 SHIFT_SUITE: tuple[Condition, ...] = (
     Condition("black"),
     Condition("clutter", background="clutter"),
@@ -84,7 +84,7 @@ class EvalSettings:
         "help": f"{'|'.join(RUNTIMES)}: what runs the network (the detect service's default; torch: eager)"})
 
     def __post_init__(self) -> None:
-        from common.scene import OCCLUDERS, check_background, parse_camera_offset
+        from sim.scene import OCCLUDERS, check_background, parse_camera_offset
 
         get_profile(self.profile)
         check_runtime(self.runtime)
@@ -110,7 +110,7 @@ def render_frames(profile: str, n: int, seed: int, *, background: str = "black",
 
     The poses come from ``default_rng(seed)``; a clutter or room background from ``seed`` too.
     """
-    from common.scene import Scene, SceneSettings, parse_camera_offset, sample_goal
+    from sim.scene import Scene, SceneSettings, parse_camera_offset, sample_goal
 
     rng = np.random.default_rng(seed)
     with Scene(SceneSettings(profile, markers=False, background=background, occluder=occluder,

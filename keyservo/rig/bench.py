@@ -73,7 +73,7 @@ class BenchSettings:
         check_threads(self.threads)
         if self.inpaint not in ("off", "on"):
             raise ValueError("--inpaint: choose off or on")
-        from common.scene import OCCLUDERS, check_background, parse_camera_offset
+        from sim.scene import OCCLUDERS, check_background, parse_camera_offset
         if self.occluder not in OCCLUDERS:
             raise ValueError(f"--occluder: choose one of {', '.join(OCCLUDERS)}")
         check_background(self.background)

@@ -8,7 +8,7 @@ with the chain's own weights and settings. A goal frame is republished until it 
 by ``up`` until the servo has it); the servo ignores repeats. Keypoints put directly on
 ``servo/goal`` stay the contract for keypoint goals.
 
-``random`` (sim only): sample a reachable configuration (``common.scene.sample_goal``), render it
+``random`` (sim only): sample a reachable configuration (``sim.scene.sample_goal``), render it
 with the run's scene, and take the first sample in which the chain finds every control keypoint.
 The configuration and the true keypoints are kept for scoring only, never published. A *moving*
 occluder is left out of the goal picture (:func:`goal_shows_occluders`): a goal picture shows the arm.
@@ -30,9 +30,9 @@ import zenoh
 from common import keys
 from common.messages import Frame, Keypoints, MessageError
 from common.profiles import Profile, get_profile
-from common.scene import OCCLUDER_SETS, Scene, SceneSettings, sample_goal
 from common.settings import ArgumentParser
 from common.zenoh_session import LinkError, add_zenoh_args, open_session, settings_from_args
+from sim.scene import OCCLUDER_SETS, Scene, SceneSettings, sample_goal
 
 
 class GoalError(ValueError):

@@ -28,7 +28,7 @@ from common import keys
 from common.service import PARENT_PID_ENV
 from common.zenoh_session import LocalNetwork
 
-# The folder the running packages (common, services, keyservo) were imported from: a checkout, or
+# The folder the running packages (common, sim, services, keyservo) were imported from: a checkout, or
 # site-packages. Here only the children's imports use it; it is never their working directory or a data path.
 REPO_ROOT = Path(__file__).resolve().parents[2]
 LAST = ("recorder",)

@@ -42,7 +42,6 @@ from common import keys
 from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
 from common.messages import ServoStatus
 from common.profiles import get_profile
-from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
 from common.settings import SettingsError
 from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.deploy.secure import rig_folder
@@ -53,6 +52,7 @@ from keyservo.rig.router import HubRouter
 from services.detect.backends import BACKENDS
 from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
+from sim.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
 
 INPAINT_MODES = ("off", "on", "auto")
 HOLD_MARGIN_S = 0.05    # the recorder receives the same statuses a few ms apart from the launcher

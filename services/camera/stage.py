@@ -17,9 +17,9 @@ import numpy as np
 
 from common import keys
 from common.messages import Frame, JointState, Keypoints, MessageError
-from common.scene import Scene, SceneSettings, parse_camera_offset
 from common.service import Service
 from common.settings import SettingsError
+from sim.scene import Scene, SceneSettings, parse_camera_offset
 
 CAMERA_BACKENDS = ("sim", "video")
 
@@ -30,9 +30,9 @@ class CameraSettings:
     profile: str = "panda-3j5kp"
     rate_hz: float = 10.0
     markers: bool = True
-    background: str = "black"  # black | clutter | room | skimage:NAME | PATH (common.scene.check_background)
+    background: str = "black"  # black | clutter | room | skimage:NAME | PATH (sim.scene.check_background)
     light_scale: float = 1.0
-    camera_offset: str = ""   # DX,DY,DZ,ROLL,PITCH,YAW (m, deg) from the profile's camera (common.scene_options)
+    camera_offset: str = ""   # DX,DY,DZ,ROLL,PITCH,YAW (m, deg) from the profile's camera (sim.scene_options)
     occluder: str = "none"    # none | small | large | moving (the moving one follows seq / rate_hz)
     scene_seed: int = 0       # the clutter layout, and the room of --background room
     source: str = ""          # video backend: a file path or a device index such as "0"

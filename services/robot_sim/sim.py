@@ -1,6 +1,6 @@
 """The simulated arm's physics: MuJoCo dynamics under a joint-velocity servo (no Zenoh here).
 
-Model: the profile's scene (:func:`common.scene.build_spec`, plates off), gravity on, the MJCF's
+Model: the profile's scene (:func:`sim.scene.build_spec`, plates off), gravity on, the MJCF's
 joint damping and friction replaced by a small armature, contacts (self and floor) and joint
 limits live, semi-implicit Euler at ``physics_hz``.
 
@@ -38,8 +38,9 @@ import mujoco
 import numpy as np
 
 from common.profiles import Profile, get_profile
-from common.scene import SceneSettings, build_spec, joint_addresses, joint_range
 from common.settings import SettingsError
+from sim.model import joint_addresses
+from sim.scene import SceneSettings, build_spec, joint_range
 
 
 class SimError(SettingsError):

@@ -9,7 +9,7 @@ surface names plus ``room_distractor<i>``, and lights ``room_light<i>``. A draw
 ``mjr_uploadTexture``; geom, material, light and camera fields) and never recompiles: recompiling the
 spec with a new renderer costs several times a whole in-place draw (bench/render.py measures both). The
 render context copies the materials' texture ids and tiling and each plane's size when it is made, so
-plane sizes are fixed at build and :meth:`common.scene.Scene.upload_textures` re-copies the materials.
+plane sizes are fixed at build and :meth:`sim.scene.Scene.upload_textures` re-copies the materials.
 Elements are found by name. A hidden element is moved to geom group :data:`HIDDEN_GEOM_GROUP`, which no
 render shows. Each part of a draw (camera, lights, material, surfaces, distractors) has its own child
 generator, so switching one part on or off leaves the others as they were.
@@ -17,24 +17,24 @@ generator, so switching one part on or off leaves the others as they were.
 **Surfaces.** A floor at z = 0, or (``table_p``) a table top at z = 0 on a floor 0.55 to 0.9 m lower;
 a back wall square to the camera's horizontal view direction, ``wall_gap_m`` behind the arm's envelope;
 each side wall with probability ``side_wall_p``, its normal turned ``wall_angle_deg`` from the side axis
-toward the camera. Each surface gets a texture of :func:`common.textures.random_texture` (photographs
+toward the camera. Each surface gets a texture of :func:`sim.textures.random_texture` (photographs
 from ``photos``, never the held-out ones) tiled every ``tile_m`` metres, and a grey shade.
 
 **Distractors.** ``U{distractors}`` boxes, spheres, capsules, cylinders or ellipsoids, half-sizes
-``U_log(distractor_m)``, coloured by :func:`common.scene_objects.random_colour` with a random
+``U_log(distractor_m)``, coloured by :func:`sim.scene_objects.random_colour` with a random
 specularity and (``textured_share``) a procedural texture; 60 % stand on the floor or table turned about
 the vertical, the rest float turned at random; each is drawn in image terms (u, v ~ U(−0.1, 1.1), depth
 from 0.4 Z₀ to the back wall) until a place is clear (16 tries, else it stays hidden).
 
 **Nothing hides the arm.** Walls are vertical planes with the camera and every point of the arm's
-envelope (:class:`common.envelope.ArmEnvelope`: every configuration the rig reaches) on their front
+envelope (:class:`sim.envelope.ArmEnvelope`: every configuration the rig reaches) on their front
 side, by at least ``MARGIN_M``, so no ray from the camera to the arm crosses one. The floor (or table
 top) lies at z ≤ 0 while the camera and every marker are above it. A distractor is placed only where
-the envelope's depth grid (:meth:`common.envelope.DepthGrid.clear`) says no arm point can be behind it.
+the envelope's depth grid (:meth:`sim.envelope.DepthGrid.clear`) says no arm point can be behind it.
 
 **Camera.** The pose is the profile's composed with ``SceneSettings.camera_offset`` and, when jittered,
 with a draw ``(t, r)``: ``t ~ U(±camera_pos_m)³`` in the camera's own axes, roll, pitch and yaw
-``~ U(±camera_rot_deg)`` (:func:`common.scene.offset_camera` states the convention), and
+``~ U(±camera_rot_deg)`` (:func:`sim.scene_options.offset_camera` states the convention), and
 ``fovy · U(1 ± fov_share)``. The truth and the Jacobian read the live camera.
 
 **Lights.** ``n ~ U{lights}`` directional lights replace the key and fill lights. Their summed diffuse
@@ -48,17 +48,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import mujoco
 import numpy as np
 
-from common.envelope import MARGIN_M, DepthGrid
-from common.scene_objects import CameraFrame, random_colour
-from common.textures import TRAIN_PHOTOS, fit_image, random_texture
-
-if TYPE_CHECKING:
-    from common.scene import Scene
+from sim.envelope import MARGIN_M, ArmEnvelope, DepthGrid
+from sim.model import ARM_VISUAL_GROUP, BACKGROUND_GROUP, HEADLIGHT, MARKER_GROUP, SceneView
+from sim.scene_objects import CameraFrame, random_colour
+from sim.scene_options import offset_camera
+from sim.textures import TRAIN_PHOTOS, fit_image, random_texture
 
 HIDDEN_GEOM_GROUP = 5         # a geom group no Scene render draws: where hidden room elements go
 TEX_SIZE = 512                # the back wall's texture, px a side (it fills most of the frame)
@@ -75,7 +74,7 @@ PLANE_HALF_M = 6.0            # half side of the floor and wall planes
 WALL_HALF_H = 2.0             # half height of a wall
 FLOOR_SIZE = (PLANE_HALF_M, PLANE_HALF_M, 0.5)   # MuJoCo plane sizes (half x, half y, grid spacing)
 WALL_SIZE = (PLANE_HALF_M, WALL_HALF_H, 0.5)
-KEY_FILL_DIFFUSE = 0.85       # today's key + fill diffuse (common.scene KEY_LIGHT, FILL_LIGHT)
+KEY_FILL_DIFFUSE = 0.85       # today's key + fill diffuse (sim.model KEY_LIGHT, FILL_LIGHT)
 SHAPES = ("box", "sphere", "capsule", "cylinder", "ellipsoid")
 _GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
          "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -135,7 +134,7 @@ class RoomRanges:
             raise RoomError(f"lights must be (low, high) in 1..{N_LIGHTS}, got {self.lights}")
         if not (0 <= self.camera_pos_m <= 0.5 and 0 <= self.camera_rot_deg <= 20):
             raise RoomError("camera_pos_m must be in [0, 0.5] m and camera_rot_deg in [0, 20] degrees")
-        from common.textures import HELD_OUT_PHOTOS
+        from sim.textures import HELD_OUT_PHOTOS
         held = sorted(set(self.photos) & set(HELD_OUT_PHOTOS))
         if held:
             raise RoomError(f"photos {held} are held out of every room (the shift evaluation's unseen backdrop)")
@@ -330,11 +329,17 @@ def _yaw_quat(a: float) -> np.ndarray:
     return np.array([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])
 
 
+class RoomScene(SceneView, Protocol):
+    """What the room uses of a :class:`sim.scene.Scene`: a :class:`~sim.model.SceneView` and the arm's envelope."""
+
+    def arm_envelope(self) -> ArmEnvelope: ...
+
+
 class _Layout:
     """The nominal camera (the scene's camera as compiled: the profile's pose with ``camera_offset``), its
     horizontal view direction and side axis, and the arm's envelope."""
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: RoomScene) -> None:
         self.scene = scene
         m, self._cam = scene.model, scene.camera_id
         self.cam_pos0 = m.cam_pos[self._cam].copy()
@@ -359,15 +364,13 @@ class _Layout:
 
 
 class SceneRandomizer(_Layout):
-    """Draws random scenes for one :class:`common.scene.Scene` and applies them in place.
+    """Draws random scenes for one :class:`sim.scene.Scene` and applies them in place.
 
     Parts: ``room`` (floor, table, walls, distractors: the ``room`` background), ``lights``, ``camera``
     and ``material``; a part that is off keeps the scene's own values.
     """
 
-    def __init__(self, scene: Scene, *, room: bool, lights: bool, camera: bool, material: bool) -> None:
-        from common.scene import ARM_VISUAL_GROUP, MARKER_GROUP
-
+    def __init__(self, scene: RoomScene, *, room: bool, lights: bool, camera: bool, material: bool) -> None:
         super().__init__(scene)
         self.parts = {"room": room, "lights": lights, "camera": camera, "material": material}
         m = scene.model
@@ -398,16 +401,12 @@ class SceneRandomizer(_Layout):
         return out
 
     def _draw_camera(self, rng: np.random.Generator, r: RoomRanges) -> tuple[np.ndarray, np.ndarray, float]:
-        from common.scene import offset_camera
-
         jitter = (*rng.uniform(-r.camera_pos_m, r.camera_pos_m, 3), *rng.uniform(-r.camera_rot_deg,
                                                                                   r.camera_rot_deg, 3))
         pos, rot = offset_camera(self.cam_pos0, self.nominal.rot, tuple(float(x) for x in jitter))
         return pos, _quat(rot), self.fovy0 * float(rng.uniform(1 - r.fov_share, 1 + r.fov_share))
 
     def _draw_lights(self, rng: np.random.Generator, r: RoomRanges, out: SceneDraw) -> None:
-        from common.scene import HEADLIGHT
-
         n = int(rng.integers(r.lights[0], r.lights[1] + 1))
         s = float(rng.uniform(*r.light_scale)) * self.scene.settings.light_scale
         w = rng.dirichlet(np.full(n, 2.0))
@@ -476,7 +475,7 @@ class SceneRandomizer(_Layout):
 
     def _draw_distractors(self, rng: np.random.Generator, r: RoomRanges, cam: CameraFrame, floor_z: float,
                           out: SceneDraw) -> None:
-        from common.textures import PROCEDURAL, procedural_texture
+        from sim.textures import PROCEDURAL, procedural_texture
 
         grid = self.envelope.depth_grid(cam)
         walls = [s for k, s in out.surfaces.items() if k.startswith("room_wall") and s is not None]
@@ -572,8 +571,6 @@ class SceneRandomizer(_Layout):
         self.scene.shadows = draw.shadows
 
     def _apply_room(self, draw: SceneDraw) -> list[int]:
-        from common.scene import BACKGROUND_GROUP
-
         m = self.scene.model
         upload = []
         for name, surf in draw.surfaces.items():
@@ -643,7 +640,7 @@ def write_texture(model: mujoco.MjModel, name: str, rgb: np.ndarray) -> int:
 # --------------------------------------------------------------------------------------------- an image backdrop
 
 
-def place_backdrop(scene: Scene, image_rgb: np.ndarray, floor_shade: float = 0.45) -> None:
+def place_backdrop(scene: RoomScene, image_rgb: np.ndarray, floor_shade: float = 0.45) -> None:
     """Texture ``image_rgb`` onto ``backdrop_wall`` and, ``floor_shade`` times darker and mirrored so that the
     picture's bottom edge meets the wall's, onto ``backdrop_floor``.
 

@@ -1,6 +1,6 @@
 """Procedural clutter: the ``clutter`` scene backdrop and the scene fragments of the 2D occluders.
 
-Shared by the scene (:mod:`common.scene`, the backdrop texture) and the occlusion data
+Shared by the scene (:mod:`sim.scene`, the backdrop texture) and the occlusion data
 (:mod:`keyservo.data.occlusion`). Every draw comes from the caller's Generator.
 """
 

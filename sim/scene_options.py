@@ -1,10 +1,10 @@
 """Scene options that every command checks the same way: the background and the camera offset.
 
-``common.scene`` re-exports all of these; a command validates ``--background`` with
+``sim.scene`` re-exports all of these; a command validates ``--background`` with
 :func:`check_background` and ``--camera-offset`` with :func:`parse_camera_offset`, and nothing else.
 
 Backgrounds: ``black``, ``clutter``, ``room`` (:data:`BACKGROUNDS`); any other value is an image:
-``skimage:NAME`` (a photograph that ships in the scikit-image wheel: :mod:`common.textures`) or the
+``skimage:NAME`` (a photograph that ships in the scikit-image wheel: :mod:`sim.textures`) or the
 path of an image file. A missing or unreadable file is one :class:`BackgroundError` line.
 
 Camera offset: ``(DX, DY, DZ, ROLL, PITCH, YAW)``, metres and degrees, in the camera's own OpenCV axes
@@ -36,7 +36,7 @@ class SceneError(ValueError):
 
 
 class SceneSettingsError(SceneError, SettingsError):
-    """A :class:`~common.scene.SceneSettings` field out of range (size, occluder, pool, mesh reduction, light)."""
+    """A :class:`~sim.scene.SceneSettings` field out of range (size, occluder, pool, mesh reduction, light)."""
 
 
 class BackgroundError(SceneError, SettingsError):
@@ -57,7 +57,7 @@ def background_kind(value: str) -> str:
 
 def background_image(value: str) -> np.ndarray:
     """(H, W, 3) uint8 RGB of an image background (``skimage:NAME`` or a file); BackgroundError otherwise."""
-    from common.textures import TextureError, photo, read_image_rgb
+    from sim.textures import TextureError, photo, read_image_rgb
 
     try:
         if value.startswith(SKIMAGE_PREFIX):

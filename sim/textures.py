@@ -7,7 +7,7 @@ from the caller's :class:`numpy.random.Generator` only, so a seed fixes it.
   colours), ``stripes`` (a square or sine wave at a random angle and period, sometimes crossed: plaid),
   ``checkers`` (a turned checkerboard), ``gradient`` (linear or radial, two to three colours), ``shapes``
   (rectangles, discs, polygons and glyphs on a gradient). Colours come from
-  :func:`common.clutter.random_bgr`, a third of them arm-like greys (the hard case). Patterns are
+  :func:`sim.clutter.random_bgr`, a third of them arm-like greys (the hard case). Patterns are
   computed at half the side and coloured through a lookup table, so a room draw stays cheap.
 * Photographs: :data:`TRAIN_PHOTOS` are the ``skimage.data`` images the randomised room trains on; they
   ship inside the scikit-image wheel, so nothing is downloaded at run time. :data:`HELD_OUT_PHOTOS`
@@ -41,8 +41,8 @@ class TextureError(ValueError):
 
 
 def random_rgb(rng: np.random.Generator) -> np.ndarray:
-    """(3,) float32 RGB in 0..255 (:func:`common.clutter.random_bgr`, reversed)."""
-    from common.clutter import random_bgr
+    """(3,) float32 RGB in 0..255 (:func:`sim.clutter.random_bgr`, reversed)."""
+    from sim.clutter import random_bgr
 
     return np.asarray(random_bgr(rng)[::-1], np.float32)
 
@@ -141,7 +141,7 @@ def gradient_texture(rng: np.random.Generator, size: int) -> np.ndarray:
 def shapes_texture(rng: np.random.Generator, size: int) -> np.ndarray:
     """Filled rectangles, discs and polygons and some glyph strokes (``U{15..50}`` in all, colours of
     :func:`random_rgb`) on a gradient, drawn at half the side and upsampled."""
-    from common.clutter import random_bgr
+    from sim.clutter import random_bgr
 
     n, _, _ = _work(size)
     img = np.ascontiguousarray(gradient_texture(rng, n)[:, :, ::-1])      # BGR while OpenCV draws

@@ -6,7 +6,8 @@ renamed by ``arm.rename``, every joint the rig does not report removed, so a gri
 invisible collision floor at z = 0, a camera ``"cam"``, two lights plus the headlight, and one site
 ``kp<i>`` per keypoint at its plate's front-face centre. With ``markers=True`` each site carries a thin,
 visual-only box (contype = conaffinity = 0, mass 0) textured with the DICT_4X4_50 marker ``i`` inside a
-one-cell white ring.
+one-cell white ring. The camera's name, the render groups and the light colours are
+:mod:`sim.model`'s, which the room and the envelope share.
 
 Camera model (pinhole, square pixels, principal point at the image centre). A world point
 ``p`` has OpenCV camera coordinates ``(X, Y, Z) = F Rᵀ (p − o)`` (right, down, forward), with
@@ -25,10 +26,10 @@ Rendering: :class:`OffscreenRGB`, MuJoCo's offscreen path through its public API
 headless), with its own GL and render contexts so that edited textures can be uploaded; no reflections,
 skybox, fog or MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
 Backgrounds (:func:`check_background`): ``black`` (nothing but the arm and its plates is drawn),
-``clutter`` (a textured backdrop and shapes), ``room`` (the randomised scene of :mod:`common.room`,
+``clutter`` (a textured backdrop and shapes), ``room`` (the randomised scene of :mod:`sim.room`,
 drawn from ``default_rng([seed, ROOM_SALT])``), or an image (a file ``PATH``, or ``skimage:NAME``)
 on a wall behind the arm and, darker, on the floor. Visual-only occluders
-(:mod:`common.scene_objects`) can stand between the camera and the arm.
+(:mod:`sim.scene_objects`) can stand between the camera and the arm.
 
 Camera offset (:func:`offset_camera`): ``(DX, DY, DZ, ROLL, PITCH, YAW)`` in metres and degrees, in
 the camera's own OpenCV axes (x right, y down, z forward). With ``C = R F`` those axes as columns::
@@ -56,7 +57,20 @@ import mujoco
 import numpy as np
 
 from common.profiles import PKG, CameraSpec, MarkerSpec, Profile, ProfileError, check_model, get_profile, package_file
-from common.scene_objects import (
+from sim.model import (
+    ARM_VISUAL_GROUP,
+    BACKGROUND_GROUP,
+    CAMERA_NAME,
+    COLLISION_GROUP,
+    FILL_LIGHT,
+    HEADLIGHT,
+    KEY_LIGHT,
+    MARKER_GROUP,
+    OCCLUDER_GROUP,
+    SITE_GROUP,
+    joint_addresses,
+)
+from sim.scene_objects import (
     GEOM_TYPES,
     HIDDEN_POS,
     OCCLUDER_SETS,
@@ -66,7 +80,7 @@ from common.scene_objects import (
     occluder_pose,
     random_colour,
 )
-from common.scene_options import (  # noqa: F401  (re-exported: every command checks its options here)
+from sim.scene_options import (  # noqa: F401  (re-exported: every command checks its options here)
     BACKGROUNDS,
     NO_OFFSET,
     SKIMAGE_PREFIX,
@@ -82,27 +96,15 @@ from common.scene_options import (  # noqa: F401  (re-exported: every command ch
 )
 
 if TYPE_CHECKING:
-    from common.envelope import ArmEnvelope
-    from common.room import RoomRanges, SceneRandomizer
+    from sim.envelope import ArmEnvelope
+    from sim.room import RoomRanges, SceneRandomizer
 
 ROOM_SALT = 17                                # the room of seed s is drawn from default_rng([s, ROOM_SALT])
 OCCLUDERS = ("none", "small", "large", "moving")
 
-CAMERA_NAME = "cam"
-ARM_VISUAL_GROUP = 0        # geoms drawn in every render
-OCCLUDER_GROUP = 1          # visual-only occluders between the camera and the arm
-MARKER_GROUP = 2            # the plates; hidden when rendering with markers off
-BACKGROUND_GROUP = 4        # the clutter backdrop and its distractors
-COLLISION_GROUP = 3         # collision-only geoms, never drawn
-SITE_GROUP = 5              # marker-centre sites, never drawn
 PLATE_THICKNESS = 0.002     # m
 ARUCO_CELL_PX = 16          # texture pixels per marker cell (plate texture is 8 x 8 cells)
 ARUCO_DICT = cv2.aruco.DICT_4X4_50
-
-# Light colours at light_scale = 1 (grey levels): (ambient, diffuse, specular).
-KEY_LIGHT = (0.0, 0.55, 0.1)        # directional, from the camera side, above
-FILL_LIGHT = (0.0, 0.30, 0.0)       # directional, from the camera side, low
-HEADLIGHT = (0.25, 0.45, 0.0)       # MuJoCo's camera headlight
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,7 @@ class SceneSettings:
     seed: int = 0               # the clutter layout and the room (ROOM_SALT)
     mesh_reduction: float = 0.8  # share of the triangles removed from the rig's arm.decimate meshes (0 = none)
     camera_offset: tuple[float, ...] = NO_OFFSET   # DX, DY, DZ (m), ROLL, PITCH, YAW (deg): offset_camera
-    camera_jitter: bool = False   # Scene.randomize draws the camera's pose and fov (common.room)
+    camera_jitter: bool = False   # Scene.randomize draws the camera's pose and fov (sim.room)
     light_jitter: bool = False    # Scene.randomize draws 1..4 lights and shadows (always so for "room")
     material_jitter: bool = False  # Scene.randomize draws the arm's tint and specularity
 
@@ -350,7 +352,7 @@ def _add_occluders(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFram
 
 def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame) -> None:
     """A textured backdrop plane facing the camera at 1.6 Z₀ and eight distractor shapes between it and the arm."""
-    from common.clutter import clutter_texture
+    from sim.clutter import clutter_texture
 
     rng = np.random.default_rng([settings.seed, 7])
     img = clutter_texture(rng, 512)
@@ -449,11 +451,11 @@ def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
 
 
 def _add_random_slots(spec: mujoco.MjSpec, settings: SceneSettings) -> None:
-    """The elements a randomised or image background edits in place after compiling (:mod:`common.room`)."""
+    """The elements a randomised or image background edits in place after compiling (:mod:`sim.room`)."""
     kind = background_kind(settings.background)
     if not (settings.randomized or kind == "image"):
         return
-    from common import room
+    from sim import room
 
     if kind == "room":
         room.add_room_slots(spec)
@@ -463,18 +465,6 @@ def _add_random_slots(spec: mujoco.MjSpec, settings: SceneSettings) -> None:
         room.add_light_slots(spec)
     if settings.material_jitter:
         room.add_arm_materials(spec, ARM_VISUAL_GROUP)
-
-
-def joint_addresses(model: mujoco.MjModel, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(qpos addresses, dof addresses) of the named hinge joints."""
-    qadr, dadr = [], []
-    for name in names:
-        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        if jid < 0:
-            raise SceneError(f"joint {name!r} is not in the model")
-        qadr.append(model.jnt_qposadr[jid])
-        dadr.append(model.jnt_dofadr[jid])
-    return np.asarray(qadr, np.intp), np.asarray(dadr, np.intp)
 
 
 # --------------------------------------------------------------------------------------------- rendering
@@ -598,10 +588,10 @@ class Scene:
         self.set_q(p.home)
         kind = background_kind(settings.background)
         if kind == "image":
-            from common.room import place_backdrop
+            from sim.room import place_backdrop
             place_backdrop(self, background_image(settings.background))
         if settings.randomized:
-            from common.room import SceneRandomizer
+            from sim.room import SceneRandomizer
             self._randomizer = SceneRandomizer(self, room=kind == "room",
                                                lights=kind == "room" or settings.light_jitter,
                                                camera=settings.camera_jitter, material=settings.material_jitter)
@@ -677,25 +667,25 @@ class Scene:
 
     # ---- randomised scene
     def randomize(self, rng: np.random.Generator, ranges: RoomRanges | None = None) -> dict[str, Any]:
-        """Draw a new random scene from ``rng`` and apply it in place (:mod:`common.room`); returns its summary.
+        """Draw a new random scene from ``rng`` and apply it in place (:mod:`sim.room`); returns its summary.
 
         What is drawn follows the settings: the room (background ``room``), lights (``room`` or
         ``light_jitter``), the camera (``camera_jitter``), the arm's material (``material_jitter``).
-        ``ranges``: a :class:`common.room.RoomRanges` (default: its defaults).
+        ``ranges``: a :class:`sim.room.RoomRanges` (default: its defaults).
         """
         if self._randomizer is None:
             raise SceneError("nothing to randomise: build the scene with background='room' or camera_jitter, "
                              "light_jitter or material_jitter")
-        from common.room import DEFAULT_RANGES
+        from sim.room import DEFAULT_RANGES
         draw = self._randomizer.draw(rng, ranges or DEFAULT_RANGES)
         self._randomizer.apply(draw)
         self._camera_moved = self._camera_moved or draw.camera is not None
         return draw.summary()
 
     def arm_envelope(self) -> ArmEnvelope:
-        """The arm's envelope (:class:`common.envelope.ArmEnvelope`), computed once per scene."""
+        """The arm's envelope (:class:`sim.envelope.ArmEnvelope`), computed once per scene."""
         if self._envelope is None:
-            from common.envelope import ArmEnvelope
+            from sim.envelope import ArmEnvelope
             self._envelope = ArmEnvelope.of(self)
         return self._envelope
 

@@ -14,15 +14,12 @@ half-side ``f r / (Z_c − r)`` px about its projected centre, touches: no arm p
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 
-from common.scene_objects import CameraFrame
-
-if TYPE_CHECKING:
-    from common.scene import Scene
+from sim.model import ARM_VISUAL_GROUP, MARKER_GROUP, SceneView, joint_addresses
+from sim.scene_objects import CameraFrame
 
 MARGIN_M = 0.05               # clearance between the arm's envelope and any room element
 ENVELOPE_WIDEN = 0.25         # the envelope's joint box: the goal box widened by this share of its width a side
@@ -74,9 +71,7 @@ class ArmEnvelope:
         return self.corners.reshape(-1, 3)
 
     @classmethod
-    def of(cls, scene: Scene) -> ArmEnvelope:
-        from common.scene import ARM_VISUAL_GROUP, MARKER_GROUP, joint_addresses
-
+    def of(cls, scene: SceneView) -> ArmEnvelope:
         m, p = scene.model, scene.profile
         d = mujoco.MjData(m)
         qadr, _ = joint_addresses(m, p.joints)

@@ -1,0 +1,1 @@
+"""The simulated world: scenes from a rig's MJCF, rooms, textures, occluders."""
