@@ -72,6 +72,7 @@ nav:
       - Running across machines: across-machines.md
       - Secure mode: secure.md
       - Real hardware: hardware.md
+      - A Franka through franky: hardware-franka.md
       - ROS 2 bags: ros2.md
       - Scenes and datasets: scenes-datasets.md
       - Training and models: training-models.md

@@ -297,12 +297,24 @@ class JointCommand(Message):
         return {"names": list(self.names), "qdot": encode_array(np.asarray(self.qdot, np.float64))}
 
     @classmethod
-    def _from(cls, obj, seq, stamps):
-        qd = decode_array(obj.get("qdot"), "qdot", dtype="float64", shape=(None,), finite=True)
+    def _from(cls, obj, seq, stamps, finite: bool = True):
+        qd = decode_array(obj.get("qdot"), "qdot", dtype="float64", shape=(None,), finite=finite)
         if len(qd) > _MAX_JOINTS:
             raise MessageError(f"qdot: {len(qd)} joints, at most {_MAX_JOINTS}")
         names = _str_list(obj.get("names"), "names", len(qd))
         return cls(seq=seq, stamps=stamps, names=names, qdot=qd)
+
+
+class AnyValueJointCommand:
+    """A :class:`JointCommand` decoder that lets NaN and inf velocities through, for a driver that refuses and
+    counts them itself (every other field is checked as :meth:`JointCommand.decode` checks it)."""
+
+    @staticmethod
+    def decode(payload: bytes | bytearray | memoryview) -> JointCommand:
+        obj = unpack(payload)
+        if obj.get("schema") != JointCommand.SCHEMA:
+            raise MessageError(f"schema {obj.get('schema')!r} but {JointCommand.SCHEMA} expected")
+        return JointCommand._from(obj, *_header(obj), finite=False)
 
 
 SERVO_PHASES = ("idle", "excite", "servo", "converged", "hold")
@@ -356,8 +368,35 @@ class ServoStatus(Message):
                    **arrays)
 
 
+ROBOT_STATES = ("ready", "moving", "hold", "fault")
+
+
+@dataclass
+class RobotStatus(Message):
+    """The arm driver's state, and why: ``ready`` (at its start pose, taking commands), ``moving`` (a command in
+    force), ``hold`` (stopped; it moves again on the next valid command, or once it has reconnected or reached its
+    start pose, as ``reason`` says) or ``fault`` (stopped, and it cannot recover by itself)."""
+
+    SCHEMA: ClassVar[str] = "keyservo.RobotStatus/1"
+    state: str = "ready"
+    reason: str = ""
+
+    def _body(self) -> dict[str, Any]:
+        return {"state": self.state, "reason": self.reason}
+
+    @classmethod
+    def _from(cls, obj, seq, stamps):
+        state = obj.get("state")
+        if state not in ROBOT_STATES:
+            raise MessageError(f"state {state!r} not in {ROBOT_STATES}")
+        reason = obj.get("reason", "")
+        if not isinstance(reason, str) or len(reason) > _MAX_REASON:
+            raise MessageError(f"reason: expected a string of at most {_MAX_REASON} characters")
+        return cls(seq=seq, stamps=stamps, state=state, reason=reason)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    t.SCHEMA: t for t in (Frame, Keypoints, JointState, JointCommand, ServoStatus)}
+    t.SCHEMA: t for t in (Frame, Keypoints, JointState, JointCommand, ServoStatus, RobotStatus)}
 
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:

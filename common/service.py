@@ -48,13 +48,17 @@ from common.zenoh_session import LinkError, ZenohSettings, add_zenoh_args, open_
 
 @dataclass
 class Counters:
+    """The four counters every service keeps, and any a stage adds by name (:meth:`Service.count`)."""
+
     received: int = 0
     dropped: int = 0
     bad: int = 0
     published: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, int]:
-        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published)
+        return dict(received=self.received, dropped=self.dropped, bad=self.bad, published=self.published,
+                    **self.extra)
 
 
 class RateLimitedLog:
@@ -326,6 +330,11 @@ class Service:
         pub.put(msg.encode())
         self.counters.published += 1
 
+    def count(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to the stage's own counter ``name``, reported with the others on ``stats/<service>``."""
+        with self._wake:
+            self.counters.extra[name] = self.counters.extra.get(name, 0) + n
+
     def every(self, period_s: float, fn: Callable[[], None]) -> None:
         """Call ``fn()`` on the run thread every ``period_s`` seconds, from the first round of :meth:`run` on."""
         self._timers.append(_Timer(fn, period_s))
@@ -423,12 +432,17 @@ class ServiceSpec:
     settings_cls: type
     build: Callable[[Any], Any]
     per_rig: Callable[[Any], Any] | None = None
+    prog: str = ""          # the command that runs it, in help and errors; default ``keyservo run <name>``
+
+    @property
+    def command(self) -> str:
+        return self.prog or f"keyservo run {self.name}"
 
 
 def parse_service_args(spec: ServiceSpec, argv: list[str] | None = None) -> tuple[ServiceOptions, Any]:
     """Service and settings options from ``argv``; a refused value exits 2 with one line saying what to change
     (:func:`~common.settings.settings_errors`)."""
-    parser = ArgumentParser(prog=f"keyservo run {spec.name}", description=spec.description)
+    parser = ArgumentParser(prog=spec.command, description=spec.description)
     add_service_args(parser)
     add_settings_args(parser, spec.settings_cls)
     args = parser.parse_args(argv)
@@ -449,7 +463,7 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
     no router (:class:`~common.zenoh_session.LinkError`: status 1).
     """
     options, settings = parse_service_args(spec, argv)
-    prog = f"keyservo run {spec.name}"
+    prog = spec.command
     try:
         with settings_errors(prog):
             stages = [spec.build(settings)]
@@ -467,5 +481,5 @@ def run_spec(spec: ServiceSpec, argv: list[str] | None = None) -> int:
             service.log.info("serving rigs %s from one process", ", ".join(options.rigs))
             service.run()
     except LinkError as exc:  # no router, or a certificate or endpoint the router refuses: one line
-        sys.exit(f"keyservo run {spec.name}: error: {exc}")
+        sys.exit(f"{spec.command}: error: {exc}")
     return 0

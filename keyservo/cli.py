@@ -14,7 +14,7 @@ SERVICES = ("camera", "inpaint", "detect", "track", "servo", "robot_sim", "recor
 COMMANDS = {
     "up": "start every service locally, drive the arm to a goal, write a run directory",
     "demo": "the paper's method: `up` with the learned detector, the inpainter and a moving occluder",
-    "run": "run one service (for spreading services over machines)",
+    "run": "run one service (for spreading services over machines), or an arm's driver: run driver KIND",
     "router": "a Zenoh router process",
     "record": "record a rig's streams to MCAP",
     "replay": "republish an MCAP recording (or a ROS 2 bag, with --map) with its timing",
@@ -88,8 +88,15 @@ def _up(argv: list[str], *, demo: bool = False) -> int:
 
 
 def _run(argv: list[str]) -> int:
+    if argv and argv[0] == "driver":
+        from services.driver import KINDS
+
+        if len(argv) < 2 or argv[1] not in KINDS:
+            print(f"keyservo run driver: error: name a driver: {', '.join(KINDS)}", file=sys.stderr)
+            return 2
+        return importlib.import_module(KINDS[argv[1]]).main(argv[2:])
     if not argv or argv[0] not in SERVICES:
-        print(f"keyservo run: error: name a service: {', '.join(SERVICES)}", file=sys.stderr)
+        print(f"keyservo run: error: name a service: {', '.join(SERVICES)}, or driver KIND", file=sys.stderr)
         return 2
     return importlib.import_module(f"services.{argv[0]}.__main__").main(argv[1:])
 

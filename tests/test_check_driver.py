@@ -1,5 +1,6 @@
-"""``keyservo check driver`` against real driver processes: robot_sim passes on every profile; a driver
-without a watchdog and one that accepts NaN each fail with their own row; bad arguments get one line."""
+"""``keyservo check driver`` against real driver processes: robot_sim passes on every profile, and behind
+position servos; a driver without a watchdog and one that accepts NaN each fail with their own row; bad
+arguments get one line."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 from common.profiles import get_profile
 from keyservo.deploy.driver_check import Row, format_table
-from keyservo.rig.pipeline import child_env
+from keyservo.rig.pipeline import child_env, query_stats
 
 PROFILES = ("planar3", "panda-2j3kp", "panda-3j5kp", "panda-4j6kp")
 
@@ -21,9 +22,9 @@ def _check(hub: str, *args: str, timeout_s: float = 60.0) -> subprocess.Complete
                           env=child_env(), capture_output=True, text=True, timeout=timeout_s)
 
 
-def _run_against(rig_net, module: str | None, profile: str) -> tuple[subprocess.CompletedProcess, dict]:
+def _run_against(rig_net, module: str | None, profile: str, *extra: str) -> tuple[subprocess.CompletedProcess, dict]:
     session, pipe, network = rig_net
-    pipe.start("robot_sim", ["--profile", profile], module=module)
+    pipe.start("robot_sim", ["--profile", profile, *extra], module=module)
     pipe.wait_ready(session)
     out = _check(network.hub(), "--profile", profile, "--json")
     pipe.check_alive()
@@ -40,10 +41,17 @@ def test_robot_sim_passes_on_every_profile(rig_net, profile: str) -> None:
     out, report = _run_against(rig_net, None, profile)
     assert out.returncode == 0 and report["passed"] and not _failed(report), _failed(report)
     checks = [r["check"] for r in report["rows"]]
-    for want in ("robot/state rate", "robot/state joint names", "clip above the limit", "watchdog",
+    for want in ("robot/state rate", "robot/state joint names", "robot/status", "clip above the limit", "watchdog",
                  "refuse NaN", "refuse inf", "refuse unknown joint", "refuse wrong length",
                  *(f"follow {j}" for j in get_profile(profile).active)):
         assert want in checks, f"no row {want!r} in {checks}"
+
+
+def test_robot_sim_behind_position_servos_passes_through_the_position_interface(rig_net) -> None:
+    """robot_sim's position-servo arm (20 ms latency, 50 ms lag) driven through the driver layer's position
+    interface keeps every rule a velocity driver keeps, the watchdog's 0.3 s included."""
+    out, report = _run_against(rig_net, None, "panda-3j5kp", "--interface", "position")
+    assert out.returncode == 0 and report["passed"], _failed(report)
 
 
 def test_robot_sim_and_the_check_take_a_rig_files_path(rig_net, tiny_rig) -> None:
@@ -67,6 +75,19 @@ def test_a_driver_that_accepts_nan_fails_the_nan_row(rig_net) -> None:
     assert out.returncode == 1 and not report["passed"]
     assert set(failed) == {"refuse NaN"}, failed
     assert failed["refuse NaN"].startswith("moved "), failed
+
+
+def test_a_driver_still_moving_to_its_start_pose_is_not_commanded(rig_net) -> None:
+    """A driver that says hold on robot/status (homing) past --ready-s fails the robot/status row, and the check
+    sends it no command: its stats count none refused for not being ready."""
+    session, pipe, network = rig_net
+    pipe.start("robot_sim", ["--profile", "planar3"], module="tests.drivers.slow_home")
+    pipe.wait_ready(session)
+    out = _check(network.hub(), "--profile", "planar3", "--json", "--ready-s", "1")
+    report = json.loads(out.stdout)
+    assert out.returncode == 1 and [r["check"] for r in report["rows"]] == ["robot/status"], report
+    assert report["rows"][0]["measured"].startswith("hold: moving to the profile's home"), report
+    assert query_stats(session, "sim0", "robot_sim")["received"] == 0
 
 
 def test_the_table_has_one_row_per_check_and_names_what_failed() -> None:

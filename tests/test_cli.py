@@ -25,7 +25,13 @@ def run(*args):
     (["run", "detect", "--connect", "localhost"], "tcp/"),
     (["run", "detect", "--backend", "aruco", "--input", "inpaint"], "removes the markers"),
     (["up", "--converge-px", "0"], "--converge-px"),
-    (["up", "--driver", "no_such.driver"], "no such Python module"),
+    (["up", "--driver", "no_such.driver"], "nor a Python module"),
+    (["up", "--driver", "franky", "--driver-args", "--host 'unclosed"], "--driver-args"),
+    (["run", "driver"], "franky"),
+    (["run", "driver", "ur5"], "name a driver: franky"),
+    (["run", "driver", "franky"], "--host is required"),
+    (["run", "driver", "franky", "--host", "h", "--profile", "planar3"], "a Franka has 7"),
+    (["run", "driver", "franky", "--host", "h", "--dynamics", "1.5"], "--dynamics"),
     (["score", "/no/such/file.mcap"], "file"),
     (["replay", "/no/such/file.mcap"], "no such file"),
     (["frobnicate"], "choose one of"),
@@ -55,3 +61,14 @@ def test_up_on_a_busy_endpoint_says_how_to_pick_another(tmp_path):
     assert out.returncode == 2, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "--listen" in lines[0]
+
+
+def test_run_driver_franky_without_the_extra_says_what_to_install(tmp_path):
+    """Without franky (here: a franky that fails to import, first on the path) one line names the extra."""
+    (tmp_path / "franky.py").write_text("raise ImportError('no franky here', name='franky')\n")
+    env = {**child_env(), "PYTHONPATH": f"{tmp_path}:{child_env().get('PYTHONPATH', '')}"}
+    out = subprocess.run([sys.executable, "-m", "keyservo.cli", "run", "driver", "franky", "--host", "127.0.0.1"],
+                         env=env, cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert out.returncode == 1 and len(lines) == 1, out.stderr
+    assert "pip install 'keyservo[franka]'" in lines[0] and lines[0].startswith("keyservo run driver franky:")

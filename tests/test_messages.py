@@ -11,11 +11,13 @@ from hypothesis import strategies as st
 from common.messages import (
     KP_GATED,
     SEQ_RESTART_GAP,
+    AnyValueJointCommand,
     Frame,
     JointCommand,
     JointState,
     Keypoints,
     MessageError,
+    RobotStatus,
     ServoStatus,
     camera_restarted,
     decode_any,
@@ -129,6 +131,26 @@ def test_non_finite_commands_rejected(bad):
     cmd = JointCommand(names=["a"], qdot=np.zeros(1))
     with pytest.raises(MessageError):
         JointCommand.decode(_tamper(cmd, qdot=encode_array(bad)))
+
+
+def test_a_driver_s_decoder_lets_non_finite_velocities_through_and_checks_the_rest():
+    cmd = JointCommand(names=["a", "b"], qdot=np.array([np.nan, np.inf]))
+    back = AnyValueJointCommand.decode(cmd.encode())
+    assert back.names == ["a", "b"] and np.isnan(back.qdot[0]) and np.isinf(back.qdot[1])
+    with pytest.raises(MessageError, match="names"):
+        AnyValueJointCommand.decode(JointCommand(names=["a"], qdot=np.zeros(2)).encode())
+    with pytest.raises(MessageError, match="schema"):
+        AnyValueJointCommand.decode(RobotStatus().encode())
+
+
+def test_robot_status_round_trips_and_is_checked():
+    st_hold = RobotStatus(seq=2, state="hold", reason="lost the link to the arm; reconnecting in 0.5 s")
+    back = decode_any(st_hold.encode())
+    assert isinstance(back, RobotStatus) and (back.state, back.reason) == (st_hold.state, st_hold.reason)
+    obj = msgpack.unpackb(st_hold.encode())
+    for field, bad in (("state", "stopped"), ("state", None), ("reason", 3), ("reason", "x" * 501)):
+        with pytest.raises(MessageError, match=field):
+            RobotStatus.decode(msgpack.packb({**obj, field: bad}))
 
 
 def test_names_must_match_values():

@@ -68,7 +68,7 @@ def test_secure_init_writes_a_ca_a_router_and_one_certificate_per_identity(tmp_p
 
 def test_the_policy_gives_each_key_to_the_design_s_identity_only() -> None:
     assert owners(keys.SERVO_COMMAND) == ("servo",)
-    assert owners(keys.ROBOT_STATE) == ("robot_sim",)
+    assert owners(keys.ROBOT_STATE) == owners(keys.ROBOT_STATUS) == ("robot_sim",)   # a real driver's identity too
     assert owners(keys.CAMERA_IMAGE) == owners(keys.CAMERA_TRUTH) == ("camera",)
     assert set(owners(keys.SERVO_GOAL)) == {"detect", "operator"}
     assert owners(keys.GOAL_IMAGE) == ("operator",)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common import keys
-from common.messages import KP_MEASURED, KP_PREDICTED, JointCommand, Keypoints, ServoStatus
+from common.messages import KP_MEASURED, KP_PREDICTED, JointCommand, Keypoints, RobotStatus, ServoStatus
 from common.service import Service, ServiceOptions
 from common.zenoh_session import ZenohSettings, free_port, loopback, open_session
 from services.servo.stage import ServoServiceSettings, ServoStage
@@ -69,6 +69,24 @@ def test_holds_on_predictions_only_and_resumes_when_measurements_return(servo_an
     assert st[5].phase != "hold" and st[5].reason == ""
     cmds = [JointCommand.decode(p) for _, p in tap.get(keys.SERVO_COMMAND)]
     assert np.allclose(cmds[3].qdot, 0.0) and np.allclose(cmds[4].qdot, 0.0)
+
+
+def test_holds_while_the_arm_s_driver_says_hold_and_resumes_when_it_is_ready(servo_and_tap) -> None:
+    """A driver reconnecting (hold) or faulted: zero commands, no data pair learnt; ready again: servo again."""
+    stage, service, tap = servo_and_tap
+    measured = np.full(len(HOME), KP_MEASURED)
+    stage.on_track(service, _track(1, measured))
+    stage.on_robot_status(RobotStatus(state="hold", reason="lost the link to the arm; reconnecting in 0.5 s"))
+    stage.on_track(service, _track(2, measured))
+    stage.on_robot_status(RobotStatus(state="fault", reason="recovery failed"))
+    stage.on_track(service, _track(3, measured))
+    stage.on_robot_status(RobotStatus(state="ready", reason="commanded zero"))
+    stage.on_track(service, _track(4, measured))
+    st = _statuses(tap, 4)
+    assert [s.phase == "hold" for s in st] == [False, True, True, False]
+    assert "driver says hold: lost the link" in st[1].reason and "driver says fault" in st[2].reason
+    cmds = [JointCommand.decode(p) for _, p in tap.get(keys.SERVO_COMMAND)]
+    assert np.allclose(cmds[1].qdot, 0.0) and np.allclose(cmds[2].qdot, 0.0)
 
 
 def test_a_stale_hold_answers_the_last_frame_seen(servo_and_tap) -> None:

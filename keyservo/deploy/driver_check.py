@@ -3,6 +3,8 @@
 The check joins the rig, commands small velocities on the profile's active joints over ``servo/command``
 and reads ``robot/state``. Each rule below is one row of the table, with the figure it measured:
 
+* ``robot/status`` says ``ready`` (the check waits up to ``ready_s`` for a driver that first moves its arm to
+  its start pose, and commands nothing before);
 * ``robot/state`` arrives at ``rate_hz`` (within ``rate_tol``), every message decodes, and it names
   every joint of the profile;
 * **follow**, one row per active joint: all active joints at once, at distinct speeds with alternating
@@ -39,7 +41,7 @@ import numpy as np
 import zenoh
 
 from common import keys
-from common.messages import JointCommand, JointState, MessageError
+from common.messages import JointCommand, JointState, MessageError, RobotStatus
 from common.profiles import Profile, get_profile
 from common.service import add_service_args, options_from_args
 from common.settings import ArgumentParser, add_settings_args, settings_from_namespace
@@ -76,6 +78,8 @@ class DriverCheckSettings:
     still_rad: float = _opt(2e-3, "a refused command moves no joint more than this, rad")
     command_hz: float = _opt(50.0, "rate of the check's commands")
     wait_s: float = _opt(10.0, "how long to wait for the first robot/state, s")
+    ready_s: float = _opt(120.0, "how long to wait for robot/status to say ready (a driver moving its arm to its "
+                                 "start pose), s")
 
     def __post_init__(self) -> None:
         prof = get_profile(self.profile)
@@ -84,7 +88,7 @@ class DriverCheckSettings:
         if self.qdot_max is None:
             self.qdot_max = prof.qdot_max
         positive = ("rate_hz", "rate_tol", "qdot_max", "speed", "tolerance", "settle_s", "move_s", "watchdog_s",
-                    "still_rad_s", "still_rad", "command_hz", "wait_s")
+                    "still_rad_s", "still_rad", "command_hz", "wait_s", "ready_s")
         for name in positive:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -150,6 +154,33 @@ class StateLog:
             return list(self._errors)
 
 
+class StatusLog:
+    """The newest ``robot/status`` (Zenoh's thread); :meth:`wait_ready` blocks until it says ready."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Condition()
+        self.status: RobotStatus | None = None
+        self.seen: list[str] = []
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            st = RobotStatus.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        with self._lock:
+            self.status = st
+            if not self.seen or self.seen[-1] != st.state:
+                self.seen.append(st.state)
+            self._lock.notify_all()
+
+    def wait_ready(self, timeout_s: float) -> RobotStatus | None:
+        """The first status that says ready (or moving) within ``timeout_s``; else the newest (None: none came)."""
+        with self._lock:
+            self._lock.wait_for(lambda: self.status is not None and self.status.state in ("ready", "moving"),
+                                timeout_s)
+            return self.status
+
+
 @dataclass
 class _Window:
     t0: float
@@ -165,16 +196,19 @@ class DriverCheck:
     rig: str = keys.DEFAULT_RIG
     profile: Profile = field(init=False)
     log: StateLog = field(init=False, default_factory=StateLog)
+    status: StatusLog = field(init=False, default_factory=StatusLog)
 
     def __post_init__(self) -> None:
         self.profile = get_profile(self.settings.profile)
         self._seq = 0
         self._sub = self.session.declare_subscriber(keys.key(self.rig, keys.ROBOT_STATE), self.log.on_sample)
+        self._status_sub = self.session.declare_subscriber(keys.key(self.rig, keys.ROBOT_STATUS),
+                                                           self.status.on_sample)
         self._pub = self.session.declare_publisher(keys.key(self.rig, keys.SERVO_COMMAND))
         self._index: list[int] = []
 
     def close(self) -> None:
-        for res in (self._sub, self._pub):
+        for res in (self._sub, self._status_sub, self._pub):
             res.undeclare()
 
     # ---- commands
@@ -226,11 +260,14 @@ class DriverCheck:
         if servos:
             raise DriverCheckError(f"a servo is running on rig {self.rig!r} (alive/servo): stop it first, "
                                    "the check commands the arm itself")
+        status_row = self._status_row(self.status.wait_ready(s.ready_s))
+        if not status_row.passed:
+            return [status_row]
         first = next(st.msg for st in self.log.snapshot() if st.msg is not None)
         names_row = self._names_row(first)
         missing = [j for j in self.profile.active if j not in first.names]
         if missing:
-            return [names_row]
+            return [status_row, names_row]
         self._index = [first.names.index(j) for j in self.profile.active]
         time.sleep(0.3)                      # the command route settles, and the rate window fills
         t_start = time.monotonic()
@@ -239,7 +276,15 @@ class DriverCheck:
         rows.append(self._watchdog_row(refused_after=False))
         rows.append(self._watchdog_row(refused_after=True))
         rows += self._refuse_rows()
-        return [self._rate_row(t_start), names_row, self._decode_row()] + rows
+        return [self._rate_row(t_start), names_row, self._decode_row(), status_row] + rows
+
+    def _status_row(self, status: RobotStatus | None) -> Row:
+        expected = f"ready within {self.settings.ready_s:g} s"
+        if status is None:
+            return Row("robot/status", False, f"none on {keys.key(self.rig, keys.ROBOT_STATUS)}", expected)
+        ok = status.state in ("ready", "moving")
+        return Row("robot/status", ok, f"{status.state}" + (f": {status.reason}" if status.reason else ""),
+                   expected)
 
     def _names_row(self, first: JointState) -> Row:
         names = list(first.names)

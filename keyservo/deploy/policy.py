@@ -27,7 +27,7 @@ PUTS: dict[str, tuple[str, ...]] = {
     "detect": (keys.DETECT_KEYPOINTS, keys.DETECT_GOAL, keys.SERVO_GOAL),
     "track": (keys.TRACK_KEYPOINTS,),
     "servo": (keys.SERVO_COMMAND, keys.SERVO_STATUS),
-    "robot_sim": (keys.ROBOT_STATE,),
+    "robot_sim": (keys.ROBOT_STATE, keys.ROBOT_STATUS),   # also the identity of a real arm's driver
     "recorder": (),
     OPERATOR: (keys.SERVO_GOAL, keys.GOAL_IMAGE),
 }

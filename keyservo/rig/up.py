@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -40,7 +41,7 @@ import zenoh
 
 from common import keys
 from common.inference import CHAIN_THREADS_HELP, check_runtime, check_threads
-from common.messages import ServoStatus
+from common.messages import RobotStatus, ServoStatus
 from common.profiles import get_profile
 from common.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_background, parse_camera_offset
 from common.settings import SettingsError
@@ -48,14 +49,16 @@ from common.zenoh_session import LocalNetwork, ZenohSettings, open_session
 from keyservo.deploy.secure import rig_folder
 from keyservo.rig.goal import Goal, GoalClient, image_goal, random_goals, resolve_goal
 from keyservo.rig.keep_awake import KeepAwake
-from keyservo.rig.pipeline import Pipeline
+from keyservo.rig.pipeline import Pipeline, PipelineError
 from keyservo.rig.router import HubRouter
 from services.detect.backends import BACKENDS
+from services.driver import KINDS as DRIVER_KINDS
 from services.servo.ibvs import ServoSettings
 from services.track.filters import FILTERS
 
 INPAINT_MODES = ("off", "on", "auto")
 HOLD_MARGIN_S = 0.05    # the recorder receives the same statuses a few ms apart from the launcher
+DRIVER_READY_S = 180.0  # a real arm's driver moves it to the start pose before it says ready
 PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.INPAINT_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOINTS,
                     keys.SERVO_COMMAND)
 
@@ -89,7 +92,8 @@ class UpSettings:
     secure_dir: str = ""          # the certificates (`keyservo secure init`); default <run dir>/secure; implies secure
     view: bool = False            # also serve the rig live to Foxglove (`keyservo view`) while it runs
     view_port: int = 8765         # the bridge's WebSocket port on 127.0.0.1 (0: any free port)
-    driver: str = ""              # a module run in robot_sim's place with its options (docs/hardware.md)
+    driver: str = ""              # robot_sim's place: a driver kind (franky) or a module run with robot_sim's options
+    driver_args: str = ""         # more options for the driver, one string: "--host 172.16.0.2" (docs/hardware.md)
     keep_awake: bool = False      # SCHED_IDLE spinners keep every CPU from halting while it runs (keep_awake.py)
 
     def __post_init__(self) -> None:
@@ -121,11 +125,21 @@ class UpSettings:
         ZenohSettings(listen=(self.listen,))  # validates the endpoint
         if not self.listen.rsplit(":", 1)[-1].isdigit():
             raise SettingsError(f"--listen {self.listen!r} needs a port, e.g. tcp/127.0.0.1:7447")
-        if self.driver and not _module_exists(self.driver):
-            raise SettingsError(f"--driver {self.driver!r}: no such Python module (give a dotted name, e.g. "
-                             "tests.drivers.laggy, importable from this folder)")
+        if self.driver and self.driver not in DRIVER_KINDS and not _module_exists(self.driver):
+            raise SettingsError(f"--driver {self.driver!r}: neither a driver kind ({', '.join(DRIVER_KINDS)}) nor a "
+                                "Python module (give a dotted name, e.g. tests.drivers.laggy, importable from this "
+                                "folder)")
+        try:
+            shlex.split(self.driver_args)
+        except ValueError as exc:
+            raise SettingsError(f"--driver-args {self.driver_args!r}: {exc}") from None
         if not 0 <= self.view_port <= 65535:
             raise SettingsError(f"--view-port {self.view_port}: choose 0..65535 (0 = any free port)")
+
+    @property
+    def driver_module(self) -> str | None:
+        """The module run in robot_sim's place: a kind's, the ``--driver`` module, or None for robot_sim."""
+        return DRIVER_KINDS.get(self.driver, self.driver) or None
 
     @property
     def markers(self) -> bool:
@@ -249,7 +263,7 @@ def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
     """Start robot_sim and the perception chain (inpaint, detect, track): what answers a goal frame."""
     prof = ["--profile", s.profile]
     runtime = (["--runtime", s.runtime] if s.runtime else []) + (["--threads", str(s.threads)] if s.threads else [])
-    pipe.start("robot_sim", prof, module=s.driver or None)
+    pipe.start("robot_sim", [*prof, *shlex.split(s.driver_args)], module=s.driver_module)
     inpainting = s.inpaint_mode != "off"
     if inpainting:
         pipe.start("inpaint", ["--policy", "always" if s.inpaint_mode == "on" else "auto", *runtime,
@@ -259,6 +273,38 @@ def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
                           *(["--model", _path_arg(s.detector_model)] if s.detector_model else [])])
     pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
     pipe.wait_ready(session, notice=None if s.quiet else _waiting)
+
+
+def wait_driver_ready(pipe: Pipeline, session: zenoh.Session, rig: str, timeout_s: float = DRIVER_READY_S,
+                      quiet: bool = False) -> RobotStatus:
+    """Block until the arm's driver says ready on robot/status: a real arm first moves to its start pose, and the
+    servo's first commands (its excitation) must move it. PipelineError if it does not within ``timeout_s``."""
+    ready = threading.Event()
+    newest: list[RobotStatus] = []
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            st = RobotStatus.decode(sample.payload.to_bytes())
+        except ValueError:
+            return
+        newest[:] = [st]
+        if st.state in ("ready", "moving"):
+            ready.set()
+
+    sub = session.declare_subscriber(keys.key(rig, keys.ROBOT_STATUS), on_status)
+    try:
+        deadline, told = time.monotonic() + timeout_s, quiet
+        while not ready.wait(0.5):
+            pipe.check_alive()
+            if not told and newest:
+                print(f"waiting for the arm's driver: {newest[0].state}, {newest[0].reason}", flush=True)
+                told = True
+            if time.monotonic() > deadline:
+                last = f"{newest[0].state}: {newest[0].reason}" if newest else "no robot/status"
+                raise PipelineError(f"the arm's driver is not ready after {timeout_s:.0f} s ({last})")
+        return newest[0]
+    finally:
+        sub.undeclare()
 
 
 def _waiting(missing: list[str]) -> None:
@@ -398,6 +444,7 @@ def _run_up(s: UpSettings) -> Path:
             session.declare_subscriber(keys.key(s.rig, stream),
                                        lambda smp, st=stream: progress.on_sample(st, smp.payload.to_bytes()))
         start_chain(pipe, session, s)
+        wait_driver_ready(pipe, session, s.rig, quiet=s.quiet)
         client = GoalClient(session, s.rig)
         goal = find_goal(client, s, picture)
         start_loop(pipe, session, s, mcap_path, run_metadata(s, goal))

@@ -154,6 +154,12 @@ class ArmSim:
         return self._ref.copy()
 
     @property
+    def joint_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """The range the position reference keeps to, per joint of ``profile.joints`` (the joint's range less
+        ``limit_margin``; copies)."""
+        return self._lo.copy(), self._hi.copy()
+
+    @property
     def sim_time(self) -> float:
         """Simulated seconds since the first advance() or command()."""
         return self._steps * self._dt

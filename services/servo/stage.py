@@ -7,7 +7,11 @@ rules"): it commands zero and reports phase ``hold``, with the reason on ``servo
 * the newest tracked keypoints are older than ``stale_s`` (the chain has stopped);
 * fewer than ``min_measured`` control keypoints were *measured* (track status ``measured``) in the last
   ``measured_within_s``; the default ⌈N/2⌉ is the fewest whose two rows each can see all N joints;
-* a control keypoint is not visible (the tracker lost it past its coast bound).
+* a control keypoint is not visible (the tracker lost it past its coast bound);
+* the arm's driver says ``hold`` or ``fault`` on ``robot/status`` (reconnecting, moving the arm to its start
+  pose, stopped after a fault): its arm does not follow commands, so nothing may be learnt from that time. The
+  hold's zero commands are valid commands, which a driver holding for the next valid one waits for; it then
+  says ``ready`` and the servo resumes (``robot/status`` is the driver's state, not the arm's joints).
 
 It resumes by itself on the first frame where none of these holds (Ĵ kept, a fresh data pair).
 
@@ -30,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common import keys
-from common.messages import KP_MEASURED, JointCommand, Keypoints, MessageError, ServoStatus
+from common.messages import KP_MEASURED, JointCommand, Keypoints, MessageError, RobotStatus, ServoStatus
 from common.profiles import Profile, get_profile
 from common.service import Service
 from services.servo.ibvs import AdaptiveIBVS, ServoSettings
@@ -83,6 +87,10 @@ class ServoStage:
         self._holding = False
         self._ibvs_reason = ""   # the control law's own hold (an unreachable goal), as last logged
         self._last_error_px = 0.0
+        self._driver: RobotStatus | None = None   # the arm driver's newest robot/status
+
+    def on_robot_status(self, st: RobotStatus) -> None:
+        self._driver = st
 
     def on_goal(self, service: Service, kp: Keypoints) -> None:
         if kp.kind != "goal":
@@ -103,6 +111,10 @@ class ServoStage:
         if len(kp.status) == len(self.profile.markers):
             self._measured_at[kp.status[list(self.profile.control)] == KP_MEASURED] = now
         if self.goal is None:
+            return
+        if self._driver is not None and self._driver.state in ("hold", "fault"):
+            self._hold(service, kp.seq, dict(kp.stamps),
+                       f"the arm's driver says {self._driver.state}: {self._driver.reason or 'no reason given'}")
             return
         fresh = int(np.sum(now - self._measured_at <= self.settings.measured_within_s))
         try:
@@ -166,4 +178,5 @@ class ServoStage:
     def run(self, service: Service) -> None:
         service.subscribe(keys.SERVO_GOAL, Keypoints, lambda kp: self.on_goal(service, kp))
         service.subscribe(keys.TRACK_KEYPOINTS, Keypoints, lambda kp: self.on_track(service, kp))
+        service.subscribe(keys.ROBOT_STATUS, RobotStatus, self.on_robot_status)
         service.run(tick=lambda: self.watch(service), period_s=1.0 / self.settings.watch_hz)
