@@ -363,6 +363,21 @@ class _Layout:
                            0.5 * s.height / math.tan(math.radians(fovy) / 2), s.width, s.height)
 
 
+MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
+
+
+def drawn_rgba(m: mujoco.MjModel, geoms: np.ndarray) -> np.ndarray:
+    """(len(geoms), 4) the colour each geom is drawn in: its material's where it has one and its own rgba is
+    MuJoCo's default (MuJoCo then draws the material's), else its own. A tint applied to ``geom_rgba``
+    starts from this, so an arm coloured by its materials keeps its colours (the tint's ``geom_rgba``
+    would otherwise override them with the default grey)."""
+    rgba = m.geom_rgba[geoms].copy()
+    mat = m.geom_matid[geoms]
+    use = (mat >= 0) & np.all(np.isclose(rgba, MUJOCO_DEFAULT_RGBA), axis=1)
+    rgba[use] = m.mat_rgba[mat[use]]
+    return rgba
+
+
 class SceneRandomizer(_Layout):
     """Draws random scenes for one :class:`sim.scene.Scene` and applies them in place.
 
@@ -375,7 +390,7 @@ class SceneRandomizer(_Layout):
         self.parts = {"room": room, "lights": lights, "camera": camera, "material": material}
         m = scene.model
         self.arm_geoms = np.array([g for g in range(m.ngeom) if m.geom_group[g] == ARM_VISUAL_GROUP], np.intp)
-        self.arm_rgba0 = m.geom_rgba[self.arm_geoms].copy()
+        self.arm_rgba0 = drawn_rgba(m, self.arm_geoms)
         m.geom_castshadow[m.geom_group == MARKER_GROUP] = 0   # a plate's shadow would outlive it in the clean twin
 
     # ---- drawing

@@ -14,9 +14,11 @@ import pytest
 from common.profiles import ProfileError, get_profile
 
 # Four hinges (a yaw, then three pitches about parallel axes), two slide fingers, an actuator on a finger (which
-# the scene must drop with the finger's joint), box visuals in group 1 over capsule collision geoms in group 3.
+# the scene must drop with the finger's joint), box visuals in group 1 over capsule collision geoms in group 3;
+# the links' colour comes from a material (as in many arms' models), the rest from each geom's rgba.
 TINY = """<mujoco model="tiny">
   <compiler angle="radian"/>
+  <asset><material name="paint" rgba=".9 .6 .2 1"/></asset>
   <worldbody>
     <body name="base">
       <geom type="cylinder" size="0.06 0.03" pos="0 0 0.03" rgba=".3 .3 .3 1"/>
@@ -26,12 +28,12 @@ TINY = """<mujoco model="tiny">
         <body name="upper" pos="0 0 0.06">
           <joint name="lift" axis="0 1 0" range="-1.5 1.5"/>
           <geom type="box" size="0.03 0.035 0.12" pos="0 0 0.12" contype="0" conaffinity="0" group="1"
-                rgba=".9 .6 .2 1"/>
+                material="paint"/>
           <geom type="capsule" size="0.025" fromto="0 0 0.03 0 0 0.21" group="3"/>
           <body name="fore" pos="0 0 0.24">
             <joint name="elbow" axis="0 1 0" range="-2.2 2.2"/>
             <geom type="box" size="0.025 0.03 0.1" pos="0 0 0.1" contype="0" conaffinity="0" group="1"
-                  rgba=".9 .6 .2 1"/>
+                  material="paint"/>
             <geom type="capsule" size="0.02" fromto="0 0 0.03 0 0 0.17" group="3"/>
             <body name="hand" pos="0 0 0.2">
               <joint name="wrist" axis="0 1 0" range="-2 2"/>
@@ -239,3 +241,26 @@ def test_rig_file_names_its_model_relative_only_from_inside_its_folder(tmp_path:
     outside = str(tmp_path / "site-packages" / "arm.xml")
     assert mjcf_entry(outside, rig) == outside                                     # never ../../..
     assert mjcf_entry("pkg:robosuite/models/arm.xml", rig) == "pkg:robosuite/models/arm.xml"
+
+
+def test_material_jitter_keeps_the_colours_an_arm_gets_from_its_materials(planar_rig: Path) -> None:
+    """The tint starts from the colour each geom is drawn in: a link coloured by its material stays that colour
+    (tinting MuJoCo's default geom rgba would draw it grey, and a detector trained on those frames misses the
+    arm as it really looks)."""
+    from sim.scene import Scene, SceneSettings
+
+    p = get_profile(str(planar_rig))
+    frames = []
+    for jitter in (False, True):
+        with Scene(SceneSettings(profile=str(planar_rig), markers=False, background="room",
+                                 material_jitter=jitter)) as scene:
+            scene.randomize(np.random.default_rng(4))
+            scene.set_q(p.home)
+            frames.append(scene.render())
+    plain, tinted = frames
+    arm = np.abs(plain.astype(int) - tinted.astype(int)).max(axis=2) > 0       # only the arm's look may change
+    assert arm.mean() < 0.2
+    links = (plain[..., 2] > 120) & (plain[..., 0] < 90)                       # the orange links (BGR)
+    assert links.sum() > 200
+    b, g, r = (tinted[links].astype(float).mean(0))
+    assert r > 1.5 * b and g > 1.2 * b, (b, g, r)                              # still orange, not grey
