@@ -174,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         return handler(argv[1:]) or 0
     except SettingsError as exc:   # a command that let one through: still one line, status 2
         refuse(f"keyservo {argv[0]}", exc)
+    except BrokenPipeError:        # the reader left (`keyservo inspect … | head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # so the exit's flush cannot fail again
+        return 141                 # 128 + SIGPIPE
 
 
 if __name__ == "__main__":
