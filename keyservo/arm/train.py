@@ -296,6 +296,14 @@ def _minutes(seconds: float) -> str:
     return f"{seconds / 60:.1f} min"
 
 
+STAGES = ("datagen", "train", "eval")
+
+
+def total_s(stages: dict[str, Any]) -> float:
+    """The run's wall time: its stages' (every sitting counted)."""
+    return sum(stages[k]["wall_s"] for k in STAGES)
+
+
 def write_card(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], command: str) -> Path:
     """``M/NAME/detector.md``: the command, the stages and their wall times, the data, the training, the accuracy."""
     from keyservo.training import card
@@ -307,7 +315,7 @@ def write_card(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], command
     meta = card.read_meta(layout.data)
     rows = ev["rows"]
     ok = acceptance(rows)
-    total = sum(st[k]["wall_s"] for k in ("datagen", "train", "eval"))
+    total = total_s(st)
     lines = [
         f"# Keypoint detector: {layout.rig.name}",
         "",
@@ -383,9 +391,9 @@ def summary_table(layout: Layout, rec: dict[str, Any]) -> str:
     ok = acceptance(rows)
     out = [f"{PROG}: {layout.rig.name} -> {layout.weights}", "",
            f"{'stage':<8} {'wall':>9}"]
-    for k in ("datagen", "train", "eval"):
+    for k in STAGES:
         out.append(f"{k:<8} {_minutes(st[k]['wall_s']):>9}")
-    out.append(f"{'total':<8} {_minutes(sum(st[k]['wall_s'] for k in ('datagen', 'train', 'eval'))):>9}")
+    out.append(f"{'total':<8} {_minutes(total_s(st)):>9}")
     out += ["", f"{'background':<10} {'within5 %':>9} {'mean px':>8} {'max px':>7} {'detect %':>8}  acceptance"]
     for bg, r in rows.items():
         limit = ACCEPTANCE[bg]
@@ -455,8 +463,8 @@ def record_figure(rec: dict[str, Any], rig: str, path: str) -> None:
 
     st, rows = rec["stages"], rec["stages"]["eval"]["rows"]
     ok = acceptance(rows)
-    total = sum(st[k]["wall_s"] for k in ("datagen", "train", "eval"))
-    cells: dict[str, Any] = {"rig": rig, **{k: _minutes(st[k]["wall_s"]) for k in ("datagen", "train", "eval")},
+    total = total_s(st)
+    cells: dict[str, Any] = {"rig": rig, **{k: _minutes(st[k]["wall_s"]) for k in STAGES},
                              "total": _minutes(total)}
     for bg in BACKGROUNDS:
         r = rows[bg]
