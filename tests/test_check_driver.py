@@ -7,11 +7,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 
 from common.profiles import get_profile
-from keyservo.deploy.driver_check import Row, format_table
+from keyservo.deploy.driver_check import DriverCheck, DriverCheckSettings, Row, format_table
 from keyservo.rig.pipeline import child_env, query_stats
 
 PROFILES = ("planar3", "panda-2j3kp", "panda-3j5kp", "panda-4j6kp")
@@ -112,3 +113,46 @@ def test_no_driver_and_bad_arguments_get_one_line(rig_net) -> None:
     out = subprocess.run([sys.executable, "-m", "keyservo.cli", "check"], env=child_env(), capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 2 and "driver" in out.stderr and out.stderr.count("\n") == 1, out.stderr
+
+
+def test_a_late_arm_is_measured_from_when_it_moves(rig_net) -> None:
+    """An arm that starts 0.2 s after each command (the laggy arm's latency, or a loaded machine's late route)
+    follows at the commanded speeds: the follow rows fit from when it moved and pass, and the responds row
+    quotes the delay. (Its watchdog rows fail: it also stops 0.2 s late.)"""
+    out, report = _run_against(rig_net, "tests.drivers.laggy", "panda-3j5kp", "--latency-s", "0.2")
+    rows = {r["check"]: r for r in report["rows"]}
+    follow = {k: r for k, r in rows.items() if k.startswith("follow ") or k in ("responds", "clip above the limit")}
+    assert all(r["passed"] for r in follow.values()), follow
+    slowest = float(rows["responds"]["measured"].split("..")[1].split()[0])
+    assert slowest >= 200, rows["responds"]
+
+
+def test_an_arm_that_does_not_move_fails_the_responds_row(rig_net) -> None:
+    out, report = _run_against(rig_net, "tests.drivers.laggy", "planar3", "--latency-s", "0.9")
+    failed = _failed(report)
+    assert out.returncode == 1 and failed["responds"].endswith("no motion within 0.5 s"), failed
+    assert all("no motion" in failed[f"follow {j}"] for j in get_profile("planar3").active), failed
+
+
+def test_a_motion_in_which_the_check_paused_is_run_again(rig_net) -> None:
+    """A 0.35 s pause of the check's own commands inside a follow motion lets the driver's watchdog stop the arm:
+    that motion measured the check's machine, so it is undone and run again, and every row still passes."""
+    session, pipe, network = rig_net
+    pipe.start("robot_sim", ["--profile", "planar3"])
+    pipe.wait_ready(session)
+    check = DriverCheck(session, DriverCheckSettings(profile="planar3"))
+    put, calls = check._put, []
+
+    def pausing_put(names, qdot):                 # fault injection: the check's machine stalls once
+        calls.append(1)
+        if len(calls) == 10:
+            time.sleep(0.35)
+        return put(names, qdot)
+
+    check._put = pausing_put
+    try:
+        rows = {r.check: r for r in check.run()}
+    finally:
+        check.close()
+    assert all(r.passed for r in rows.values()), [r for r in rows.values() if not r.passed]
+    assert "1 motions run again" in rows["responds"].measured, rows["responds"]

@@ -7,10 +7,12 @@ and reads ``robot/state``. Each rule below is one row of the table, with the fig
   its start pose, and commands nothing before);
 * ``robot/state`` arrives at ``rate_hz`` (within ``rate_tol``), every message decodes, and it names
   every joint of the profile;
+* **responds**: from rest, some active joint has moved more than ``still_rad`` within ``respond_s`` of the
+  first command of every motion (the row quotes the slowest);
 * **follow**, one row per active joint: all active joints at once, at distinct speeds with alternating
   signs, named in reverse chain order (so a driver that maps by position, not by name, fails), then
-  the reverse; the velocity fitted to ``q`` after ``settle_s`` has the commanded sign and is within
-  ``tolerance`` (relative) of it;
+  the reverse; the velocity fitted to ``q`` from ``settle_s`` after the arm began to move has the commanded
+  sign and is within ``tolerance`` (relative) of it;
 * **clip**: twice the velocity limit (``qdot_max``, the profile's unless given) moves each joint at the
   limit (within ``tolerance``), not faster;
 * **watchdog**: after the last command every active joint's reported ``qdot`` is at most ``still_rad_s``
@@ -22,7 +24,11 @@ and reads ``robot/state``. Each rule below is one row of the table, with the fig
   keeps coming.
 
 Times are the driver's ``robot`` stamp, put on the checker's clock by the smallest delay seen (so a
-descheduled checker does not delay them), else the time the state arrived. The check moves the arm (at
+descheduled checker does not delay them), else the time the state arrived. Each motion runs for its length
+after the arm began to move, so a late start (a loaded machine, a slow route) does not read as a slow arm;
+a motion during which the check's own commands paused for more than ``STALL_S`` (long enough for the
+driver's watchdog to stop the arm) measured the check's machine, not the driver, and is undone and run
+again, up to ``TRIES`` times. The check moves the arm (at
 most about 0.2 rad per joint at the default limit of 0.5 rad/s) and ends near where it started: every
 motion is followed by its reverse. It refuses to run while a servo is alive on the rig.
 """
@@ -59,6 +65,12 @@ class DriverCheckError(RuntimeError):
     """The check cannot run: no driver answers, or another process commands the arm."""
 
 
+STALL_S = 0.1      # a longer pause between the check's own commands voids the motion it fell in
+TRIES = 3          # runs of a motion whose check paused, before its figures stand as measured
+REST_STATES = 3    # states in a row with every active joint still: the arm is at rest
+REST_WAIT_S = 2.0  # the longest wait for rest after a zero command, s
+
+
 def _opt(default, text: str):
     return field(default=default, metadata={"help": text})
 
@@ -71,8 +83,9 @@ class DriverCheckSettings:
     qdot_max: float | None = _opt(None, "the driver's velocity limit, rad/s (default: the profile's)")
     speed: float = _opt(0.1, "rad/s, the slowest follow velocity (at most half the limit)")
     tolerance: float = _opt(0.15, "relative tolerance on followed and clipped velocities")
-    settle_s: float = _opt(0.15, "skipped at the start of each motion before the velocity fit")
-    move_s: float = _opt(0.4, "duration of each follow motion, s")
+    settle_s: float = _opt(0.15, "skipped after the arm began to move, before the velocity fit")
+    move_s: float = _opt(0.4, "duration of each follow motion after the arm began to move, s")
+    respond_s: float = _opt(0.5, "the arm begins to move within this long of a motion's first command, s")
     watchdog_s: float = _opt(0.3, "zero velocity at most this long after the last command, s")
     still_rad_s: float = _opt(0.01, "|qdot| at or below this counts as zero, rad/s")
     still_rad: float = _opt(2e-3, "a refused command moves no joint more than this, rad")
@@ -87,7 +100,8 @@ class DriverCheckSettings:
             self.rate_hz = _robot_sim_state_hz()
         if self.qdot_max is None:
             self.qdot_max = prof.qdot_max
-        positive = ("rate_hz", "rate_tol", "qdot_max", "speed", "tolerance", "settle_s", "move_s", "watchdog_s",
+        positive = ("rate_hz", "rate_tol", "qdot_max", "speed", "tolerance", "settle_s", "move_s", "respond_s",
+                "watchdog_s",
                     "still_rad_s", "still_rad", "command_hz", "wait_s", "ready_s")
         for name in positive:
             v = getattr(self, name)
@@ -133,6 +147,11 @@ class StateLog:
         with self._lock:
             self._states.append(_State(recv, recv, None if stamp is None else stamp / 1e9, msg))
             self._lock.notify_all()
+
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        """Block until ``predicate(states)`` holds for the states so far (as they arrived), or ``timeout_s``."""
+        with self._lock:
+            return self._lock.wait_for(lambda: predicate(self._states), timeout_s)
 
     def wait_first(self, timeout_s: float) -> bool:
         with self._lock:
@@ -183,8 +202,11 @@ class StatusLog:
 
 @dataclass
 class _Window:
-    t0: float
-    t1: float
+    t0: float                   # the first command's put (checker-monotonic s)
+    t1: float                   # the last command's put
+    onset: float | None = None  # the first state with an active joint moved more than still_rad (None: none)
+    stall: float = 0.0          # the longest pause between the check's own puts, s
+    tries: int = 1
 
 
 @dataclass
@@ -223,28 +245,70 @@ class DriverCheck:
         """Send one command at ``command_hz`` for ``seconds``; the window from the first to the last put."""
         period = 1.0 / self.settings.command_hz
         t0 = t_last = self._put(names, qdot)
+        stall = 0.0
         while (t_next := t_last + period) < t0 + seconds:
             time.sleep(max(0.0, t_next - time.monotonic()))
-            t_last = self._put(names, qdot)
-        return _Window(t0, t_last)
+            t_prev, t_last = t_last, self._put(names, qdot)
+            stall = max(stall, t_last - t_prev)
+        return _Window(t0, t_last, stall=stall)
 
-    def _stop(self, seconds: float = 0.15) -> None:
-        """Command zero (a driver without a watchdog needs it) and let the arm come to rest."""
-        self._stream(list(self.profile.active), np.zeros(len(self.profile.active)), 0.05)
-        time.sleep(seconds)
+    def _motion(self, names: list[str], qdot, seconds: float) -> _Window:
+        """From rest: command ``qdot`` until the arm has moved for ``seconds`` (or for ``respond_s`` with no
+        motion); a try in which the check paused for more than STALL_S is undone and run again."""
+        for attempt in range(1, TRIES + 1):
+            win = self._motion_once(names, qdot, seconds)
+            win.tries = attempt
+            if win.stall <= STALL_S or attempt == TRIES:
+                return win
+            self._stop()
+            self._stream(names, -np.asarray(qdot, float), win.t1 - win.t0)
+            self._stop()
+        raise AssertionError("unreachable")
+
+    def _motion_once(self, names: list[str], qdot, seconds: float) -> _Window:
+        s = self.settings
+        period = 1.0 / s.command_hz
+        q0 = self._q_before(time.monotonic())
+        t0 = t_last = self._put(names, qdot)
+        onset, stall = None, 0.0
+        while True:
+            if onset is None and q0 is not None:
+                onset = self._moved_at(t0, q0)
+            end = t0 + s.respond_s if onset is None else onset + seconds
+            if (t_next := t_last + period) >= end:
+                return _Window(t0, t_last, onset, stall)
+            time.sleep(max(0.0, t_next - time.monotonic()))
+            t_prev, t_last = t_last, self._put(names, qdot)
+            stall = max(stall, t_last - t_prev)
+
+    def _stop(self) -> None:
+        """Command zero (a driver without a watchdog needs it) and wait, up to ``REST_WAIT_S``, until the arm
+        is at rest: ``REST_STATES`` states in a row with every active joint's |qdot| at most ``still_rad_s``."""
+        t_zero = self._stream(list(self.profile.active), np.zeros(len(self.profile.active)), 0.05).t1
+        self.log.wait_for(lambda states: _at_rest(states, t_zero, self._index, self.settings.still_rad_s),
+                          REST_WAIT_S)
 
     # ---- readings
     def _states(self, t0: float, t1: float) -> list[_State]:
         return [s for s in self.log.snapshot() if t0 <= s.t <= t1 and s.msg is not None]
 
     def _velocity(self, win: _Window) -> np.ndarray | None:
-        """Active-joint velocities fitted to q over the window less its first ``settle_s``."""
-        got = self._states(win.t0 + self.settings.settle_s, win.t1)
+        """Active-joint velocities fitted to q from ``settle_s`` after the onset to the last command."""
+        if win.onset is None:
+            return None
+        got = self._states(win.onset + self.settings.settle_s, win.t1)
         if len(got) < 3:
             return None
         t = np.array([s.t for s in got])
         q = np.array([s.msg.q[self._index] for s in got])
         return np.polyfit(t - t[0], q, 1)[0]
+
+    def _moved_at(self, t0: float, q0: np.ndarray) -> float | None:
+        """The time of the first state after ``t0`` with an active joint more than ``still_rad`` from ``q0``."""
+        for st in self._states(t0, math.inf):
+            if np.abs(st.msg.q[self._index] - q0).max() > self.settings.still_rad:
+                return st.t
+        return None
 
     def _q_before(self, t: float) -> np.ndarray | None:
         got = [s for s in self.log.snapshot() if s.t <= t and s.msg is not None]
@@ -271,8 +335,10 @@ class DriverCheck:
         self._index = [first.names.index(j) for j in self.profile.active]
         time.sleep(0.3)                      # the command route settles, and the rate window fills
         t_start = time.monotonic()
+        self._motions: list[_Window] = []
         rows = self._follow_rows()
         rows.append(self._clip_row())
+        rows.insert(0, self._respond_row())
         rows.append(self._watchdog_row(refused_after=False))
         rows.append(self._watchdog_row(refused_after=True))
         rows += self._refuse_rows()
@@ -323,17 +389,20 @@ class DriverCheck:
         s, active = self.settings, list(self.profile.active)
         v = self._follow_speeds()
         names, order = active[::-1], v[::-1]         # by name, not by position
-        measured = []
+        windows = []
         for sign in (1.0, -1.0):
-            measured.append(self._velocity(self._stream(names, sign * order, s.move_s)))
-        self._stop()
+            windows.append(self._motion(names, sign * order, s.move_s))
+            self._stop()
+        self._motions += windows
+        measured = [self._velocity(win) for win in windows]
         rows = []
         for k, joint in enumerate(active):
             want = (v[k], -v[k])
             got = [None if m is None else float(m[k]) for m in measured]
             ok = all(g is not None and np.sign(g) == np.sign(w) and abs(g - w) <= s.tolerance * abs(w)
                      for g, w in zip(got, want))
-            text = ", ".join(f"{w:+.3f}→" + ("no states" if g is None else f"{g:+.3f}") for g, w in zip(got, want))
+            text = ", ".join(f"{w:+.3f}→" + (_missing(win) if g is None else f"{g:+.3f}")
+                             for g, w, win in zip(got, want, windows))
             rows.append(Row(f"follow {joint}", ok, text + " rad/s", f"same sign, within {s.tolerance:.0%}"))
         return rows
 
@@ -341,22 +410,41 @@ class DriverCheck:
         s, active = self.settings, list(self.profile.active)
         n = len(active)
         over = 2.0 * s.qdot_max * np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
-        measured = [self._velocity(self._stream(active, sign * over, 0.2 + s.settle_s)) for sign in (1.0, -1.0)]
-        self._stop()
+        windows = []
+        for sign in (1.0, -1.0):
+            windows.append(self._motion(active, sign * over, 0.2 + s.settle_s))
+            self._stop()
+        self._motions += windows
+        measured = [self._velocity(win) for win in windows]
         expected = f"|v| = {s.qdot_max:g} rad/s within {s.tolerance:.0%} (the limit)"
         if any(m is None for m in measured):
-            return Row("clip above the limit", False, "no states while commanded", expected)
+            missing = next(win for win, m in zip(windows, measured) if m is None)
+            return Row("clip above the limit", False, f"{_missing(missing)} while commanded", expected)
         speeds = np.abs(np.concatenate(measured))
         ok = bool(np.all(np.abs(speeds - s.qdot_max) <= s.tolerance * s.qdot_max))
         return Row("clip above the limit", ok, f"±{2 * s.qdot_max:g} asked: {speeds.min():.3f}..{speeds.max():.3f} "
                    "rad/s", expected)
+
+    def _respond_row(self) -> Row:
+        s = self.settings
+        expected = f"moves within {s.respond_s:g} s of a motion's first command"
+        late = [w for w in self._motions if w.onset is None]
+        if late:
+            return Row("responds", False, f"{len(late)} of {len(self._motions)} motions: no motion within "
+                       f"{s.respond_s:g} s", expected)
+        delays = [w.onset - w.t0 for w in self._motions]
+        text = f"moved {min(delays) * 1e3:.0f}..{max(delays) * 1e3:.0f} ms after the first command"
+        rerun = [w for w in self._motions if w.tries > 1]
+        if rerun:
+            text += f" ({len(rerun)} motions run again: the check itself paused)"
+        return Row("responds", True, text, expected)
 
     def _watchdog_row(self, *, refused_after: bool) -> Row:
         s, active = self.settings, list(self.profile.active)
         check = "watchdog, refused commands after" if refused_after else "watchdog"
         v = self._follow_speeds()
         observe = s.watchdog_s + 0.3
-        last = self._stream(active, v, 0.1 + s.settle_s).t1
+        last = self._motion(active, v, 0.1 + s.settle_s).t1
         if refused_after:
             nan = np.full(len(active), np.nan)
             end = self._stream(active, nan, observe).t1
@@ -365,7 +453,7 @@ class DriverCheck:
             end = time.monotonic()
         self._stop()
         # Undo the motion, so that the arm ends where it started.
-        self._stream(active, -v, 0.1 + s.settle_s)
+        self._motion(active, -v, 0.1 + s.settle_s)
         self._stop()
         expected = f"|qdot| ≤ {s.still_rad_s:g} rad/s within {s.watchdog_s:g} s of the last command"
         after = self._states(last, end)
@@ -398,7 +486,7 @@ class DriverCheck:
             win = self._stream(names, qdot, 0.25)
             time.sleep(0.1)
             end = time.monotonic()
-            self._stop(0.1)
+            self._stop()
             got = self._states(win.t0, end)
             period = 1.0 / s.rate_hz
             if q0 is None or len(got) < 0.5 * (end - win.t0) / period:
@@ -407,6 +495,17 @@ class DriverCheck:
             moved = float(max(np.abs(st.msg.q[self._index] - q0).max() for st in got))
             rows.append(Row(check, moved <= s.still_rad, f"moved {moved:.4f} rad", expected))
         return rows
+
+
+def _at_rest(states: list[_State], after: float, index: list[int], still: float) -> bool:
+    """The last REST_STATES states arrived after ``after`` and show every joint of ``index`` still."""
+    tail = states[-REST_STATES:]
+    return (len(tail) == REST_STATES and tail[0].recv > after and
+            all(st.msg is not None and np.abs(st.msg.qdot[index]).max() <= still for st in tail))
+
+
+def _missing(win: _Window) -> str:
+    return "no motion" if win.onset is None else "no states"
 
 
 def format_table(rows: list[Row], title: str) -> str:
