@@ -157,9 +157,10 @@ def test_an_occlusion_trained_detector_is_the_rigs_occlusion_model_too(trained, 
     from keyservo.rig.up import UpSettings
 
     layout = arm_train.Layout(find_rig(str(myarm)), trained[0].parent)
-    assert layout.folder == trained[0] and arm_train.DEFAULT_CONFIG == "room-lean-occ"
+    assert layout.folder == trained[0] and arm_train.occlusion_trained(arm_train.DEFAULT_CONFIG)
     try:
         arm_train.link_occlusion_model(layout, arm_train.ArmTrainSettings(rig=str(myarm)))
+        assert arm_train.occlusion_trained("room-lean-occ")                      # 2D overlays alone count too
         assert layout.occluded.is_symlink() and layout.occluded.read_bytes() == layout.weights.read_bytes()
         up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
         assert up.occlusion_model is not None and up.occlusion_model.samefile(layout.weights)
@@ -184,3 +185,16 @@ def test_results_records_the_run_as_a_figure_row(trained, tmp_path):
     for bg, ev in rec["stages"]["eval"]["rows"].items():
         score = "no detection" if ev["mean_px"] is None else f"{ev['within5_pct']:.1f} % / {ev['mean_px']:.2f} px"
         assert row.cells[bg] == score + ("" if rec["acceptance"][bg] else " (not met)")
+
+
+def test_a_recipe_that_reads_twins_gets_them_from_its_datagen(myarm):
+    """The default recipe reads 3D-occluded twins, so its datagen renders them (all 3D: the trainer draws the 2D
+    overlays itself) and says so in the recorded command; a recipe without twins renders none."""
+    layout = arm_train.Layout(find_rig(str(myarm)), myarm.parent)
+    twins = arm_train.ArmTrainSettings(rig=str(myarm))
+    assert twins.recipe()["occlusion"] == "on" and twins.recipe()["render3d_share"] == 1.0
+    assert "--occlusion on --render3d-share 1" in arm_train.datagen_command(layout, twins)
+    assert arm_train.datagen_settings(layout, twins).occlusion == "on"
+    plain = arm_train.ArmTrainSettings(rig=str(myarm), config="room-lean-occ")
+    assert "occlusion" not in plain.recipe() and "--occlusion" not in arm_train.datagen_command(layout, plain)
+    assert arm_train.datagen_settings(layout, plain).occlusion == "off"

@@ -393,10 +393,32 @@ def test_occlusion_resume_skips_and_redoes_frames_byte_identically(occ_set, tmp_
         run_datagen(_settings(out, **OCC, render3d_share=0.9))   # other occlusion settings: a new --out
 
 
+def test_occlusion_with_markers_occludes_the_clean_twin(tmp_path):
+    """With markers on, raw/ and clean/ show no occluder and occluded/ is clean/ with the occluders: the ArUco
+    labels (from raw/) hold for it, the hidden keypoints' included."""
+    out = tmp_path / "dg"
+    run_datagen(_settings(out, frames=4, occlusion="on", render3d_share=1.0))
+    plain = tmp_path / "plain"
+    run_datagen(_settings(plain, frames=4))
+    assert {"raw", "clean", "masks", "occluded", "occluder_masks"} <= {p.name for p in out.iterdir()}
+    for i in range(4):
+        stem = f"{i:06d}.png"
+        for d in ("raw", "clean"):                                             # no pool occluder leaks in
+            np.testing.assert_array_equal(cv2.imread(str(out / d / stem)), cv2.imread(str(plain / d / stem)))
+        clean, occ = (cv2.imread(str(out / d / stem)) for d in ("clean", "occluded"))
+        mask = cv2.imread(str(out / "occluder_masks" / stem), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(mask == 255, (occ != clean).any(axis=2))
+        assert mask.any()
+    labels = _labels(out)
+    assert all(lab["occlusion"] == "render3d" for lab in labels.values()), labels
+    plain_labels = _labels(plain)
+    for k, lab in labels.items():
+        assert lab["keypoints"] == plain_labels[k]["keypoints"]               # the labels of the clean twin
+
+
 @pytest.mark.parametrize("argv, words", [
-    (["--occlusion", "on", "--markers", "on"], "--markers off"),
-    (["--occlusion", "on"], "--markers off"),                  # markers are on by default
     (["--occlusion", "on", "--markers", "off", "--occluder", "small"], "--occluder none"),
+    (["--occlusion", "on", "--occluder", "moving"], "--occluder none"),     # markers on (the default)
     (["--occlusion", "maybe", "--markers", "off"], "choose on or off"),
     (["--markers", "off", "--occlusion", "on", "--render3d-share", "1.5"], "--render3d-share"),
     (["--markers", "off", "--background", "white"], "--background"),

@@ -327,3 +327,34 @@ def test_occlusion_augmentation_covers_keypoints_and_keeps_labels():
     c, _ = augment(images, xy, known, dataclasses.replace(base, occlude_p=0.0), (128, 128), np.random.default_rng(3))
     np.testing.assert_array_equal(a, c)
     assert RECIPES["room-lean-occ"].occlude_p > 0 and RECIPES["room-lean"].occlude_p == 0
+
+
+def test_occluded_twins_are_read_with_the_frames_and_replace_them_at_occluded_p(mini_data, tmp_path):
+    """A recipe with occluded_p reads each frame's 3D-occluded twin (occluded/) beside it, and augment then
+    takes the twin with that chance, labels kept and no 2D overlay on top; a dataset without occluded/ is a
+    one-line error naming the datagen option."""
+    with pytest.raises(TrainError, match="--occlusion on") as e:
+        load_training_set(mini_data, "images", "truth", 64, occluded=True)
+    assert "\n" not in str(e.value)
+    data = tmp_path / "twins"
+    shutil.copytree(mini_data, data)
+    (data / "occluded").mkdir()
+    for p in sorted((data / "images").glob("*.png")):
+        twin = cv2.imread(str(p))
+        twin[100:300, 100:300] = (0, 200, 0)                         # a green "occluder"
+        cv2.imwrite(str(data / "occluded" / p.name), twin)
+    ts = load_training_set(data, "images", "truth", 64, occluded=True)
+    assert ts.occluded.shape == ts.images.shape and (ts.occluded != ts.images).any(axis=(1, 2, 3)).all()
+    assert load_training_set(data, "images", "truth", 64).occluded is None
+    base = dataclasses.replace(RECIPES["default"], input_size=64, shift_p=0.0, blur_p=0.0, noise=0.0, gain=0.0,
+                               contrast=0.0, bias=0.0, channel_gain=0.0, jpeg_p=0.0, occlude_p=1.0)
+    always = dataclasses.replace(base, occluded_p=1.0)
+    out, labels = augment(ts.images, ts.xy, ts.known, always, ts.image_wh, np.random.default_rng(0),
+                          occluded=ts.occluded)
+    np.testing.assert_allclose(out, ts.occluded.astype(np.float32) / 255.0, atol=1e-6)   # the twin, untouched
+    np.testing.assert_array_equal(labels, ts.xy)
+    half, _ = augment(ts.images, ts.xy, ts.known, dataclasses.replace(base, occluded_p=0.5), ts.image_wh,
+                      np.random.default_rng(0), occluded=ts.occluded)
+    twin = np.isclose(half, ts.occluded / 255.0, atol=1e-6).all(axis=(1, 2, 3))
+    assert 0 < twin.sum() < len(twin)                                # some frames from their twin, some not
+    assert RECIPES["room-lean-occ3d"].occluded_p > 0 and RECIPES["room-lean-occ"].occluded_p == 0

@@ -44,7 +44,7 @@ RECORD = "arm_train.json"
 RECORD_FORMAT = "keyservo.ArmTrain/1"
 # the default recipe: sized so that the whole run fits 45 minutes on two quiet cores (docs/arm-train.md)
 DEFAULT_FRAMES = 3000
-DEFAULT_CONFIG = "room-lean-occ"
+DEFAULT_CONFIG = "room-lean-occ3d"
 DEFAULT_EPOCHS = 16
 DEFAULT_SEED = 31
 BACKGROUNDS = ("black", "clutter", "room")
@@ -52,6 +52,16 @@ BACKGROUNDS = ("black", "clutter", "room")
 ACCEPTANCE = {"black": (99.0, 1.5), "clutter": (99.0, 2.5), "room": (99.0, 2.5)}
 DATAGEN_OPTIONS = {"markers": "on", "removal": "none", "background": "room", "camera_jitter": "on",
                    "light_jitter": "on", "material_jitter": "on"}
+# a recipe that reads 3D-occluded twins gets them from the datagen (every twin rendered in 3D: the trainer
+# draws its own 2D overlays)
+TWIN_OPTIONS = {"occlusion": "on", "render3d_share": 1.0}
+
+
+def datagen_options(config: str) -> dict[str, Any]:
+    """The datagen options of the ``config`` recipe's data."""
+    from keyservo.training.detector import RECIPES
+
+    return {**DATAGEN_OPTIONS, **(TWIN_OPTIONS if RECIPES[config].occluded_p > 0 else {})}
 
 
 class ArmTrainError(SettingsError):
@@ -85,7 +95,7 @@ class ArmTrainSettings:
     def recipe(self) -> dict[str, Any]:
         """What fixes the data and the weights; an earlier run in the same folder must have the same."""
         return {"frames": self.frames, "config": self.config, "epochs": self.epochs, "seed": self.seed,
-                **DATAGEN_OPTIONS}
+                **datagen_options(self.config)}
 
 
 @dataclass(frozen=True)
@@ -171,13 +181,14 @@ def datagen_settings(layout: Layout, s: ArmTrainSettings) -> Any:
     from keyservo.data.datagen import DatagenSettings
 
     return DatagenSettings(profile=layout.rig.ref, frames=s.frames, seed=s.seed, out=str(layout.data),
-                           quiet=not s.progress, **DATAGEN_OPTIONS)
+                           quiet=not s.progress, **datagen_options(s.config))
 
 
 def datagen_command(layout: Layout, s: ArmTrainSettings) -> str:
     """The ``keyservo datagen`` line the datagen stage runs."""
     return (f"keyservo datagen --profile {layout.rig.ref} --frames {s.frames} --seed {s.seed} --out {layout.data} "
-            + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in DATAGEN_OPTIONS.items()))
+            + " ".join(f"--{k.replace('_', '-')} {v:g}" if isinstance(v, float) else f"--{k.replace('_', '-')} {v}"
+                       for k, v in datagen_options(s.config).items()))
 
 
 def train_argv(layout: Layout, s: ArmTrainSettings) -> list[str]:
@@ -245,7 +256,16 @@ def occlusion_trained(config: str) -> bool:
     """Whether the recipe occludes its training frames (and so makes a detector that sees through occluders)."""
     from keyservo.training.detector import RECIPES
 
-    return RECIPES[config].occlude_p > 0
+    return RECIPES[config].occlude_p > 0 or RECIPES[config].occluded_p > 0
+
+
+def _occlusion_text(recipe: Any) -> str:
+    """How the recipe occludes its training frames, for the model card."""
+    if recipe.occluded_p > 0:
+        return (f"The recipe reads {recipe.occluded_p:.0%} of the training frames from their 3D-occluded twins "
+                "(the same view rendered with 1-4 occluders over the arm) and puts 1-3 2D occluders on "
+                f"{recipe.occlude_p:.0%} of the rest")
+    return f"The recipe occludes {recipe.occlude_p:.0%} of the training frames with 1-3 2D occluders over the keypoints"
 
 
 def link_occlusion_model(layout: Layout, s: ArmTrainSettings) -> None:
@@ -356,10 +376,9 @@ def write_card(layout: Layout, s: ArmTrainSettings, rec: dict[str, Any], command
         "",
         f"Recipe `{s.config}`, variant `clean`, labels `aruco`, seed {s.seed}:",
         "",
-        *([f"The recipe occludes {recipe.occlude_p:.0%} of the training frames with 1-3 2D occluders over the "
-           "keypoints and keeps every label, so the detector sees through occluders: it is also "
+        *([_occlusion_text(recipe) + " and keeps every label, so the detector sees through occluders: it is also "
            f"`{layout.occluded.name}` (a link to `{layout.weights.name}`), which `up --inpaint auto` runs on the "
-           "raw frames in place of the inpainter.", ""] if recipe.occlude_p > 0 else []),
+           "raw frames in place of the inpainter.", ""] if occlusion_trained(s.config) else []),
         "```json",
         json.dumps(dataclasses.asdict(dataclasses.replace(recipe, epochs=s.epochs))),
         "```",

@@ -188,9 +188,9 @@ class DatagenSettings:
             raise DatagenError(f"--width/--height must be in {lo}..{hi}, got {self.width}x{self.height}")
         if self.occlusion not in ("on", "off"):
             raise DatagenError(f"--occlusion {self.occlusion!r}: choose on or off")
-        if self.occlusion == "on" and (self.markers != "off" or self.occluder != "none"):
-            raise DatagenError("--occlusion on occludes marker-free frames with its own occluders: "
-                               "use it with --markers off and --occluder none")
+        if self.occlusion == "on" and self.occluder != "none":
+            raise DatagenError("--occlusion on occludes each frame's twin with its own occluders: "
+                               "use it with --occluder none")
         if not 0 <= self.render3d_share <= 1:
             raise DatagenError(f"--render3d-share must be in [0, 1], got {self.render3d_share}")
         from sim.scene import OCCLUDERS, check_background, parse_camera_offset
@@ -255,7 +255,8 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
     truth = scene.truth()
     if s.markers == "off":
         return _markerless_frame(scene, s, truth, q, phase, attempt)
-    raw = scene.render(markers=True)
+    hide = s.occlusion == "on"               # the occluders are for the occluded twin only (occlude_frame)
+    raw = scene.render(markers=True, occluders=not hide)
     corners = detector.detect_corners(raw)
     if s.background != "black":
         from services.detect.aruco import diagonal_intersection
@@ -270,7 +271,7 @@ def render_frame(scene: Any, detector: Any, s: DatagenSettings, removers: dict[s
             if facing[mid] > 0:
                 scaled[int(mid)] = scale_quad(plates[mid], truth[mid], s.mask_scale)
     mask = marker_masks((s.height, s.width), scaled)
-    images = {"raw": raw, "masks": mask, "clean": scene.render(markers=False)}
+    images = {"raw": raw, "masks": mask, "clean": scene.render(markers=False, occluders=not hide)}
     for folder, fn in removers.items():
         images[folder] = apply_remover(fn, folder, raw, mask)
     return FrameOutput(images, lab.xy, lab.visible, lab.boxes, truth, q, phase, attempt)
@@ -293,15 +294,17 @@ def _markerless_frame(scene: Any, s: DatagenSettings, truth: np.ndarray, q: np.n
 def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> None:
     """Add ``occluded/`` and ``occluder_masks/`` (255 where the occluder changed the image) to frame ``i``.
 
-    With probability ``render3d_share`` the scene's pool of 3D occluders is placed over the keypoints
-    and rendered; otherwise 1..3 2D overlays of one kind (:mod:`keyservo.data.occlusion`) are pasted on
-    the clean image, centred on keypoints or arm pixels. The choice and every draw come from
-    ``default_rng([seed, i, OCCLUSION_SEED_SALT])``, so a resumed run writes the same frame.
+    The occluded twin is of the marker-free image (``clean/`` with markers on, else ``images/``), and the
+    frame's labels hold for it. With probability ``render3d_share`` the scene's pool of 3D occluders is
+    placed over the keypoints and rendered; otherwise 1..3 2D overlays of one kind
+    (:mod:`keyservo.data.occlusion`) are pasted on the clean image, centred on keypoints or arm pixels. The
+    choice and every draw come from ``default_rng([seed, i, OCCLUSION_SEED_SALT])``, so a resumed run writes
+    the same frame.
     """
     from keyservo.data.occlusion import occlude
 
     rng = np.random.default_rng([s.seed, i, OCCLUSION_SEED_SALT])
-    clean = f.images["images"]
+    clean = f.images["clean" if s.markers == "on" else "images"]
     if s.background == "black":
         ys, xs = np.nonzero(clean.max(axis=2) > ARM_PIXEL_LEVEL)
         arm = np.column_stack([xs, ys])[rng.integers(len(xs), size=ARM_ANCHORS)] if len(xs) else np.empty((0, 2))
@@ -310,7 +313,7 @@ def occlude_frame(scene: Any, s: DatagenSettings, f: FrameOutput, i: int) -> Non
     anchors = np.vstack([f.truth[f.visible], arm])
     if rng.random() < s.render3d_share:
         scene.randomize_occluders(rng, anchors)
-        occluded, kind = scene.render(), "render3d"
+        occluded, kind = scene.render(markers=False), "render3d"
         mask = np.abs(occluded.astype(np.int16) - clean).max(axis=2) > 0
     else:
         occluded, mask, kind = occlude(clean, rng, anchors)
@@ -349,9 +352,10 @@ def write_frame(out: Path, i: int, f: FrameOutput) -> None:
 
 
 def output_folders(s: DatagenSettings) -> list[str]:
+    occluded = ["occluded", "occluder_masks"] if s.occlusion == "on" else []
     if s.markers == "off":
-        return ["images"] + (["occluded", "occluder_masks"] if s.occlusion == "on" else [])
-    return ["images", "raw", "clean", "masks"] + [f"removed_{n}" for n, _ in s.extra_removals()]
+        return ["images", *occluded]
+    return ["images", "raw", "clean", "masks", *occluded] + [f"removed_{n}" for n, _ in s.extra_removals()]
 
 
 def recipe(s: DatagenSettings, traversal: Traversal) -> dict[str, Any]:

@@ -77,6 +77,7 @@ class Recipe:
     decoys: float = 1.0           # removal decoys per frame ~ U{0..round(decoys·K)} (marker-removed variants)
     refill_p: float = 0.5         # chance that a marker's removal region is refilled (marker-removed variants)
     occlude_p: float = 0.0        # chance of 1-3 2D occluders over the keypoints, labels kept (keypoint-space recovery)
+    occluded_p: float = 0.0       # chance a frame is read from its 3D-occluded twin (datagen --occlusion on)
 
     def model_config(self, n_keypoints: int, image_wh: tuple[int, int], profile: str, labels: str) -> ModelConfig:
         return ModelConfig(n_keypoints=n_keypoints, input_size=self.input_size, image_size=image_wh,
@@ -101,6 +102,10 @@ RECIPES: dict[str, Recipe] = {
     # `room-lean` that also sees through occluders: 2D overlays on 40 % of the frames, every label kept, so one
     # network reads clean and occluded frames (the default of `keyservo arm train`)
     "room-lean-occ": replace(ROOM_FAST, head_width=32, epochs=20, occlude_p=0.4),
+    # `room-lean` on a dataset with 3D-occluded twins (datagen --markers on --occlusion on): 40 % of the frames are
+    # read from the twin the scene rendered with occluders over the arm, and 2D overlays go on 30 % of the rest
+    # (the default of `keyservo arm train`)
+    "room-lean-occ3d": replace(ROOM_FAST, head_width=32, epochs=20, occlude_p=0.3, occluded_p=0.4),
 }
 
 
@@ -241,8 +246,8 @@ def make_plan(settings: TrainSettings) -> Plan:
     recipe = RECIPES[settings.config]
     ds = load_training_set(settings.data, settings.variant, settings.labels, recipe.input_size,
                            decoys=recipe.decoys, decoy_removal=settings.decoy_removal,
-                           keep_masks=recipe.refill_p > 0 and settings.refill, seed=settings.seed,
-                           progress=settings.progress)
+                           keep_masks=recipe.refill_p > 0 and settings.refill,
+                           occluded=recipe.occluded_p > 0, seed=settings.seed, progress=settings.progress)
     n, k = ds.xy.shape[:2]
     if n < recipe.batch:
         raise TrainError(f"{settings.data} has {n} frames; the {settings.config!r} recipe needs at least "
@@ -360,7 +365,8 @@ def _epoch(fit: Fit, plan: Plan, epoch: int, bar: Any) -> dict[str, float]:
     for step in range(n):
         idx = order[step * recipe.batch:(step + 1) * recipe.batch]
         batch, labels = augment(ds.images[idx], ds.xy[idx], ds.known[idx], recipe, ds.image_wh, fit.rng,
-                                None if ds.masks is None else ds.masks[idx])
+                                None if ds.masks is None else ds.masks[idx],
+                                None if ds.occluded is None else ds.occluded[idx])
         loss, lh, lo, err = batch_loss(fit.model, batch, labels, ds.known[idx], ds.image_wh, recipe.offset_weight)
         errs.append(err)
         fit.opt.zero_grad(set_to_none=True)

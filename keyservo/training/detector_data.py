@@ -22,9 +22,11 @@ Per step, a batch is augmented with labels kept consistent (:func:`augment`):
 
 * translation by a whole number of input pixels (|d| ≤ ``shift_px``, zero fill: the backdrop is black),
   the labels moved by d·W/S frame px; a keypoint moved off the frame becomes "absent" (no peak);
-* occlusion, with probability ``occlude_p``: 1-3 2D occluders of one kind (:func:`keyservo.data.occlusion.occlude`)
-  centred near the known keypoints, every label kept, so the network learns where a hidden keypoint is from
-  the links it can see;
+* the 3D-occluded twin, with probability ``occluded_p`` (a dataset made with ``datagen --occlusion on``): the
+  frame is read from ``occluded/``, the same view rendered with occluders over the arm, every label kept;
+* otherwise occlusion, with probability ``occlude_p``: 1-3 2D occluders of one kind
+  (:func:`keyservo.data.occlusion.occlude`) centred near the known keypoints, every label kept, so the
+  network learns where a hidden keypoint is from the links it can see;
 * light: I ← clip(g·c·(I − m) + g·m + b), gain g, contrast c about the image mean m, bias b, plus a
   per-channel gain (the white balance); Gaussian blur (σ drawn per image, with probability ``blur_p``);
   Gaussian sensor noise; and, with probability ``jpeg_p``, a JPEG round trip at a quality drawn from
@@ -64,6 +66,7 @@ class TrainingSet:
     meta: dict[str, Any]
     decoy_removal: str = "none"   # the removal that painted decoys ("none": no decoys)
     masks: np.ndarray | None = None  # (N, S, S) uint8 marker-mask labels at the model's input size, or None
+    occluded: np.ndarray | None = None  # (N, S, S, 3) the frames' 3D-occluded twins (``occluded/``), or None
 
 
 def load_samples(data: str | Path, variant: str, labels: str
@@ -163,15 +166,16 @@ def decoy_mask(markers: np.ndarray, image: np.ndarray, xy: np.ndarray, count: in
 
 
 def load_training_set(data: str | Path, variant: str, labels: str, input_size: int, *, decoys: float = 0.0,
-                      decoy_removal: str = "auto", keep_masks: bool = False, seed: int = 0,
-                      progress: bool = False) -> TrainingSet:
+                      decoy_removal: str = "auto", keep_masks: bool = False, occluded: bool = False,
+                      seed: int = 0, progress: bool = False) -> TrainingSet:
     """Read every image once and resize it to the model's input (``cv2.INTER_AREA``, as at run time).
 
     With ``decoys`` > 0 on a marker-removed variant, each frame first gets n ~ U{0..round(decoys·K)}
     decoys (:func:`decoy_mask`) painted by the same removal as the real markers, so that removal
     traces mark no keypoint: run-time frames have none (``default_rng(seed)``, fixed per dataset).
     With ``keep_masks`` on a marker-removed variant the marker masks are kept too, resized to S x S
-    (nearest) and grown by one pixel, for :func:`refill_masks`.
+    (nearest) and grown by one pixel, for :func:`refill_masks`. With ``occluded`` each frame's twin in
+    ``occluded/`` (``datagen --occlusion on``: the same view with occluders over the arm) is read too.
     """
     data = Path(data)
     paths, xy, known, meta = load_samples(data, variant, labels)
@@ -184,6 +188,10 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
     n_max = int(round(decoys * xy.shape[1]))
     masks = (np.zeros((len(paths), input_size, input_size), np.uint8)
              if keep_masks and is_marker_removed(meta, variant) else None)
+    twins = np.empty_like(images) if occluded else None
+    if occluded and not (data / "occluded").is_dir():
+        raise TrainError(f"the recipe reads 3D-occluded twins and {data} has no occluded/ folder: make the data "
+                         "with keyservo datagen --occlusion on, or pick a recipe without occluded_p")
     wh: tuple[int, int] | None = None
     it: Any = paths
     if progress:
@@ -213,9 +221,15 @@ def load_training_set(data: str | Path, variant: str, labels: str, input_size: i
             if mask.any():
                 img = np.ascontiguousarray(remover(img, mask))
         images[i] = resize_input(img, input_size)
+        if twins is not None:
+            twin = cv2.imread(str(data / "occluded" / p.name), cv2.IMREAD_COLOR)
+            if twin is None or twin.shape[:2] != img.shape[:2]:
+                raise TrainError(f"{data / 'occluded' / p.name} is missing or not {wh[0]}x{wh[1]}; re-run datagen "
+                                 "for this frame or delete its label")
+            twins[i] = resize_input(twin, input_size)
     assert wh is not None
     xy = np.where(known[..., None], xy, np.nan)
-    return TrainingSet(images, xy, known, wh, str(meta.get("profile", "")), meta, target, masks)
+    return TrainingSet(images, xy, known, wh, str(meta.get("profile", "")), meta, target, masks, twins)
 
 
 # --------------------------------------------------------------------------------------------- augmentation
@@ -271,11 +285,14 @@ def shift_image(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
 
 
 def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recipe, image_wh: tuple[int, int],
-            rng: np.random.Generator, masks: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            rng: np.random.Generator, masks: np.ndarray | None = None,
+            occluded: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A float32 (B, S, S, 3) batch in [0, 1] and its labels (B, K, 2) frame px after the augmentations above.
 
     Labels that are not ``known`` stay NaN. With ``masks`` (B, S, S) marker-mask labels, the removal
-    regions are first refilled (:func:`refill_masks`, chance ``recipe.refill_p`` each).
+    regions are first refilled (:func:`refill_masks`, chance ``recipe.refill_p`` each). With ``occluded``
+    (B, S, S, 3) twins, a frame is read from its twin with chance ``recipe.occluded_p`` (and then gets no
+    2D overlay).
     """
     b, s = images.shape[0], images.shape[1]
     out = np.zeros(images.shape, np.float32)
@@ -283,13 +300,16 @@ def augment(images: np.ndarray, xy: np.ndarray, known: np.ndarray, recipe: Recip
     px = np.array([image_wh[0] / s, image_wh[1] / s])
     for i in range(b):
         img = images[i]
+        twin = occluded is not None and recipe.occluded_p > 0 and rng.random() < recipe.occluded_p
+        if twin:
+            img = occluded[i]
         if masks is not None and recipe.refill_p > 0:
             img = refill_masks(img, masks[i], recipe.refill_p, rng)
         if recipe.shift_px > 0 and rng.random() < recipe.shift_p:
             dx, dy = (int(v) for v in rng.integers(-recipe.shift_px, recipe.shift_px + 1, size=2))
             img = shift_image(img, dx, dy)
             labels[i] += np.array([dx, dy]) * px
-        if recipe.occlude_p > 0 and rng.random() < recipe.occlude_p:
+        if recipe.occlude_p > 0 and not twin and rng.random() < recipe.occlude_p:
             img = occlude(img, rng, labels[i][known[i]] / px)[0]   # hidden keypoints keep their labels
         f = img.astype(np.float32) * (1.0 / 255.0)
         if rng.random() < recipe.blur_p:
