@@ -148,8 +148,8 @@ def record_figure(args: argparse.Namespace, rows: list[dict]) -> None:
                 "libfranka protocol; franky-restart: that server killed half a second into the servo phase and "
                 "started again a second later; position: robot_sim behind position servos (20 ms latency, 50 ms "
                 "lag) through the position interface. Accelerations and jerks are finite differences of the "
-                "measured joint velocities in robot/state at 100 Hz, against the smaller of the Panda's and the "
-                "FR3's published limits.")
+                "measured joint velocities in robot/state at 100 Hz over the arm's own clock, against the smaller "
+                "of the Panda's and the FR3's published limits.")
 
 
 if __name__ == "__main__":

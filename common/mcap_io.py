@@ -107,6 +107,8 @@ _BODY_PROPS: dict[str, dict[str, Any]] = {
         "names": {"type": "array", "items": {"type": "string"}},
         "q": _array("(N,) float64 rad"),
         "qdot": _array("(N,) float64 rad/s"),
+        "arm_time_ns": {"type": "integer", "description": "optional: the arm's own clock at the measurement, ns "
+                                                          "(its own epoch: intervals only)"},
     },
     msg.JointCommand.SCHEMA: {
         "names": {"type": "array", "items": {"type": "string"}},

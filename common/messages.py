@@ -264,16 +264,21 @@ class Keypoints(Message):
 
 @dataclass
 class JointState(Message):
-    """Joint positions q (rad) and velocities q̇ (rad/s), by name."""
+    """Joint positions q (rad) and velocities q̇ (rad/s), by name; ``arm_time_ns``: the arm's own clock when it
+    measured them (ns, the arm's epoch: good for intervals only), or None when the arm reports no clock."""
 
     SCHEMA: ClassVar[str] = "keyservo.JointState/1"
     names: list[str] = field(default_factory=list)
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))
     qdot: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    arm_time_ns: int | None = None
 
     def _body(self) -> dict[str, Any]:
-        return {"names": list(self.names), "q": encode_array(np.asarray(self.q, np.float64)),
+        body = {"names": list(self.names), "q": encode_array(np.asarray(self.q, np.float64)),
                 "qdot": encode_array(np.asarray(self.qdot, np.float64))}
+        if self.arm_time_ns is not None:
+            body["arm_time_ns"] = int(self.arm_time_ns)
+        return body
 
     @classmethod
     def _from(cls, obj, seq, stamps):
@@ -282,7 +287,10 @@ class JointState(Message):
             raise MessageError(f"q: {len(q)} joints, at most {_MAX_JOINTS}")
         qd = decode_array(obj.get("qdot"), "qdot", dtype="float64", shape=(len(q),), finite=True)
         names = _str_list(obj.get("names"), "names", len(q))
-        return cls(seq=seq, stamps=stamps, names=names, q=q, qdot=qd)
+        arm_t = obj.get("arm_time_ns")
+        if arm_t is not None and (isinstance(arm_t, bool) or not isinstance(arm_t, int)):
+            raise MessageError(f"arm_time_ns: expected int ns, got {arm_t!r}")
+        return cls(seq=seq, stamps=stamps, names=names, q=q, qdot=qd, arm_time_ns=arm_t)
 
 
 @dataclass

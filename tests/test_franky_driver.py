@@ -184,6 +184,8 @@ def test_nan_and_unknown_joint_commands_move_nothing_and_are_counted(rig) -> Non
     got = rig.states(t0)
     q = np.array([st.q for _, st in got])
     assert len(got) > 50 and np.abs(q - q[0]).max() <= 2e-3, np.abs(q - q[0]).max()
+    arm_ms = np.array([st.arm_time_ns for _, st in got], float) / 1e6    # libfranka's robot time, whole ms
+    assert (np.diff(arm_ms) >= 1).all() and (arm_ms == np.round(arm_ms)).all(), arm_ms[:10]
     after = rig.stats()
     dropped = after["dropped"] - before.get("dropped", 0)        # replaced in the inbox before it was read
     refused = [after.get(k, 0) - before.get(k, 0) for k in ("refused_nonfinite", "refused_joint")]

@@ -202,3 +202,14 @@ def test_a_restart_is_a_step_back_in_seq_of_the_gap_or_one_captured_after_the_la
     assert not camera_restarted(5, 60, capture_ns=500, last_capture_ns=1_000)      # captured earlier: late
     assert not camera_restarted(60, 60, capture_ns=1_000, last_capture_ns=1_000)   # repeated
     assert not camera_restarted(5, 60, capture_ns=2_000, last_capture_ns=None)     # one stamp missing
+
+
+def test_joint_state_carries_the_arms_clock_when_given_and_refuses_a_bad_one():
+    js = JointState(seq=1, names=["a"], q=np.zeros(1), qdot=np.zeros(1), arm_time_ns=123_000_000)
+    assert JointState.decode(js.encode()).arm_time_ns == 123_000_000
+    assert JointState.decode(JointState(seq=1, names=["a"], q=np.zeros(1), qdot=np.zeros(1)).encode()).arm_time_ns \
+        is None
+    body = msgpack.unpackb(js.encode(), raw=False)
+    for bad in (1.5, "7", True):
+        with pytest.raises(MessageError, match="arm_time_ns"):
+            JointState.decode(msgpack.packb({**body, "arm_time_ns": bad}, use_bin_type=True))

@@ -31,12 +31,15 @@ class Reading:
     """The arm's measured state of every profile joint, in the profile's order: q (rad), qdot (rad/s).
 
     ``fresh`` is False when the arm has sent nothing new since the last reading (the layer publishes only
-    fresh ones: a state is stamped when it arrives, not re-stamped).
+    fresh ones: a state is stamped when it arrives, not re-stamped). ``arm_time_ns`` is the arm's own clock
+    when it measured the state (ns, any epoch), for an arm that reports one: the intervals between states
+    then come from the arm, not from when each reading happened to arrive.
     """
 
     q: np.ndarray
     qdot: np.ndarray
     fresh: bool = True
+    arm_time_ns: int | None = None
 
 
 class Arm(ABC):

@@ -202,7 +202,7 @@ class FrankyArm(Arm):
             raise ArmDisconnected(f"no state from the arm for {now - self._t_fresh:.2f} s")
         q, qdot = np.array(st.q, float) - self._off, np.array(st.dq, float)
         self._q = q
-        return Reading(q, qdot, fresh)
+        return Reading(q, qdot, fresh, arm_time_ns=int(t_arm) * 1_000_000)     # libfranka's 1 kHz clock, ms
 
     def send(self, qdot: np.ndarray) -> None:
         v = np.zeros(7)

@@ -231,7 +231,8 @@ class DriverLayer:
         if self._service is None:
             return
         self._state_seq += 1
-        msg = JointState(seq=self._state_seq, names=list(self.profile.joints), q=reading.q, qdot=reading.qdot)
+        msg = JointState(seq=self._state_seq, names=list(self.profile.joints), q=reading.q, qdot=reading.qdot,
+                         arm_time_ns=reading.arm_time_ns)
         msg.stamp("robot", stamp)
         self._service.publish(keys.ROBOT_STATE, msg)
 

@@ -25,7 +25,7 @@ class SimArm(Arm):
 
     def read(self) -> Reading:
         self.sim.advance(time.monotonic())
-        return Reading(self.sim.q, self.sim.qdot)
+        return Reading(self.sim.q, self.sim.qdot, arm_time_ns=round(self.sim.sim_time * 1e9))
 
     def send(self, qdot: np.ndarray) -> None:
         self.sim.command(self._active, qdot, time.monotonic())

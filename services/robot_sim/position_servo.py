@@ -39,7 +39,7 @@ class SimPositionServo(PositionArm):
 
     def read(self) -> Reading:
         self._run_to(time.monotonic())
-        return Reading(self.sim.q, self.sim.qdot)
+        return Reading(self.sim.q, self.sim.qdot, arm_time_ns=round(self.sim.sim_time * 1e9))
 
     def send_position(self, q: np.ndarray) -> None:
         now = time.monotonic()
