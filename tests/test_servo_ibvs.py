@@ -10,6 +10,7 @@ import pytest
 
 from services.servo.ibvs import (
     AdaptiveIBVS,
+    rls_update,
     GoalNotSet,
     InvalidDamping,
     InvalidExcitation,
@@ -260,7 +261,8 @@ def test_closed_loop_tolerates_a_frame_of_extra_latency() -> None:
 def test_settings_in_seconds_and_the_default_gain_converge_sooner_at_30_hz(seed: int) -> None:
     """Durations are in seconds: at 30 Hz the excitation swings each joint as far as at 10 Hz; the default
     gain keeps λΔt = 0.2, so the servo phase (after the excitation's 2.4 s, the same at both rates) is
-    shorter at 30 Hz; a fixed λ (1/s) takes no more seconds than at 10 Hz."""
+    shorter at 30 Hz; a fixed λ (1/s) takes the seconds its discrete decay predicts: e falls by (1 − λΔt) a frame,
+    a rate of −ln(1 − λΔt)/Δt per second, 7.6 % slower at 30 Hz than at 10 Hz for λ = 2 (within one frame)."""
     q0, q1 = sample_start_goal(np.random.default_rng(seed), 3)
     seconds = {}
     for hz in (10, 30):
@@ -274,7 +276,8 @@ def test_settings_in_seconds_and_the_default_gain_converge_sooner_at_30_hz(seed:
             assert r["overshoot"] <= 10.0, (hz, gain, r)
             seconds[hz, gain] = (r["converged_at"] - r["servo_at"]) * s.dt
     assert seconds[30, None] <= 0.7 * seconds[10, None], seconds
-    assert seconds[30, 2.0] <= seconds[10, 2.0] + 0.1, seconds
+    rate = {hz: -np.log(1.0 - 2.0 / hz) * hz for hz in (10, 30)}          # 1/s, the discrete decay at λ = 2
+    assert seconds[30, 2.0] <= seconds[10, 2.0] * rate[10] / rate[30] + 1.0 / 30, seconds
 
 
 def test_the_estimate_points_the_right_way_after_excitation() -> None:
@@ -454,6 +457,7 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"window_s": float("nan")}, InvalidWindow),
     ({"gamma": 2.0}, InvalidGamma),
     ({"gamma": 0.0}, InvalidGamma),
+    ({"update": "broyden"}, InvalidWindow),
     ({"damping": -1.0}, InvalidDamping),
     ({"qdot_max": 0.0}, InvalidVelocityLimit),
     ({"dt": -0.1}, InvalidTimestep),
@@ -604,3 +608,27 @@ def test_the_default_gain_follows_the_rate_and_backs_off_for_a_slow_loop() -> No
         ServoSettings(gain_per_frame=1.0)
     with pytest.raises(InvalidGain):
         ServoSettings(delay_margin=0.0)
+
+
+def test_rls_identifies_the_plant_and_its_uncertainty_stays_within_the_excitations() -> None:
+    """From a wrong estimate, pairs along every direction bring Ĵ to the plant; pairs along one direction only
+    (a servo moving straight at its goal) leave the other directions as they were, and P, which forgetting
+    inflates there pair after pair, stays clipped at the excitation's largest eigenvalue (no windup: a noisy
+    pair in a long-unexcited direction cannot throw Ĵ far)."""
+    rng = np.random.default_rng(0)
+    j_true = rng.normal(size=(6, 3)) * 300.0
+    j, p = j_true + rng.normal(size=(6, 3)) * 100.0, np.eye(3) * 1e3
+    for _ in range(60):
+        dq = rng.normal(size=3) * 0.02
+        j, p = rls_update(j, p, dq, j_true @ dq, 0.9, 1e3)
+    assert np.linalg.norm(j - j_true) <= 1e-3 * np.linalg.norm(j_true)   # the prior's weight is 0.9⁶⁰ of a pair's
+    wrong = j_true.copy()
+    wrong[:, 2] += 50.0                                                    # joint 3's column off
+    j, p = wrong, np.eye(3) * 10.0
+    d = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    for _ in range(200):
+        dq = d * 0.02
+        j, p = rls_update(j, p, dq, j_true @ dq, 0.9, 10.0)
+        assert np.linalg.eigvalsh(p)[-1] <= 10.0 * (1 + 1e-9)
+    np.testing.assert_allclose(j @ d, j_true @ d, rtol=1e-6)             # the excited direction: learned
+    np.testing.assert_allclose(j[:, 2], wrong[:, 2], rtol=1e-9)           # the unexcited one: left alone

@@ -286,3 +286,17 @@ def test_a_laggy_arm_converges_without_overshoot(seed: int) -> None:
     assert r.converged and r.final_truth_px <= 3.0, r
     assert r.overshoot_pct <= 5.0, r
     assert 0.09 <= r.delay_s <= 0.17, r
+
+
+def test_the_recursive_update_keeps_the_out_of_plane_panda_within_5_percent_overshoot() -> None:
+    """panda-4j6kp (the base joint turns out of the image plane): with the paper's window update Ĵ's columns
+    of the weakly seen joints drift as the arm moves, and a coordinate overshoots its goal by more than 5 % on
+    some seed; the default recursive least squares (started from the excitation's fit, its uncertainty
+    bounded by the excitation's) keeps every seed within 5 %."""
+    rls = [run_loop(Loop(profile="panda-4j6kp", seed=seed)) for seed in range(1, 6)]
+    window = [run_loop(Loop(profile="panda-4j6kp", seed=seed, servo={"update": "window"})) for seed in range(1, 6)]
+    print("overshoot %, rls:", [round(r.overshoot_pct, 2) for r in rls], "window:",
+          [round(r.overshoot_pct, 2) for r in window])
+    assert all(r.converged and r.final_truth_px <= 3.0 for r in rls + window)
+    assert max(r.overshoot_pct for r in rls) <= 5.0, rls
+    assert max(r.overshoot_pct for r in window) > 5.0                 # what the default's choice rests on

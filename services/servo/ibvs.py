@@ -15,8 +15,11 @@ is stated once in docs/servo-and-tracker.md; each rule below names its section t
 * **Delay compensation** (section "Delay compensation"). ê_k = e_k + Ĵ ∫ u over [c_k + κ, r_k].
 * **Excitation** (section "Initial excitation"). Each joint in turn at ±``excite_amplitude`` for m = ⌊E/2N⌋
   frames then the reverse (:func:`excitation_pattern`); Ĵ is the least-squares fit over the steady pairs.
-* **Update** (section "Jacobian update"). Row-wise over the window, the descent step (the paper prints its
-  sign flipped) Ĵᵢ ← Ĵᵢ − γ ΔQᵀ(ΔQ Ĵᵢ − ΔPᵢ), γ = gamma / max(λ_max(ΔQᵀΔQ), n·(a·dt)²)
+* **Update** (section "Jacobian update"). ``update = "rls"`` (the default): recursive least squares over
+  every pair with ‖Δq‖ ≥ ``min_excitation``·a·dt, forgetting f = exp(−dt/``window_s``) per pair, started
+  from the excitation's fit and its P = (ΔQᵀΔQ)⁻¹, P's eigenvalues kept at most the excitation's largest
+  (:func:`rls_update`). ``update = "window"``: row-wise over the window, the paper's descent step (its sign
+  printed flipped there) Ĵᵢ ← Ĵᵢ − γ ΔQᵀ(ΔQ Ĵᵢ − ΔPᵢ), γ = gamma / max(λ_max(ΔQᵀΔQ), n·(a·dt)²)
   (:func:`jacobian_update`); skipped when no pair has ‖Δq‖ ≥ ``min_excitation``·a·dt.
 * **Gain** (section "Gain rule"). λ = ``gain``, else min(``gain_per_frame``/dt, ``delay_margin``/L̂).
 * **Convergence** (section "Convergence and re-arm"). ‖e‖ ≤ ``converge_px`` → "converged", q̇ = 0; left after
@@ -41,6 +44,7 @@ from common.checks import InvalidTimestep, check_timestep, finite_number  # noqa
 
 PHASES = ("excite", "servo", "converged", "hold")
 TIMINGS = ("stamps", "dt")
+UPDATES = ("rls", "window")
 
 
 class ServoError(ValueError):
@@ -108,7 +112,8 @@ class ServoSettings:
     ``min_excitation`` the update needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt;
     ``stall_s``/``stall_px`` re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s
     seconds (0: never); ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase
-    "hold") until a new goal; ``seed`` the excitation's signs.
+    "hold") until a new goal; ``seed`` the excitation's signs; ``update`` the Jacobian update, "rls" or the
+    paper's "window" (``window_s`` is the RLS memory, ``gamma`` the window rule's step).
 
     Timing (section "Data pairs and stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
     interval, when :meth:`AdaptiveIBVS.step` gets times) or "dt" (Δq = q̇·dt always); ``delay_s`` the
@@ -142,6 +147,7 @@ class ServoSettings:
     max_interval_s: float = 1.0
     offset_window: int = 50
     predict_delay: bool = True
+    update: str = "rls"
 
     def __post_init__(self) -> None:
         check_timestep(self.dt)
@@ -189,6 +195,8 @@ class ServoSettings:
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
             raise InvalidSeed(f"seed {self.seed!r} must be a non-negative int")
+        if self.update not in UPDATES:
+            raise InvalidWindow(f"update {self.update!r}: use one of {', '.join(UPDATES)}")
         if self.timing not in TIMINGS:
             raise InvalidTiming(f"timing {self.timing!r}: use one of {', '.join(TIMINGS)}")
         if not (finite_number(self.max_delay_s) and 0 <= self.max_delay_s <= 5.0):
@@ -271,6 +279,22 @@ def jacobian_update(j: np.ndarray, dq: np.ndarray, dp: np.ndarray, gamma: float,
     return j - (gamma / lam) * (resid.T @ dq)
 
 
+def rls_update(j: np.ndarray, p: np.ndarray, dq: np.ndarray, dp: np.ndarray, forget: float,
+               p_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """One recursive-least-squares step on the pair (Δq, Δp) for every row at once, forgetting ``forget``:
+    k = PΔq / (f + ΔqᵀPΔq), Ĵ ← Ĵ + (Δp − ĴΔq)kᵀ, P ← (P − kΔqᵀP)/f, then P's eigenvalues clipped to
+    ``p_max`` (no direction grows less certain than the excitation left its weakest one). Returns (Ĵ, P)."""
+    pd = p @ dq
+    k = pd / (forget + dq @ pd)
+    j = j + np.outer(dp - j @ dq, k)
+    p = (p - np.outer(k, pd)) / forget
+    p = 0.5 * (p + p.T)
+    w, v = np.linalg.eigh(p)
+    if w[-1] > p_max:
+        p = (v * np.minimum(w, p_max)) @ v.T
+    return j, p
+
+
 def integrate_commands(times: np.ndarray, values: np.ndarray, a: float | np.ndarray,
                        b: float | np.ndarray) -> np.ndarray:
     """∫ u(σ) dσ over [a, b] for the piecewise-constant u(σ) = values[j] on [times[j], times[j+1]) (the
@@ -331,6 +355,8 @@ class AdaptiveIBVS:
         """Forget Ĵ, the data and the goal; the next goal starts with a fresh excitation."""
         self.jhat = np.zeros((self.n_features, self.n_joints))
         self._has_jhat = False
+        self._rls_p = np.zeros((self.n_joints, self.n_joints))     # RLS: P, from each excitation's fit
+        self._rls_p_max = 0.0
         self._exciting = True
         self._best_err = np.inf
         self._since_best = 0
@@ -572,6 +598,8 @@ class AdaptiveIBVS:
             self._excite_i = 0  # holds swallowed a joint's pairs: run the pattern again (data kept)
             return
         self.jhat = np.linalg.lstsq(dq, dp, rcond=None)[0].T
+        self._rls_p = np.linalg.pinv(dq.T @ dq)
+        self._rls_p_max = float(np.linalg.eigvalsh(self._rls_p)[-1])
         self._has_jhat = True
         self._exciting = False
         self._best_err, self._since_best = np.inf, 0
@@ -592,6 +620,13 @@ class AdaptiveIBVS:
         s = self.settings
         if not self._win_dq:
             return False
+        if s.update == "rls":
+            dq, dp = self._win_dq[-1], self._win_dp[-1]
+            if np.linalg.norm(dq) < s.min_excitation * s.excite_amplitude * s.dt:
+                return False
+            self.jhat, self._rls_p = rls_update(self.jhat, self._rls_p, dq, dp, float(np.exp(-s.dt / s.window_s)),
+                                                self._rls_p_max)
+            return True
         dq, dp = np.array(self._win_dq), np.array(self._win_dp)
         if np.max(np.linalg.norm(dq, axis=1)) < s.min_excitation * s.excite_amplitude * s.dt:
             return False
