@@ -164,12 +164,14 @@ def test_an_occlusion_trained_detector_is_the_rigs_occlusion_model_too(trained, 
         assert layout.occluded.is_symlink() and layout.occluded.read_bytes() == layout.weights.read_bytes()
         up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
         assert up.occlusion_model is not None and up.occlusion_model.samefile(layout.weights)
-        assert up.inpaint_mode == "off"
+        assert up.inpaint_mode == "off" and up.min_confidence == 0.6      # its guesses under occluders gated
+        assert UpSettings(profile=str(myarm), detector="learned", inpaint="auto",
+                          track_min_confidence=0.2).min_confidence == 0.2
     finally:
         arm_train.link_occlusion_model(layout, arm_train.ArmTrainSettings(rig=str(myarm), config="smoke"))
     assert not layout.occluded.is_symlink()
     up = UpSettings(profile=str(myarm), detector="learned", inpaint="auto", occluder="moving")
-    assert up.occlusion_model is None and up.inpaint_mode == "auto"
+    assert up.occlusion_model is None and up.inpaint_mode == "auto" and up.min_confidence == 0.0
 
 
 def test_results_records_the_run_as_a_figure_row(trained, tmp_path):

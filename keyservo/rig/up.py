@@ -59,6 +59,9 @@ from sim.scene import OCCLUDERS, Scene, SceneSettings, background_kind, check_ba
 INPAINT_MODES = ("off", "on", "auto")
 HOLD_MARGIN_S = 0.05    # the recorder receives the same statuses a few ms apart from the launcher
 DRIVER_READY_S = 180.0  # a real arm's driver moves it to the start pose before it says ready
+# the tracker's confidence floor when an occlusion-trained detector reads raw frames: a keypoint it guesses under
+# an occluder comes with a lower peak (docs/occlusion.md, "Confidence under occluders")
+OCCLUDED_MIN_CONFIDENCE = 0.6
 PROGRESS_STREAMS = (keys.CAMERA_IMAGE, keys.INPAINT_IMAGE, keys.DETECT_KEYPOINTS, keys.TRACK_KEYPOINTS,
                     keys.SERVO_COMMAND)
 
@@ -74,6 +77,9 @@ class UpSettings:
     threads: int = field(default=0, metadata={   # common.inference.network_threads
         "help": CHAIN_THREADS_HELP})
     track: str = "ukf"            # ukf | kf | ekf | hold
+    track_min_confidence: float | None = field(default=None, metadata={
+        "help": "the tracker's --min-confidence; default 0.6 when an occlusion-trained detector reads the raw "
+                "frames (--inpaint auto), else 0"})
     background: str = "black"     # black | clutter | room (drawn from --seed) | skimage:NAME | PATH
     camera_offset: str = ""       # DX,DY,DZ,ROLL,PITCH,YAW (m, deg): the camera moved from the profile's pose
     occluder: str = "none"
@@ -113,6 +119,8 @@ class UpSettings:
             raise SettingsError("--inpaint on repaints the markerless arm: use it with --detector learned")
         if self.track not in FILTERS:
             raise SettingsError(f"--track {self.track!r}: choose one of {', '.join(FILTERS)}")
+        if self.track_min_confidence is not None and not 0 <= self.track_min_confidence <= 1:
+            raise SettingsError(f"--track-min-confidence {self.track_min_confidence}: choose 0..1")
         if self.duration <= 0:
             raise SettingsError("--duration must be positive seconds")
         if not (math.isfinite(self.converge_px) and self.converge_px > 0):
@@ -170,6 +178,15 @@ class UpSettings:
         if self.detector != "learned" or self.occlusion_model is not None:
             return "off"
         return self.inpaint
+
+    @property
+    def min_confidence(self) -> float:
+        """The tracker's confidence floor: ``--track-min-confidence``, else OCCLUDED_MIN_CONFIDENCE when the
+        occlusion-trained detector reads the raw frames (its guesses under an occluder have lower peaks: the
+        tracker predicts those keypoints from their neighbours instead), else 0 (every reported keypoint)."""
+        if self.track_min_confidence is not None:
+            return self.track_min_confidence
+        return OCCLUDED_MIN_CONFIDENCE if self.occlusion_model is not None else 0.0
 
     @property
     def detector_model(self) -> str:
@@ -245,7 +262,7 @@ def run_metadata(s: UpSettings, goal: Goal) -> dict[str, str]:
     profile = get_profile(s.profile)
     meta = {"profile": profile.name, "detector": s.detector, "inpaint": s.inpaint_mode,
             "detector_model": "occlusion-trained" if s.occlusion_model is not None else
-            ("given" if s.model else "default"), "track": s.track,
+            ("given" if s.model else "default"), "track": s.track, "track_min_confidence": f"{s.min_confidence:g}",
             "background": s.background, "camera_offset": json.dumps(list(parse_camera_offset(s.camera_offset))),
             "occluder": s.occluder, "seed": str(s.seed), "rig": s.rig,
             "control": json.dumps(list(profile.control)), "active": json.dumps(list(profile.active)),
@@ -271,7 +288,8 @@ def start_chain(pipe: Pipeline, session: zenoh.Session, s: UpSettings) -> None:
     pipe.start("detect", [*prof, "--backend", s.detector, "--input", "inpaint" if inpainting else "camera",
                           *(runtime if s.detector == "learned" else []),
                           *(["--model", _path_arg(s.detector_model)] if s.detector_model else [])])
-    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track])
+    pipe.start("track", [*prof, "--dt", str(1.0 / s.camera_hz), "--filter", s.track,
+                         "--min-confidence", f"{s.min_confidence:g}"])
     pipe.wait_ready(session, notice=None if s.quiet else _waiting)
 
 
