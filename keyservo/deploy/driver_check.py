@@ -101,8 +101,7 @@ class DriverCheckSettings:
         if self.qdot_max is None:
             self.qdot_max = prof.qdot_max
         positive = ("rate_hz", "rate_tol", "qdot_max", "speed", "tolerance", "settle_s", "move_s", "respond_s",
-                "watchdog_s",
-                    "still_rad_s", "still_rad", "command_hz", "wait_s", "ready_s")
+                    "watchdog_s", "still_rad_s", "still_rad", "command_hz", "wait_s", "ready_s")
         for name in positive:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -241,22 +240,29 @@ class DriverCheck:
         self._pub.put(cmd.encode())           # encode() does not validate: bad commands go out as built
         return time.monotonic()
 
-    def _stream(self, names: list[str], qdot, seconds: float) -> _Window:
-        """Send one command at ``command_hz`` for ``seconds``; the window from the first to the last put."""
-        period = 1.0 / self.settings.command_hz
+    def _stream(self, names: list[str], qdot, seconds: float, *, from_onset: bool = False) -> _Window:
+        """Send one command at ``command_hz`` for ``seconds`` (``from_onset``: for ``seconds`` after the arm
+        began to move, or for ``respond_s`` if it does not); the window from the first to the last put."""
+        s = self.settings
+        period = 1.0 / s.command_hz
+        q0 = self._q_before(time.monotonic()) if from_onset else None
         t0 = t_last = self._put(names, qdot)
-        stall = 0.0
-        while (t_next := t_last + period) < t0 + seconds:
+        onset, stall = None, 0.0
+        while True:
+            if onset is None and q0 is not None:
+                onset = self._moved_at(t0, q0)
+            end = (t0 + seconds if not from_onset else t0 + s.respond_s if onset is None else onset + seconds)
+            if (t_next := t_last + period) >= end:
+                return _Window(t0, t_last, onset, stall)
             time.sleep(max(0.0, t_next - time.monotonic()))
             t_prev, t_last = t_last, self._put(names, qdot)
             stall = max(stall, t_last - t_prev)
-        return _Window(t0, t_last, stall=stall)
 
     def _motion(self, names: list[str], qdot, seconds: float) -> _Window:
         """From rest: command ``qdot`` until the arm has moved for ``seconds`` (or for ``respond_s`` with no
         motion); a try in which the check paused for more than STALL_S is undone and run again."""
         for attempt in range(1, TRIES + 1):
-            win = self._motion_once(names, qdot, seconds)
+            win = self._stream(names, qdot, seconds, from_onset=True)
             win.tries = attempt
             if win.stall <= STALL_S or attempt == TRIES:
                 return win
@@ -264,22 +270,6 @@ class DriverCheck:
             self._stream(names, -np.asarray(qdot, float), win.t1 - win.t0)
             self._stop()
         raise AssertionError("unreachable")
-
-    def _motion_once(self, names: list[str], qdot, seconds: float) -> _Window:
-        s = self.settings
-        period = 1.0 / s.command_hz
-        q0 = self._q_before(time.monotonic())
-        t0 = t_last = self._put(names, qdot)
-        onset, stall = None, 0.0
-        while True:
-            if onset is None and q0 is not None:
-                onset = self._moved_at(t0, q0)
-            end = t0 + s.respond_s if onset is None else onset + seconds
-            if (t_next := t_last + period) >= end:
-                return _Window(t0, t_last, onset, stall)
-            time.sleep(max(0.0, t_next - time.monotonic()))
-            t_prev, t_last = t_last, self._put(names, qdot)
-            stall = max(stall, t_last - t_prev)
 
     def _stop(self) -> None:
         """Command zero (a driver without a watchdog needs it) and wait, up to ``REST_WAIT_S``, until the arm
