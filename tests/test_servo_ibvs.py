@@ -10,7 +10,6 @@ import pytest
 
 from services.servo.ibvs import (
     AdaptiveIBVS,
-    rls_update,
     GoalNotSet,
     InvalidDamping,
     InvalidExcitation,
@@ -28,6 +27,7 @@ from services.servo.ibvs import (
     excitation_pattern,
     integrate_commands,
     jacobian_update,
+    rls_update,
     saturate,
 )
 

@@ -184,11 +184,15 @@ def datagen_settings(layout: Layout, s: ArmTrainSettings) -> Any:
                            quiet=not s.progress, **datagen_options(s.config))
 
 
+def _flag(name: str, value: Any) -> str:
+    text = f"{value:g}" if isinstance(value, float) else str(value)
+    return f"--{name.replace('_', '-')} {text}"
+
+
 def datagen_command(layout: Layout, s: ArmTrainSettings) -> str:
     """The ``keyservo datagen`` line the datagen stage runs."""
     return (f"keyservo datagen --profile {layout.rig.ref} --frames {s.frames} --seed {s.seed} --out {layout.data} "
-            + " ".join(f"--{k.replace('_', '-')} {v:g}" if isinstance(v, float) else f"--{k.replace('_', '-')} {v}"
-                       for k, v in datagen_options(s.config).items()))
+            + " ".join(_flag(k, v) for k, v in datagen_options(s.config).items()))
 
 
 def train_argv(layout: Layout, s: ArmTrainSettings) -> list[str]:
