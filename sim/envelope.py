@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from common.profiles import Profile
 from sim.model import ARM_VISUAL_GROUP, MARKER_GROUP, SceneView, joint_addresses
 from sim.scene_objects import CameraFrame
 
@@ -72,7 +73,11 @@ class ArmEnvelope:
 
     @classmethod
     def of(cls, scene: SceneView) -> ArmEnvelope:
-        m, p = scene.model, scene.profile
+        return cls.of_model(scene.model, scene.profile)
+
+    @classmethod
+    def of_model(cls, m: mujoco.MjModel, p: Profile) -> ArmEnvelope:
+        """The envelope of rig ``p`` in the compiled model ``m``."""
         d = mujoco.MjData(m)
         qadr, _ = joint_addresses(m, p.joints)
         geoms = [g for g in range(m.ngeom) if m.geom_group[g] in (ARM_VISUAL_GROUP, MARKER_GROUP)]

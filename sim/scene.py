@@ -26,7 +26,7 @@ Rendering: :class:`OffscreenRGB`, MuJoCo's offscreen path through its public API
 headless), with its own GL and render contexts so that edited textures can be uploaded; no reflections,
 skybox, fog or MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
 Backgrounds (:func:`check_background`): ``black`` (nothing but the arm and its plates is drawn),
-``clutter`` (a textured backdrop and shapes), ``room`` (the randomised scene of :mod:`sim.room`,
+``clutter`` (a textured backdrop and shapes, all behind the arm's envelope: :func:`clutter_depth_scale`), ``room`` (the randomised scene of :mod:`sim.room`,
 drawn from ``default_rng([seed, ROOM_SALT])``), or an image (a file ``PATH``, or ``skimage:NAME``)
 on a wall behind the arm and, darker, on the floor. Visual-only occluders
 (:mod:`sim.scene_objects`) can stand between the camera and the arm.
@@ -350,8 +350,23 @@ def _add_occluders(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFram
                                 group=OCCLUDER_GROUP)
 
 
-def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame) -> None:
-    """A textured backdrop plane facing the camera at 1.6 Z₀ and eight distractor shapes between it and the arm."""
+CLUTTER_NEAR = 1.15            # the clutter's nearest shapes at this depth (× Z₀) unless the arm reaches further
+
+
+def clutter_depth_scale(spec: mujoco.MjSpec, profile: Profile, cam: CameraFrame) -> float:
+    """The factor ``k ≥ 1`` that pushes the clutter layout back along the camera's rays (sizes with it, so
+    the image is the same) until its nearest shapes stand ``MARGIN_M`` behind the farthest point of the
+    arm's envelope (:class:`sim.envelope.ArmEnvelope`): the clutter distracts, it never hides the arm."""
+    from sim.envelope import MARGIN_M, ArmEnvelope, camera_coords
+
+    env = ArmEnvelope.of_model(spec.copy().compile(), profile)
+    far = float(camera_coords(cam, env.points)[:, 2].max())
+    return max(1.0, (far + MARGIN_M) / (CLUTTER_NEAR * cam.base_depth))
+
+
+def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame, scale: float) -> None:
+    """A textured backdrop plane facing the camera at 1.6 Z₀ and eight distractor shapes at 1.15 to 1.5 Z₀
+    between it and the arm, every depth times ``scale`` (:func:`clutter_depth_scale`)."""
     from sim.clutter import clutter_texture
 
     rng = np.random.default_rng([settings.seed, 7])
@@ -361,7 +376,7 @@ def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame)
     tex.data = np.ascontiguousarray(img[::-1, ::-1, ::-1]).tobytes()   # as MuJoCo maps it onto the plane, RGB
     mat = spec.add_material(name="clutter", specular=0.0, shininess=0.0, reflectance=0.0, texrepeat=[1, 1])
     mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "clutter"
-    depth = 1.6
+    depth = 1.6 * scale
     half = cam.metres(0.5, depth) * 1.2
     spec.worldbody.add_geom(name="backdrop", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half, half, 0.1],
                             pos=cam.point(0.5, 0.5, depth).tolist(), quat=cam.quat("box").tolist(),
@@ -369,7 +384,7 @@ def _add_clutter(spec: mujoco.MjSpec, settings: SceneSettings, cam: CameraFrame)
     shapes = ("box", "cylinder", "sphere", "capsule")
     for i in range(8):
         shape = shapes[i % len(shapes)]
-        d = float(rng.uniform(1.15, 1.5))
+        d = float(rng.uniform(CLUTTER_NEAR, 1.5)) * scale
         share = float(rng.uniform(0.05, 0.16))
         w = cam.metres(share, d)
         h = cam.metres(share * float(rng.uniform(0.7, 1.8)), d)
@@ -445,7 +460,7 @@ def build_spec(settings: SceneSettings) -> mujoco.MjSpec:
     frame = camera_frame(settings)
     _add_occluders(spec, settings, frame)
     if settings.background == "clutter":
-        _add_clutter(spec, settings, frame)
+        _add_clutter(spec, settings, frame, clutter_depth_scale(spec, profile, frame))
     _add_random_slots(spec, settings)
     return spec
 

@@ -477,6 +477,25 @@ def test_clutter_background_fills_the_frame_and_follows_the_seed(plain_small: Sc
     assert _changed(a, c).mean() > 0.2
 
 
+@pytest.mark.parametrize("profile", ["panda-3j5kp", "panda-4j6kp"])
+def test_clutter_stands_behind_every_pose_of_the_arm(profile: str) -> None:
+    """Every clutter shape's centre and the backdrop lie behind the farthest point of the arm's envelope (the
+    4j6kp arm reaches past the layout's nominal 1.15 Z0, so its layout is pushed back); a rig the nominal
+    layout already clears keeps it exactly (its clutter figures stand)."""
+    from sim.envelope import MARGIN_M, camera_coords
+    from sim.scene import CLUTTER_NEAR, camera_frame
+
+    settings = SceneSettings(profile, width=160, height=160, markers=False, background="clutter", seed=3)
+    cam = camera_frame(settings)
+    with Scene(settings) as scene:
+        far = camera_coords(cam, scene.arm_envelope().points)[:, 2].max()
+        names = ["backdrop", *(f"distractor{i}" for i in range(8))]
+        depth = camera_coords(cam, np.array([scene.model.geom(n).pos for n in names]))[:, 2]
+    assert depth.min() >= far + MARGIN_M - 1e-9, (depth.min(), far)
+    if far + MARGIN_M <= CLUTTER_NEAR * cam.base_depth:
+        assert depth.min() >= CLUTTER_NEAR * cam.base_depth - 1e-9 and depth.max() <= 1.6 * cam.base_depth + 1e-9
+
+
 # ---- camera offset, image backdrops, the one background check
 
 def _rodrigues(axis: int, deg: float) -> np.ndarray:
