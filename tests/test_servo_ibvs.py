@@ -345,6 +345,41 @@ def test_a_stall_triggers_a_fresh_excitation_and_the_loop_recovers() -> None:
     assert phases[-1] == "converged"
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_a_re_excitation_near_the_goal_probes_back_toward_the_start_never_past_the_goal(seed: int) -> None:
+    """The arm is blocked 8 px from the goal until the servo re-excites: each joint's first leg moves the
+    features back along the way they came (their progress toward the goal never beyond where they
+    stalled, but for noise), whatever the excitation's own signs (``seed``); a joint the camera sees
+    weakly is moved further than a strong one; the loop then converges."""
+    s = ServoSettings(seed=seed)
+    j = np.array([[100.0, 0.0], [0.0, 30.0], [50.0, 10.0], [0.0, 20.0]])   # joint 1 weakly seen
+    ctrl = AdaptiveIBVS(2, 4, s)
+    rng = np.random.default_rng(seed)
+    ctrl.set_goal(np.zeros(4))
+    q = np.array([0.4, -0.9])
+    start = j @ q
+    u = -start / np.linalg.norm(start)                 # the direction from the start to the goal
+    blocked, stall_progress, probe, phases = False, None, [], []
+    for _ in range(300):
+        p = j @ q + rng.uniform(-0.3, 0.3, 4)
+        out = ctrl.step(p)
+        phases.append(out.phase)
+        if phases.count("servo") and out.phase == "servo" and out.error_px < 8.0 and stall_progress is None:
+            blocked, stall_progress = True, float((p - start) @ u)
+        if out.phase == "excite" and stall_progress is not None:
+            blocked = False
+            probe.append((float((p - start) @ u), out.qdot))
+        if not blocked:
+            q = q + s.dt * out.qdot
+        if out.phase == "converged":
+            break
+    assert probe, "the blocked arm never stalled into a re-excitation"
+    assert max(a for a, _ in probe) <= stall_progress + 1.0, (stall_progress, [round(a, 1) for a, _ in probe])
+    amplitudes = np.max(np.abs([dq for _, dq in probe]), axis=0)
+    assert amplitudes[1] > amplitudes[0] >= s.excite_amplitude - 1e-12   # the weak joint moved further
+    assert phases[-1] == "converged"
+
+
 def _unreachable_goal() -> tuple[np.ndarray, np.ndarray, float]:
     """A start pose and a goal the 3-link plant cannot reach: the features of a reachable pose with every
     point moved 10 px sideways (the base is fixed, so the arm cannot translate). Also the least ‖e‖ any
@@ -470,6 +505,8 @@ def test_step_before_goal_and_wrong_shapes_raise() -> None:
     ({"rearm_factor": 0.5}, InvalidThreshold),
     ({"rearm_s": -1.0}, InvalidThreshold),
     ({"max_reexcite": -1}, InvalidThreshold),
+    ({"reexcite_floor": 0.0}, InvalidExcitation),
+    ({"reexcite_floor": 3.0}, InvalidExcitation),
     ({"max_reexcite": 1.5}, InvalidThreshold),
     ({"seed": -1}, InvalidSeed),
     ({"seed": 1.5}, InvalidSeed),

@@ -25,7 +25,8 @@ is stated once in docs/servo-and-tracker.md; each rule below names its section t
 * **Convergence** (section "Convergence and re-arm"). ‖e‖ ≤ ``converge_px`` → "converged", q̇ = 0; left after
   ``rearm_s`` above ``rearm_factor``·``converge_px``.
 * **Re-excitation, unreachable goal** (section "Re-excitation and unreachable goal"). A stall of ``stall_s``
-  above ``stall_px`` re-runs the excitation, at most ``max_reexcite`` times per goal; the next stall holds
+  above ``stall_px`` re-runs the excitation, each joint's first leg back the way the servo moved it and its
+  amplitude sized to ‖e‖ by Ĵ, at most ``max_reexcite`` times per goal; the next stall holds
   (phase "hold", :attr:`AdaptiveIBVS.reason`) until :meth:`AdaptiveIBVS.set_goal` or
   :meth:`AdaptiveIBVS.reset`.
 
@@ -112,7 +113,8 @@ class ServoSettings:
     ``min_excitation`` the update needs a pair with ‖Δq‖ ≥ min_excitation·excite_amplitude·dt;
     ``stall_s``/``stall_px`` re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s
     seconds (0: never); ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase
-    "hold") until a new goal; ``seed`` the excitation's signs; ``update`` the Jacobian update, "rls" or the
+    "hold") until a new goal; ``reexcite_floor`` a re-excitation's smallest amplitude per joint, as a share
+    of ``excite_amplitude`` (:meth:`AdaptiveIBVS._reexcite_gain`); ``seed`` the excitation's signs; ``update`` the Jacobian update, "rls" or the
     paper's "window" (``window_s`` is the RLS memory, ``gamma`` the window rule's step).
 
     Timing (section "Data pairs and stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
@@ -139,6 +141,7 @@ class ServoSettings:
     stall_s: float = 2.0
     stall_px: float = 5.0
     max_reexcite: int = 2
+    reexcite_floor: float = 1.0
     seed: int = 0
     timing: str = "stamps"
     delay_s: float = 0.0
@@ -191,6 +194,9 @@ class ServoSettings:
         if not (_int(self.max_reexcite) and self.max_reexcite >= 0):
             raise InvalidThreshold(f"max_reexcite {self.max_reexcite!r} must be an int >= 0 (re-excitations per goal "
                                    "before the servo holds; 0 holds at the first stall); try 2")
+        if not (finite_number(self.reexcite_floor) and 0 < self.reexcite_floor <= self.qdot_max / self.excite_amplitude):
+            raise InvalidExcitation(f"reexcite_floor {self.reexcite_floor!r} must be in (0, qdot_max / excite_amplitude "
+                                    f"= {self.qdot_max / self.excite_amplitude:.3g}]; try 1.0")
         if not (finite_number(self.stall_px) and self.stall_px >= self.converge_px):
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
@@ -363,6 +369,8 @@ class AdaptiveIBVS:
         self._reexcites = 0
         self._hold_reason = ""
         self._excite_i = 0
+        self._excite_gain = np.ones(self.n_joints)           # this excitation's per-joint factor on the pattern
+        self._travel = np.zeros(self.n_joints)               # Σ q̇·dt servoing to this goal (the way it came)
         self._excite_dq: list[np.ndarray] = []
         self._excite_dp: list[np.ndarray] = []
         self._win_dq: deque[np.ndarray] = deque(maxlen=self.settings.window)
@@ -440,6 +448,7 @@ class AdaptiveIBVS:
         self._converged, self._above = False, 0
         self._best_err, self._since_best = np.inf, 0
         self._reexcites, self._hold_reason = 0, ""
+        self._travel = np.zeros(self.n_joints)
 
     def hold(self, t_now: float | None = None) -> np.ndarray:
         """Zero command, sent at servo time ``t_now`` (s) if given; Ĵ, phase and goal kept. The next step
@@ -527,6 +536,7 @@ class AdaptiveIBVS:
                 if self._reexcites < s.max_reexcite:
                     self._reexcites += 1
                     self._exciting, self._excite_i = True, 0   # Ĵ is kept until the new fit replaces it
+                    self._excite_gain = self._reexcite_gain(err)
                 else:
                     self._hold_reason = (
                         f"goal not reached: ‖e‖ = {err:.2f} px has not fallen below 0.9× its best "
@@ -535,7 +545,7 @@ class AdaptiveIBVS:
         if self._hold_reason:
             qdot = np.zeros(self.n_joints)
         elif self._exciting:
-            qdot = self._pattern[self._excite_i].copy()
+            qdot = self._pattern[self._excite_i] * self._excite_gain
             self._excite_i += 1
         else:
             if self._converged:
@@ -548,6 +558,7 @@ class AdaptiveIBVS:
                 raw = -self.gain * (damped_pinv(self.jhat, s.damping) @ e_ctrl)
                 qdot = saturate(raw, s.qdot_max)
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
+                self._travel += qdot * s.dt
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
         if s.timing == "stamps" and t_now is not None:
             self._record(float(t_now), qdot)
@@ -606,6 +617,22 @@ class AdaptiveIBVS:
         self._excite_dq, self._excite_dp, self._excite_steady, self._excite_span = [], [], [], []
         self._win_dq.clear()  # the window restarts with servo pairs: the excitation's sign changes
         self._win_dp.clear()  # are already weighed out of the fit above
+
+    def _reexcite_gain(self, err: float) -> np.ndarray:
+        """(N,) the factor on each joint's column of the pattern for a re-excitation (section "Re-excitation
+        and unreachable goal"). Its size: the leg (±a for m frames) that moves the features by ‖e‖ as Ĵ
+        predicts it, as a share of a within [``reexcite_floor``, q̇_max/a], so that a joint the camera sees
+        weakly is moved further and its column is fitted as well as the others. Its sign: each joint's
+        first leg goes back the way the servo has moved that joint toward this goal (ground the arm has
+        just crossed), never on past the goal."""
+        s = self.settings
+        leg = s.excite_amplitude * s.dt * max(1, s.excite_steps // (2 * self.n_joints))
+        swing = leg * np.linalg.norm(self.jhat, axis=0)
+        want = np.divide(err, swing, out=np.ones(self.n_joints), where=swing > 0)
+        share = np.clip(want, s.reexcite_floor, s.qdot_max / s.excite_amplitude)
+        first = np.sign(self._pattern[np.argmax(self._pattern != 0, axis=0), np.arange(self.n_joints)])
+        back = np.where(self._travel == 0, first, -np.sign(self._travel))
+        return share * back * first
 
     def _stalled(self, err: float) -> bool:
         """True when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_steps steps."""
