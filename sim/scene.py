@@ -26,9 +26,9 @@ Rendering: :class:`OffscreenRGB`, MuJoCo's offscreen path through its public API
 headless), with its own GL and render contexts so that edited textures can be uploaded; no reflections,
 skybox, fog or MSAA, and no shadows unless a random draw turns them on; the image comes back BGR like OpenCV's.
 Backgrounds (:func:`check_background`): ``black`` (nothing but the arm and its plates is drawn),
-``clutter`` (a textured backdrop and shapes, all behind the arm's envelope: :func:`clutter_depth_scale`), ``room`` (the randomised scene of :mod:`sim.room`,
-drawn from ``default_rng([seed, ROOM_SALT])``), or an image (a file ``PATH``, or ``skimage:NAME``)
-on a wall behind the arm and, darker, on the floor. Visual-only occluders
+``clutter`` (a textured backdrop and shapes, all behind the arm's envelope: :func:`clutter_depth_scale`),
+``room`` (the randomised scene of :mod:`sim.room`, drawn from ``default_rng([seed, ROOM_SALT])``), or an
+image (a file ``PATH``, or ``skimage:NAME``) on a wall behind the arm and, darker, on the floor. Visual-only occluders
 (:mod:`sim.scene_objects`) can stand between the camera and the arm.
 
 Camera offset (:func:`offset_camera`): ``(DX, DY, DZ, ROLL, PITCH, YAW)`` in metres and degrees, in

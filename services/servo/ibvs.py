@@ -114,8 +114,9 @@ class ServoSettings:
     ``stall_s``/``stall_px`` re-excite when ‖e‖ > stall_px has not fallen below 0.9× its best for stall_s
     seconds (0: never); ``max_reexcite`` re-excitations per goal, after which the next stall holds (phase
     "hold") until a new goal; ``reexcite_floor`` a re-excitation's smallest amplitude per joint, as a share
-    of ``excite_amplitude`` (:meth:`AdaptiveIBVS._reexcite_gain`); ``seed`` the excitation's signs; ``update`` the Jacobian update, "rls" or the
-    paper's "window" (``window_s`` is the RLS memory, ``gamma`` the window rule's step).
+    of ``excite_amplitude`` (:meth:`AdaptiveIBVS._reexcite_gain`); ``seed`` the excitation's signs;
+    ``update`` the Jacobian update, "rls" or the paper's "window" (``window_s`` is the RLS memory, ``gamma``
+    the window rule's step).
 
     Timing (section "Data pairs and stamp timing"): ``timing`` "stamps" (Δq integrated over the capture
     interval, when :meth:`AdaptiveIBVS.step` gets times) or "dt" (Δq = q̇·dt always); ``delay_s`` the
@@ -194,9 +195,10 @@ class ServoSettings:
         if not (_int(self.max_reexcite) and self.max_reexcite >= 0):
             raise InvalidThreshold(f"max_reexcite {self.max_reexcite!r} must be an int >= 0 (re-excitations per goal "
                                    "before the servo holds; 0 holds at the first stall); try 2")
-        if not (finite_number(self.reexcite_floor) and 0 < self.reexcite_floor <= self.qdot_max / self.excite_amplitude):
-            raise InvalidExcitation(f"reexcite_floor {self.reexcite_floor!r} must be in (0, qdot_max / excite_amplitude "
-                                    f"= {self.qdot_max / self.excite_amplitude:.3g}]; try 1.0")
+        top = self.qdot_max / self.excite_amplitude
+        if not (finite_number(self.reexcite_floor) and 0 < self.reexcite_floor <= top):
+            raise InvalidExcitation(f"reexcite_floor {self.reexcite_floor!r} must be in (0, qdot_max / "
+                                    f"excite_amplitude = {top:.3g}]; try 1.0")
         if not (finite_number(self.stall_px) and self.stall_px >= self.converge_px):
             raise InvalidThreshold(f"stall_px {self.stall_px!r} must be >= converge_px ({self.converge_px})")
         if not (_int(self.seed) and self.seed >= 0):
