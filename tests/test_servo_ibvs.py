@@ -380,6 +380,31 @@ def test_a_re_excitation_near_the_goal_probes_back_toward_the_start_never_past_t
     assert phases[-1] == "converged"
 
 
+def test_frames_with_a_predicted_control_keypoint_neither_teach_jhat_nor_count_toward_a_stall() -> None:
+    """An occluder hides a keypoint and the tracker's guess for it wanders (here: 30 px off): the servo still
+    steers on it, but no pair with such a frame at either end changes Ĵ, and a long run of such frames
+    starts no re-excitation; the same frames marked measured do both."""
+    s = ServoSettings()
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0]])
+    guess = np.array([30.0, 0.0, 0.0, 0.0])
+
+    def run(measured: bool) -> tuple[float, list[str]]:
+        ctrl = AdaptiveIBVS(2, 4, s)
+        ctrl.set_goal(np.zeros(4))
+        q = np.array([0.4, -0.3])
+        while ctrl.phase == "excite":
+            q = q + s.dt * ctrl.step(j @ q).qdot
+        before, phases = ctrl.jhat.copy(), []
+        for k in range(3 * s.stall_steps):              # the arm blocked, the guess off: the error flat
+            phases.append(ctrl.step(j @ q + guess * (k % 2), measured=measured).phase)
+        return float(np.abs(ctrl.jhat - before).max()), phases
+
+    change, phases = run(measured=False)
+    assert change == 0.0 and "excite" not in phases
+    change, phases = run(measured=True)
+    assert change > 1.0 and "excite" in phases
+
+
 def _unreachable_goal() -> tuple[np.ndarray, np.ndarray, float]:
     """A start pose and a goal the 3-link plant cannot reach: the features of a reachable pose with every
     point moved 10 px sideways (the base is fixed, so the arm cannot translate). Also the least ‖e‖ any

@@ -167,3 +167,47 @@ def test_commands_carry_the_servo_clock_and_a_bad_capture_stamp_is_counted(servo
     assert [c.stamps["servo"] for c in cmds[-5:]] == [5_000_000_000 + s * 100_000_000 + 20_000_000
                                                       for s in range(1, 6)]
     assert stage.ibvs.kappa == pytest.approx(2.02, abs=1e-6)   # m = 2.02 s of offset + pipeline, L̂ = 0
+
+
+@pytest.mark.parametrize("status", [KP_PREDICTED, KP_MEASURED])
+def test_a_control_keypoint_the_tracker_predicts_is_steered_on_but_not_learned(servo_and_tap, monkeypatch,
+                                                                              status) -> None:
+    """After the excitation, one control keypoint's position wanders 15 px a frame while the arm stands
+    still: reported as predicted, Ĵ stays as the excitation left it; reported as measured, it is learned."""
+    _, service, _ = servo_and_tap
+    settings = ServoServiceSettings(profile="planar3", excite_s=1.2)
+    clock = {"ns": 1_700_000_000_000_000_000}
+    stage = ServoStage(settings, clock=lambda: clock["ns"])
+    j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
+                  [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
+                  [60.0, 40.0, 20.0]])
+    stage.on_goal(service, Keypoints(seq=1, kind="goal", xy=HOME + (j @ [0.2, -0.1, 0.15]).reshape(-1, 2)))
+    commands: list[JointCommand] = []
+    publish = service.publish
+
+    def spy(key: str, msg) -> None:
+        if key == keys.SERVO_COMMAND:
+            commands.append(msg)
+        publish(key, msg)
+
+    monkeypatch.setattr(service, "publish", spy)
+    q, seq, fitted = np.zeros(3), 0, None
+    wander = stage.profile.control[-1]
+    for _ in range(60):
+        seq += 1
+        xy = HOME + (j @ q).reshape(-1, 2)
+        st = np.full(len(HOME), KP_MEASURED)
+        if fitted is not None:                      # the arm blocked, one keypoint's reading wandering
+            xy[wander] += [15.0 * (seq % 3), 0.0]
+            st[wander] = status
+        capture = 1_700_000_000_000_000_000 + round(seq * settings.dt * 1e9)
+        clock["ns"] = capture + 20_000_000
+        stage.on_track(service, Keypoints(seq=seq, stamps={"capture": capture}, kind="track", xy=xy,
+                                          visible=np.ones(len(HOME), bool), status=st.astype(np.uint8)))
+        if fitted is None and stage.ibvs.phase != "excite":
+            fitted = stage.ibvs.jhat.copy()
+        elif fitted is None:
+            q = q + settings.dt * commands[-1].qdot
+    assert fitted is not None
+    change = float(np.abs(stage.ibvs.jhat - fitted).max())
+    assert (change == 0.0) if status == KP_PREDICTED else (change > 1.0), change

@@ -6,7 +6,8 @@ is stated once in docs/servo-and-tracker.md; each rule below names its section t
 * **Control law** (section "Servo: feature error and control law"). e = p − p* over the flattened control
   keypoints; q̇ = −λ Ĵ⁺ ê with the damped pseudo-inverse Ĵ⁺ = (ĴᵀĴ + μ²I)⁻¹Ĵᵀ (:func:`damped_pinv`), then
   q̇ ← q̇ · min(1, q̇_max / max|q̇ᵢ|) (:func:`saturate`). Durations are seconds, counted in frames at ``dt``.
-* **Pairs** (section "Data pairs and stamp timing"). Δp_k = p_k − p_{k−1}; with ``timing = "stamps"``
+* **Pairs** (section "Data pairs and stamp timing"). Δp_k = p_k − p_{k−1}, only between frames whose control
+  keypoints were all measured (``step(measured=...)``); with ``timing = "stamps"``
   Δq_k = ∫ u(σ) dσ over [c_{k−1} + κ, c_k + κ] (:func:`integrate_commands`), u the commands sent (servo
   clock), c the capture stamps (camera clock), κ = min(r − c) − L̂ over the last ``offset_window`` frames;
   with ``timing = "dt"`` Δq_k = q̇_{k−1}·dt. A bad capture stamp is replaced by r − min(r − c) and counted.
@@ -382,6 +383,7 @@ class AdaptiveIBVS:
         self._p_prev: np.ndarray | None = None
         self._q_prev: np.ndarray | None = None
         self._q_prev2: np.ndarray | None = None
+        self._measured_prev = True                            # whether p_prev was measured (section "Pairs")
         self._converged = False
         self._above = 0                                       # steps in a row above the re-arm band
         self._excite_span: list[tuple[float, float]] = []   # (c_{k−1}, c_k) of timed pairs, NaN if untimed
@@ -492,16 +494,20 @@ class AdaptiveIBVS:
         c = float(t_now) - min(self._lat)            # captured as if through the fastest pipeline
         return c if self._c_prev is None or c > self._c_prev else None
 
-    def step(self, p: np.ndarray, t_capture: float | None = None, t_now: float | None = None) -> ServoStep:
+    def step(self, p: np.ndarray, t_capture: float | None = None, t_now: float | None = None,
+             measured: bool = True) -> ServoStep:
         """One control step from the current features p (2K,), captured at ``t_capture`` (s, camera
         clock) and stepped at ``t_now`` (s, servo clock: when the command is sent). Without times, or
-        with ``timing = "dt"``, the pair uses Δq = q̇·dt."""
+        with ``timing = "dt"``, the pair uses Δq = q̇·dt. ``measured``: every control keypoint of p was
+        seen in the image; when not (the tracker predicted one under an occluder), p still steers, but a
+        pair with such a frame at either end is not data for Ĵ and the frame does not count toward a stall."""
         if self._goal is None:
             raise GoalNotSet("call set_goal(p_star) before step(p)")
         p = self._features(p, "p")
         s = self.settings
         c = self._capture_time(t_capture, t_now)
         new_pair = self._p_prev is not None and self._q_prev is not None
+        trusted = measured and self._measured_prev
         if new_pair:
             dp = p - self._p_prev
             timed = c is not None and self._c_prev is not None
@@ -511,10 +517,12 @@ class AdaptiveIBVS:
                 span = (self._c_prev, c)
             else:
                 dq, span = self._q_prev * s.dt, (np.nan, np.nan)
-            self._win_dq.append(dq)
-            self._win_dp.append(dp)
+            if trusted:
+                self._win_dq.append(dq)
+                self._win_dp.append(dp)
             if self._exciting:
-                steady = self._q_prev2 is not None and bool(np.array_equal(self._q_prev2, self._q_prev))
+                steady = trusted and self._q_prev2 is not None and \
+                    bool(np.array_equal(self._q_prev2, self._q_prev))
                 self._excite_dq.append(dq)
                 self._excite_dp.append(dp)
                 self._excite_steady.append(steady)
@@ -527,14 +535,14 @@ class AdaptiveIBVS:
             self._fit_initial()
             fitted = not self._exciting
         if not self._exciting and not self._hold_reason:   # a hold is left only by set_goal or reset
-            updated = self._adapt() if new_pair else False
+            updated = self._adapt() if new_pair and trusted else False
             self._above = self._above + 1 if self._converged and err > s.rearm_factor * s.converge_px else 0
             if self._converged and self._above >= s.rearm_steps:
                 self._converged, self._above = False, 0
                 self._best_err, self._since_best = np.inf, 0
             elif not self._converged and err <= s.converge_px:
                 self._converged = True
-            if not self._converged and self._stalled(err):
+            if not self._converged and measured and self._stalled(err):
                 if self._reexcites < s.max_reexcite:
                     self._reexcites += 1
                     self._exciting, self._excite_i = True, 0   # Ĵ is kept until the new fit replaces it
@@ -562,6 +570,7 @@ class AdaptiveIBVS:
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
                 self._travel += qdot * s.dt
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
+        self._measured_prev = measured
         if s.timing == "stamps" and t_now is not None:
             self._record(float(t_now), qdot)
         return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e, error_px=err, cond=self.cond,

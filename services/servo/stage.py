@@ -131,7 +131,10 @@ class ServoStage:
             service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
         capture = kp.stamps.get("capture")
-        step = self.ibvs.step(p, t_capture=None if capture is None else capture / 1e9, t_now=t_recv / 1e9)
+        measured = len(kp.status) == len(self.profile.markers) and \
+            bool(np.all(kp.status[list(self.profile.control)] == KP_MEASURED))
+        step = self.ibvs.step(p, t_capture=None if capture is None else capture / 1e9, t_now=t_recv / 1e9,
+                              measured=measured)
         if self.ibvs.stamp_fallbacks > self._fallbacks_seen:
             self._fallbacks_seen = self.ibvs.stamp_fallbacks
             service.limited.warn("stamps", f"frame {kp.seq}: capture stamp missing or out of order; timed by its "
