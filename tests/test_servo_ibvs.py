@@ -405,6 +405,28 @@ def test_frames_with_a_predicted_control_keypoint_neither_teach_jhat_nor_count_t
     assert change > 1.0 and "excite" in phases
 
 
+@pytest.mark.parametrize("guess", [0.0, 25.0, -60.0])
+def test_the_command_does_not_depend_on_the_guess_for_an_unseen_keypoint(guess: float) -> None:
+    """Rows of a control keypoint that was not measured do not steer: whatever the tracker guesses for it,
+    the servo sends the command that the seen rows alone give, −λ (Ĵ_seen)⁺ e_seen."""
+    s = ServoSettings()
+    j = np.array([[100.0, 0.0], [0.0, 100.0], [50.0, 50.0], [0.0, 80.0], [30.0, -20.0], [-10.0, 60.0]])
+    seen = np.array([True, True, True, True, False, False])
+    commands = []
+    for g in (0.0, guess):
+        ctrl = AdaptiveIBVS(2, 6, s)
+        ctrl.set_goal(np.zeros(6))
+        q = np.array([0.4, -0.3])
+        while ctrl.phase == "excite":
+            q = q + s.dt * ctrl.step(j @ q).qdot
+        p = j @ q + np.where(seen, 0.0, g)
+        out = ctrl.step(p, measured=seen)
+        commands.append(out.qdot)
+        expected = -ctrl.gain * damped_pinv(ctrl.jhat[seen], s.damping) @ (p - ctrl._goal)[seen]
+        np.testing.assert_allclose(out.qdot, saturate(expected, s.qdot_max), atol=1e-12)
+    np.testing.assert_array_equal(commands[0], commands[1])
+
+
 def _unreachable_goal() -> tuple[np.ndarray, np.ndarray, float]:
     """A start pose and a goal the 3-link plant cannot reach: the features of a reachable pose with every
     point moved 10 px sideways (the base is fixed, so the arm cannot translate). Also the least ‖e‖ any

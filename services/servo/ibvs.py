@@ -4,7 +4,8 @@ Encoder-free: the servo never reads joint angles, only its own commands and the 
 is stated once in docs/servo-and-tracker.md; each rule below names its section there.
 
 * **Control law** (section "Servo: feature error and control law"). e = p − p* over the flattened control
-  keypoints; q̇ = −λ Ĵ⁺ ê with the damped pseudo-inverse Ĵ⁺ = (ĴᵀĴ + μ²I)⁻¹Ĵᵀ (:func:`damped_pinv`), then
+  keypoints; q̇ = −λ Ĵ⁺ ê over the rows of the measured keypoints (all, when every one was seen), with the
+  damped pseudo-inverse Ĵ⁺ = (ĴᵀĴ + μ²I)⁻¹Ĵᵀ (:func:`damped_pinv`), then
   q̇ ← q̇ · min(1, q̇_max / max|q̇ᵢ|) (:func:`saturate`). Durations are seconds, counted in frames at ``dt``.
 * **Pairs** (section "Data pairs and stamp timing"). Δp_k = p_k − p_{k−1}, only between frames whose control
   keypoints were all measured (``step(measured=...)``); with ``timing = "stamps"``
@@ -495,18 +496,21 @@ class AdaptiveIBVS:
         return c if self._c_prev is None or c > self._c_prev else None
 
     def step(self, p: np.ndarray, t_capture: float | None = None, t_now: float | None = None,
-             measured: bool = True) -> ServoStep:
+             measured: bool | np.ndarray = True) -> ServoStep:
         """One control step from the current features p (2K,), captured at ``t_capture`` (s, camera
         clock) and stepped at ``t_now`` (s, servo clock: when the command is sent). Without times, or
-        with ``timing = "dt"``, the pair uses Δq = q̇·dt. ``measured``: every control keypoint of p was
-        seen in the image; when not (the tracker predicted one under an occluder), p still steers, but a
-        pair with such a frame at either end is not data for Ĵ and the frame does not count toward a stall."""
+        with ``timing = "dt"``, the pair uses Δq = q̇·dt. ``measured``: True, or a (2K,) mask of the rows
+        whose keypoint was seen in the image; when not all were (the tracker predicted one under an
+        occluder), only the seen rows steer, a pair with such a frame at either end is not data for Ĵ, and
+        the frame does not count toward a stall (section "Data pairs and stamp timing")."""
         if self._goal is None:
             raise GoalNotSet("call set_goal(p_star) before step(p)")
         p = self._features(p, "p")
         s = self.settings
         c = self._capture_time(t_capture, t_now)
         new_pair = self._p_prev is not None and self._q_prev is not None
+        seen = np.broadcast_to(np.asarray(measured, bool), (self.n_features,))
+        measured = bool(seen.all())
         trusted = measured and self._measured_prev
         if new_pair:
             dp = p - self._p_prev
@@ -565,7 +569,7 @@ class AdaptiveIBVS:
                 if s.predict_delay and c is not None and t_now is not None:
                     kappa = min(self._lat) - self._delay
                     e_ctrl = e + self.jhat @ self._integral(c + kappa, float(t_now))   # ê_k: motion in flight
-                raw = -self.gain * (damped_pinv(self.jhat, s.damping) @ e_ctrl)
+                raw = -self.gain * (damped_pinv(self.jhat[seen], s.damping) @ e_ctrl[seen])
                 qdot = saturate(raw, s.qdot_max)
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
                 self._travel += qdot * s.dt

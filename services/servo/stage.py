@@ -131,8 +131,8 @@ class ServoStage:
             service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
         capture = kp.stamps.get("capture")
-        measured = len(kp.status) == len(self.profile.markers) and \
-            bool(np.all(kp.status[list(self.profile.control)] == KP_MEASURED))
+        measured = np.repeat(kp.status[list(self.profile.control)] == KP_MEASURED, 2) \
+            if len(kp.status) == len(self.profile.markers) else False
         step = self.ibvs.step(p, t_capture=None if capture is None else capture / 1e9, t_now=t_recv / 1e9,
                               measured=measured)
         if self.ibvs.stamp_fallbacks > self._fallbacks_seen:
