@@ -33,6 +33,26 @@ def servo_and_tap():
         yield stage, service, tap
 
 
+# (2K, N) of a linear planar3 arm, p = HOME + J q: the base point does not move, so a sideways shift is unreachable
+LINEAR_J = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
+                     [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
+                     [60.0, 40.0, 20.0]])
+
+
+def _command_spy(monkeypatch, service: Service) -> list[JointCommand]:
+    """The servo commands the stage publishes on ``service``, collected as they are sent."""
+    commands: list[JointCommand] = []
+    publish = service.publish
+
+    def spy(key: str, msg) -> None:
+        if key == keys.SERVO_COMMAND:
+            commands.append(msg)
+        publish(key, msg)
+
+    monkeypatch.setattr(service, "publish", spy)
+    return commands
+
+
 def _track(seq: int, status: np.ndarray) -> Keypoints:
     return Keypoints(seq=seq, stamps={"capture": time.time_ns()}, kind="track", xy=HOME + 0.1 * seq,
                      visible=np.ones(len(HOME), bool), status=status.astype(np.uint8))
@@ -107,20 +127,10 @@ def test_a_goal_the_arm_cannot_reach_ends_in_a_hold_with_the_reason(servo_and_ta
     settings = ServoServiceSettings(profile="planar3", excite_s=1.2, stall_s=1.0, max_reexcite=1)
     clock = {"ns": 1_700_000_000_000_000_000}     # the servo's clock: 20 ms after each frame's capture
     stage = ServoStage(settings, clock=lambda: clock["ns"])
-    j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
-                  [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
-                  [60.0, 40.0, 20.0]])   # (2K, N): the base point does not move, so a sideways shift is unreachable
+    j = LINEAR_J
     reach = HOME + (j @ np.array([0.2, -0.1, 0.15])).reshape(-1, 2)
     stage.on_goal(service, Keypoints(seq=1, kind="goal", xy=reach + [12.0, 0.0]))
-    commands: list[JointCommand] = []
-    publish = service.publish
-
-    def spy(key: str, msg) -> None:
-        if key == keys.SERVO_COMMAND:
-            commands.append(msg)
-        publish(key, msg)
-
-    monkeypatch.setattr(service, "publish", spy)
+    commands = _command_spy(monkeypatch, service)
     q = np.zeros(3)
     measured = np.full(len(HOME), KP_MEASURED)
     n = 200
@@ -170,27 +180,16 @@ def test_commands_carry_the_servo_clock_and_a_bad_capture_stamp_is_counted(servo
 
 
 @pytest.mark.parametrize("status", [KP_PREDICTED, KP_MEASURED])
-def test_a_control_keypoint_the_tracker_predicts_is_steered_on_but_not_learned(servo_and_tap, monkeypatch,
-                                                                              status) -> None:
+def test_a_control_keypoint_the_tracker_predicts_is_not_learned(servo_and_tap, monkeypatch, status) -> None:
     """After the excitation, one control keypoint's position wanders 15 px a frame while the arm stands
     still: reported as predicted, Ĵ stays as the excitation left it; reported as measured, it is learned."""
     _, service, _ = servo_and_tap
     settings = ServoServiceSettings(profile="planar3", excite_s=1.2)
     clock = {"ns": 1_700_000_000_000_000_000}
     stage = ServoStage(settings, clock=lambda: clock["ns"])
-    j = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-60.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-120.0, -60.0, 0.0],
-                  [20.0, 0.0, 0.0], [-180.0, -120.0, -60.0], [40.0, 20.0, 0.0], [-220.0, -160.0, -100.0],
-                  [60.0, 40.0, 20.0]])
+    j = LINEAR_J
     stage.on_goal(service, Keypoints(seq=1, kind="goal", xy=HOME + (j @ [0.2, -0.1, 0.15]).reshape(-1, 2)))
-    commands: list[JointCommand] = []
-    publish = service.publish
-
-    def spy(key: str, msg) -> None:
-        if key == keys.SERVO_COMMAND:
-            commands.append(msg)
-        publish(key, msg)
-
-    monkeypatch.setattr(service, "publish", spy)
+    commands = _command_spy(monkeypatch, service)
     q, seq, fitted = np.zeros(3), 0, None
     wander = stage.profile.control[-1]
     for _ in range(60):

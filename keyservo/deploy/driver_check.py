@@ -265,11 +265,11 @@ class DriverCheck:
             win = self._stream(names, qdot, seconds, from_onset=True)
             win.tries = attempt
             if win.stall <= STALL_S or attempt == TRIES:
-                return win
+                break
             self._stop()
             self._stream(names, -np.asarray(qdot, float), win.t1 - win.t0)
             self._stop()
-        raise AssertionError("unreachable")
+        return win
 
     def _stop(self) -> None:
         """Command zero (a driver without a watchdog needs it) and wait, up to ``REST_WAIT_S``, until the arm

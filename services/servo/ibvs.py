@@ -510,8 +510,8 @@ class AdaptiveIBVS:
         c = self._capture_time(t_capture, t_now)
         new_pair = self._p_prev is not None and self._q_prev is not None
         seen = np.broadcast_to(np.asarray(measured, bool), (self.n_features,))
-        measured = bool(seen.all())
-        trusted = measured and self._measured_prev
+        all_seen = bool(seen.all())
+        trusted = all_seen and self._measured_prev
         if new_pair:
             dp = p - self._p_prev
             timed = c is not None and self._c_prev is not None
@@ -546,7 +546,7 @@ class AdaptiveIBVS:
                 self._best_err, self._since_best = np.inf, 0
             elif not self._converged and err <= s.converge_px:
                 self._converged = True
-            if not self._converged and measured and self._stalled(err):
+            if not self._converged and all_seen and self._stalled(err):
                 if self._reexcites < s.max_reexcite:
                     self._reexcites += 1
                     self._exciting, self._excite_i = True, 0   # Ĵ is kept until the new fit replaces it
@@ -574,7 +574,7 @@ class AdaptiveIBVS:
                 saturated = bool(np.max(np.abs(raw)) > s.qdot_max)
                 self._travel += qdot * s.dt
         self._p_prev, self._q_prev, self._q_prev2 = p, qdot, self._q_prev
-        self._measured_prev = measured
+        self._measured_prev = all_seen
         if s.timing == "stamps" and t_now is not None:
             self._record(float(t_now), qdot)
         return ServoStep(qdot=qdot.copy(), phase=self.phase, error=e, error_px=err, cond=self.cond,

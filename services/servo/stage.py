@@ -131,10 +131,9 @@ class ServoStage:
             service.log.info("resume: %d control keypoints measured", fresh)
         self._holding = False
         capture = kp.stamps.get("capture")
-        measured = np.repeat(kp.status[list(self.profile.control)] == KP_MEASURED, 2) \
-            if len(kp.status) == len(self.profile.markers) else False
+        seen = np.repeat(kp.status[list(self.profile.control)] == KP_MEASURED, 2)   # per row of p
         step = self.ibvs.step(p, t_capture=None if capture is None else capture / 1e9, t_now=t_recv / 1e9,
-                              measured=measured)
+                              measured=seen)
         if self.ibvs.stamp_fallbacks > self._fallbacks_seen:
             self._fallbacks_seen = self.ibvs.stamp_fallbacks
             service.limited.warn("stamps", f"frame {kp.seq}: capture stamp missing or out of order; timed by its "
